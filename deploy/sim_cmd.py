@@ -1,0 +1,136 @@
+"""`eciton sim`: one closed-loop run of the reference simulator, summarized or as JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from agent_fw.control_law import DegenerateFormation, mirrored_T, resultant_map, stability
+from deploy import scenario_args
+from plant.reference import CONTROLLERS, INTEGRATORS, Scenario, simulate
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="run the in-process reference simulator once",
+        description=(
+            "Integrate the paper's closed loop in-process (no agents, no bus) and report the "
+            "settling time (||e|| <= 0.01 to the end), the final error, and for the "
+            "decentralized law the map T (eq. 15), its eigenvalues (eq. 18) and a stability "
+            "verdict."
+        ),
+    )
+    p.add_argument(
+        "--angles",
+        type=scenario_args.float_list,
+        default=list(scenario_args.FIG3_ANGLES),
+        metavar="A,B,...",
+        help="agent angles on the rim [deg] (default: Fig. 3's 0,90,100,220)",
+    )
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="decentralized",
+        help="decentralized (eq. 10, default) or centralized (eq. 8)",
+    )
+    p.add_argument(
+        "--rate",
+        type=scenario_args.positive_float,
+        default=None,
+        metavar="HZ",
+        help="sampled control at HZ with zero-order hold (default: continuous)",
+    )
+    p.add_argument(
+        "--method",
+        choices=INTEGRATORS,
+        default="RK45",
+        help="integrator: RK45 (Dormand-Prince, the paper's), DOP853, or rk4 "
+        "(fixed 1 ms step, sampled control only)",
+    )
+    p.add_argument("--rtol", type=scenario_args.positive_float, default=1e-8)
+    p.add_argument("--atol", type=scenario_args.positive_float, default=1e-10)
+    p.add_argument(
+        "--duration",
+        type=scenario_args.positive_float,
+        default=None,
+        metavar="S",
+        help="fixed horizon [s] (default: adaptive until settled, at most 1200 s)",
+    )
+    scenario_args.add_object_args(p)
+    scenario_args.add_actuator_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def _matrix(m: np.ndarray) -> list[list[float]]:
+    return [[float(x) for x in row] for row in m]
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        params = scenario_args.object_params(args)
+        scenario = Scenario(
+            r=scenario_args.points_from_angles(args.angles, params.R),
+            controller=args.controller,
+            params=params,
+            gains=scenario_args.gains(args),
+            f_max=args.fmax,
+            noise=args.noise,
+            seed=args.seed,
+            rate=args.rate,
+        )
+        result = simulate(
+            scenario, t_end=args.duration, method=args.method, rtol=args.rtol, atol=args.atol
+        )
+    except (ValueError, DegenerateFormation) as exc:
+        if args.json:
+            print(json.dumps({"error": str(exc)}))
+        else:
+            print(f"eciton sim: error: {exc}", file=sys.stderr)
+        return 2
+    out: dict[str, object] = {
+        "controller": scenario.controller,
+        "N": scenario.N,
+        "angles_deg": list(args.angles),
+        "rate_hz": args.rate,
+        **result.summary(),
+    }
+    if scenario.controller == "decentralized":
+        r_hat = scenario.r_hat()
+        T = resultant_map(r_hat)
+        verdict = stability(T, scenario.gains, params.m, params.I)
+        out["T"] = _matrix(T)
+        out["T_closed_form"] = _matrix(mirrored_T(r_hat))
+        out.update(verdict.as_dict())
+    else:
+        out["T"] = _matrix(np.eye(3))
+        out["eigenvalues"] = [1.0, 1.0, 1.0]
+        out["stable"] = True
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    ts = out["settling_time"]
+    print(
+        f"{scenario.controller} controller, N = {scenario.N} agents at {args.angles} deg, "
+        f"{'continuous' if args.rate is None else f'{args.rate:g} Hz sampled'} control"
+    )
+    print(f"  settling time : {'never (within horizon)' if ts is None else f'{ts:.4f} s'}")
+    print(
+        f"  converged     : {out['converged']}   final ||e|| = {out['final_error']:.3g} "
+        f"after {out['horizon']:.0f} s"
+    )
+    if scenario.controller == "decentralized":
+        print(
+            "  T (eq. 15)    : "
+            + "\n                  ".join("  ".join(f"{x:+.4f}" for x in row) for row in out["T"])
+        )
+        print(f"  eig(T)        : {out['eigenvalues']}")
+        print(
+            f"  stable        : {out['stable']} (paper's condition eig(T) > 0: "
+            f"{out['paper_condition']})"
+        )
+    return 0
