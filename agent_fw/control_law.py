@@ -23,7 +23,7 @@ import numpy as np
 MIN_LEVER_ARM = 1e-9
 
 
-class DegenerateFormation(ValueError):
+class DegenerateFormationError(ValueError):
     """A formation or attachment point for which the paper's laws are undefined."""
 
 
@@ -84,13 +84,13 @@ def centralized_pinv(r: object) -> np.ndarray:
     """J+ for the centralized law (eq. 8), with the checks the paper assumes (N >= 2, rank 3)."""
     pts = as_points(r)
     if pts.shape[0] < 2:
-        raise DegenerateFormation(
+        raise DegenerateFormationError(
             f"the centralized law needs at least two agents (eq. 6 is under-actuated for N = 1), "
             f"got N = {pts.shape[0]}"
         )
     J = full_jacobian(pts)
     if np.linalg.matrix_rank(J) < 3:
-        raise DegenerateFormation(
+        raise DegenerateFormationError(
             "the full Jacobian has rank < 3: every agent sits at the same point, so no moment "
             "can be produced independently of the force"
         )
@@ -129,7 +129,7 @@ def local_gain(r_i: object, a_i: object | None = None) -> np.ndarray:
     """
     r = as_vector(r_i, 2, "r_i")
     if a_i is None and float(np.hypot(r[0], r[1])) < MIN_LEVER_ARM:
-        raise DegenerateFormation(
+        raise DegenerateFormationError(
             f"attachment point r_i = {r.tolist()} is at the centre of mass: an agent there "
             "cannot produce a moment, and its mirrored virtual agent coincides with it"
         )
@@ -138,7 +138,7 @@ def local_gain(r_i: object, a_i: object | None = None) -> np.ndarray:
     rx, ry = r
     Re = (ax - rx) ** 2 + (ay - ry) ** 2  # the paper's fraktur R_i
     if np.sqrt(Re) < MIN_LEVER_ARM:
-        raise DegenerateFormation(
+        raise DegenerateFormationError(
             f"virtual agent a_i = {a.tolist()} coincides with r_i = {r.tolist()}: J_i has rank 2"
         )
     k = np.array(
@@ -177,7 +177,7 @@ def mirrored_T(r: object) -> np.ndarray:
     n = pts.shape[0]
     d2 = np.einsum("ij,ij->i", pts, pts)
     if np.any(np.sqrt(d2) < MIN_LEVER_ARM):
-        raise DegenerateFormation("an attachment point is at the centre of mass")
+        raise DegenerateFormationError("an attachment point is at the centre of mass")
     sx, sy = pts[:, 0].sum(), pts[:, 1].sum()
     return 0.5 * np.array(
         [

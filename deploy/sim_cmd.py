@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from agent_fw.control_law import DegenerateFormation, mirrored_T, resultant_map, stability
+from agent_fw.control_law import DegenerateFormationError, mirrored_T, resultant_map, stability
 from deploy import scenario_args
 from plant.reference import CONTROLLERS, INTEGRATORS, Scenario, simulate
 
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         result = simulate(
             scenario, t_end=args.duration, method=args.method, rtol=args.rtol, atol=args.atol
         )
-    except (ValueError, DegenerateFormation) as exc:
+    except (ValueError, DegenerateFormationError) as exc:
         if args.json:
             print(json.dumps({"error": str(exc)}))
         else:

@@ -25,7 +25,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from agent_fw.control_law import (
-    DegenerateFormation,
+    DegenerateFormationError,
     Gains,
     as_points,
     centralized_pinv,
@@ -344,7 +344,7 @@ def simulate(
 
 __all__ = [
     "CONTROLLERS",
-    "DegenerateFormation",
+    "DegenerateFormationError",
     "INTEGRATORS",
     "SETTLE_THRESHOLD",
     "Scenario",
