@@ -1,0 +1,450 @@
+"""The run recorder: one MCAP file per run, written by the plant, read back by the CLI and tests.
+
+MCAP is the robotics recording convention: Foxglove and PlotJuggler open the file as it is, and
+the format survives a crash (a linear scan reads every finished chunk even with no footer). Every
+channel uses JSON message encoding with a jsonschema, so those tools show named fields.
+
+Channels (one schema each, see ``_channel_schemas``):
+
+- ``/scenario``  one object at the start: the run's configuration.
+- ``/state``     one per plant tick: seq, t, pose, velocity (body frame), e, e_dot, error_norm,
+  agents_alive.
+- ``/force``     one per agent per tick it acted: t, seq (plant tick), agent_id, f (object frame,
+  N), r (true contact point, m), state_seq (the state it was computed from), age (s).
+- ``/events``    t, kind (join / leave / stale / end / ...), agent_id, detail, data.
+- ``/telemetry`` agent_id plus an arbitrary flat dict of numbers and strings.
+- ``/summary``   one object at the end (settling_time, converged, final_error, ...).
+
+Log times. ``log_time`` and ``publish_time`` are the message's *simulation* time in integer
+nanoseconds (``round(t * 1e9)``), not the wall clock, so a lockstep run and a real-time run of the
+same scenario line up in Foxglove. ``/scenario`` is logged at 0; ``/telemetry`` at its own ``t`` if
+it has one, else at the latest sim time the recorder has seen; ``/summary`` at the latest sim time
+seen. Per channel the log time never decreases: a message whose ``t`` is earlier than the previous
+one on its channel keeps its ``t`` in the payload but is logged at the previous log time (counted
+in ``RunRecorder.clamped_count`` and logged once).
+
+Durability. The mcap writer keeps the open chunk in memory until it is finished. The recorder
+calls ``mcap.writer.Writer.flush()`` (public in mcap 1.6.0: it finishes the chunk in progress,
+writes it and its message indexes, and flushes the file object) whenever ``flush_interval_s`` of
+wall time (``time.monotonic`` unless a clock is injected) has passed since the last flush; the
+check runs on every write, and the scenario and the summary are flushed at once. So a SIGKILL
+loses only what was written in the last ``flush_interval_s``. There is no background thread: if
+the caller stops writing (a blocked plant), call ``flush()`` before blocking. There is no fsync:
+the data is in the OS page cache, which survives the process, not a power cut.
+
+The recorder knows nothing of the bus: it takes plain Python values (numpy arrays and scalars are
+converted with ``tolist()``). Non-finite floats are written as ``NaN`` / ``Infinity``, which
+Python's json reads back but strict JSON parsers reject.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, BinaryIO
+
+import numpy as np
+from mcap.records import Channel, Footer, Message
+from mcap.stream_reader import StreamReader
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
+log = logging.getLogger(__name__)
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+TOPIC_SCENARIO = "/scenario"
+TOPIC_STATE = "/state"
+TOPIC_FORCE = "/force"
+TOPIC_EVENTS = "/events"
+TOPIC_TELEMETRY = "/telemetry"
+TOPIC_SUMMARY = "/summary"
+TOPICS = (
+    TOPIC_SCENARIO,
+    TOPIC_STATE,
+    TOPIC_FORCE,
+    TOPIC_EVENTS,
+    TOPIC_TELEMETRY,
+    TOPIC_SUMMARY,
+)
+
+
+def _vec(n: int, description: str) -> dict[str, Any]:
+    return {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": n,
+        "maxItems": n,
+        "description": description,
+    }
+
+
+def _num(description: str) -> dict[str, Any]:
+    return {"type": "number", "description": description}
+
+
+def _channel_schemas() -> dict[str, tuple[str, dict[str, Any]]]:
+    """Topic -> (schema name, jsonschema). Built on demand: no module-level mutable state."""
+    return {
+        TOPIC_SCENARIO: (
+            "eciton.Scenario",
+            {
+                "type": "object",
+                "description": "The run's configuration, written once at the start.",
+                "additionalProperties": True,
+            },
+        ),
+        TOPIC_STATE: (
+            "eciton.State",
+            {
+                "type": "object",
+                "description": "The carried object at one plant tick.",
+                "properties": {
+                    "seq": {"type": "integer", "description": "plant tick"},
+                    "t": _num("sim time [s]"),
+                    "pose": _vec(3, "world pose of the centre of mass [x m, y m, theta rad]"),
+                    "velocity": _vec(3, "body-frame velocity [vx m/s, vy m/s, omega rad/s]"),
+                    "e": _vec(3, "error e (object frame)"),
+                    "e_dot": _vec(3, "error rate e_dot (object frame)"),
+                    "error_norm": _num("||e||"),
+                    "agents_alive": {"type": "integer", "description": "agents present"},
+                },
+                "required": ["seq", "t", "pose", "velocity", "e", "e_dot", "error_norm"],
+            },
+        ),
+        TOPIC_FORCE: (
+            "eciton.Force",
+            {
+                "type": "object",
+                "description": "One agent's force as applied at one plant tick.",
+                "properties": {
+                    "t": _num("sim time [s]"),
+                    "seq": {"type": "integer", "description": "plant tick applied at"},
+                    "agent_id": {"type": "string"},
+                    "f": _vec(2, "force f_i in the object frame [N]"),
+                    "r": _vec(2, "true contact point r_i in the object frame [m]"),
+                    "state_seq": {"type": "integer", "description": "state it was computed from"},
+                    "age": _num("sim-time age of that state [s]"),
+                },
+                "required": ["t", "seq", "agent_id", "f", "r"],
+            },
+        ),
+        TOPIC_EVENTS: (
+            "eciton.Event",
+            {
+                "type": "object",
+                "description": "Something that happened: join, leave, stale, end, ...",
+                "properties": {
+                    "t": _num("sim time [s]"),
+                    "kind": {"type": "string"},
+                    "agent_id": {"type": "string"},
+                    "detail": {"type": "string"},
+                    "data": {"type": "object", "additionalProperties": True},
+                },
+                "required": ["t", "kind"],
+            },
+        ),
+        TOPIC_TELEMETRY: (
+            "eciton.Telemetry",
+            {
+                "type": "object",
+                "description": "An agent's own counters (loop time, jitter, overruns, ...).",
+                "properties": {"agent_id": {"type": "string"}},
+                "required": ["agent_id"],
+                "additionalProperties": {"type": ["number", "string", "boolean", "null"]},
+            },
+        ),
+        TOPIC_SUMMARY: (
+            "eciton.Summary",
+            {
+                "type": "object",
+                "description": "The run's outcome, written once at the end.",
+                "properties": {
+                    "settling_time": {"type": ["number", "null"], "description": "[s]"},
+                    "converged": {"type": "boolean"},
+                    "final_error": _num("||e|| at the end"),
+                },
+                "additionalProperties": True,
+            },
+        ),
+    }
+
+
+def _to_json_value(obj: Any) -> Any:
+    """json.dumps fallback: numpy arrays and scalars (anything with tolist())."""
+    tolist = getattr(obj, "tolist", None)
+    if tolist is not None:
+        return tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _sim_ns(t: float) -> int:
+    return round(float(t) * 1e9)
+
+
+class RunRecorder:
+    """Writes one run to an MCAP file. A context manager; ``close()`` finishes the file.
+
+    Every write method takes a plain dict and returns at once; the file is flushed at least every
+    ``flush_interval_s`` of wall time while writes keep coming (see the module docstring).
+    ``clock`` is the wall clock used for that schedule, injectable for tests.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        scenario: dict,
+        flush_interval_s: float = 0.5,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.path = Path(path)
+        self._flush_interval_s = float(flush_interval_s)
+        self._clock = clock
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: BinaryIO = self.path.open("wb")
+        # zstd chunks: Foxglove and PlotJuggler read them, and they shrink the JSON ~3.5x.
+        # Message indexes stay on (the default): ~16 B a message outside the chunks, but they
+        # are what lets a viewer seek a long run without decompressing it all.
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"eciton; {LIBRARY_IDENTIFIER}")
+        # Schemas and channels go into the first chunk (with the scenario) and, on close(), are
+        # repeated in the summary section.
+        self._channel_ids: dict[str, int] = {}
+        for topic, (name, schema) in _channel_schemas().items():
+            schema_id = self._writer.register_schema(
+                name=name,
+                encoding=SchemaEncoding.JSONSchema,
+                data=json.dumps(schema).encode(),
+            )
+            self._channel_ids[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+            )
+        self._last_flush = self._clock()
+        self._last_log_ns: dict[str, int] = dict.fromkeys(TOPICS, 0)
+        self._sequence: dict[str, int] = dict.fromkeys(TOPICS, 0)
+        self._latest_ns = 0
+        self._closed = False
+        self._summary_written = False
+        self.message_count = 0
+        self.flush_count = 0
+        self.clamped_count = 0
+        self._write(TOPIC_SCENARIO, scenario, 0)
+        self.flush()
+        log.info("recording run to %s", self.path)
+
+    # -- the channels ---------------------------------------------------------------------------
+
+    def state(self, msg: dict) -> None:
+        """One plant tick (see the module docstring for the fields)."""
+        self._write(TOPIC_STATE, msg, _sim_ns(msg["t"]))
+
+    def force(self, msg: dict) -> None:
+        """One agent's force as applied at one plant tick."""
+        self._write(TOPIC_FORCE, msg, _sim_ns(msg["t"]))
+
+    def event(self, msg: dict) -> None:
+        """An event: {"t", "kind", "agent_id", "detail", "data"}."""
+        self._write(TOPIC_EVENTS, msg, _sim_ns(msg["t"]))
+
+    def telemetry(self, msg: dict) -> None:
+        """An agent's flat telemetry dict; logged at its "t" if it has one, else the latest."""
+        t = msg.get("t")
+        self._write(TOPIC_TELEMETRY, msg, self._latest_ns if t is None else _sim_ns(t))
+
+    def summary(self, summary: dict) -> None:
+        """The run's outcome; written once, logged at the latest sim time, flushed at once."""
+        if self._summary_written:
+            raise RuntimeError(f"{self.path}: summary already written")
+        self._summary_written = True
+        self._write(TOPIC_SUMMARY, summary, self._latest_ns)
+        self.flush()
+
+    # -- file lifecycle -------------------------------------------------------------------------
+
+    def flush(self) -> None:
+        """Finish the open chunk and hand everything written so far to the OS."""
+        self._check_open()
+        self._writer.flush()
+        self.flush_count += 1
+        self._last_flush = self._clock()
+
+    def close(self) -> None:
+        """Write the footer and summary section and close the file. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+        log.info(
+            "closed %s: %d messages, %d flushes, %d bytes",
+            self.path,
+            self.message_count,
+            self.flush_count,
+            self.path.stat().st_size,
+        )
+
+    def __enter__(self) -> RunRecorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # -- internals ------------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{self.path}: recorder is closed")
+
+    def _write(self, topic: str, msg: dict, log_ns: int) -> None:
+        self._check_open()
+        data = json.dumps(msg, separators=(",", ":"), default=_to_json_value).encode()
+        last = self._last_log_ns[topic]
+        if log_ns < last:
+            if self.clamped_count == 0:
+                log.warning(
+                    "%s: %s went back in time (%d ns < %d ns); logging at %d ns",
+                    self.path,
+                    topic,
+                    log_ns,
+                    last,
+                    last,
+                )
+            self.clamped_count += 1
+            log_ns = last
+        self._last_log_ns[topic] = log_ns
+        self._latest_ns = max(self._latest_ns, log_ns)
+        self._sequence[topic] += 1
+        self._writer.add_message(
+            channel_id=self._channel_ids[topic],
+            log_time=log_ns,
+            data=data,
+            publish_time=log_ns,
+            sequence=self._sequence[topic],
+        )
+        self.message_count += 1
+        if self._clock() - self._last_flush >= self._flush_interval_s:
+            self.flush()
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One run as read back. Messages are the dicts that were written, in file order."""
+
+    scenario: dict
+    states: list[dict]
+    forces: list[dict]
+    events: list[dict]
+    telemetry: list[dict]
+    summary: dict | None  # None if the run crashed before writing it
+    complete: bool  # True if the file had its footer (close() ran)
+
+    def state_array(self, key: str) -> np.ndarray:
+        """One /state field over the run as a float array: "t" -> (N,), "pose" -> (N, 3)."""
+        return np.asarray([s[key] for s in self.states], dtype=float)
+
+    @property
+    def duration(self) -> float:
+        """Sim time from the first to the last state [s]; 0 with fewer than two states."""
+        if len(self.states) < 2:
+            return 0.0
+        return float(self.states[-1]["t"]) - float(self.states[0]["t"])
+
+
+def read_record(path: str | Path) -> RunRecord:
+    """Read a run record, complete or truncated by a crash.
+
+    A truncated file (no footer, possibly a half-written last chunk) gives every message in the
+    finished chunks before the damage, with ``complete=False``. Raises ValueError naming the file
+    if it does not exist, is not a file, or does not start with the MCAP magic.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such run record (not an existing file)")
+    raw: list[tuple[str, bytes]] = []
+    complete = False
+    with p.open("rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ValueError(f"{p}: not an MCAP file (bad magic)")
+        f.seek(0)
+        topics: dict[int, str] = {}
+        reader = StreamReader(f, validate_crcs=True)
+        try:
+            for record in reader.records:
+                if isinstance(record, Message):
+                    raw.append((topics.get(record.channel_id, ""), record.data))
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Footer):
+                    complete = True
+        # A damaged tail raises whatever the parser trips on first (EndOfFile, struct.error, a
+        # zstd or CRC error, ...). Everything before it was a whole, checked record: keep it.
+        except Exception as exc:
+            complete = False
+            log.warning(
+                "%s: truncated or damaged after %d messages (%s); reading what is there",
+                p,
+                len(raw),
+                f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__,
+            )
+    return _assemble(p, raw, complete)
+
+
+def _assemble(p: Path, raw: list[tuple[str, bytes]], complete: bool) -> RunRecord:
+    by_topic: dict[str, list[dict]] = {topic: [] for topic in TOPICS}
+    for topic, data in raw:
+        bucket = by_topic.get(topic)
+        if bucket is None:
+            log.debug("%s: skipping message on unknown topic %r", p, topic)
+            continue
+        try:
+            bucket.append(json.loads(data))
+        except ValueError as exc:
+            raise ValueError(f"{p}: bad JSON on {topic}: {exc}") from exc
+    scenarios = by_topic[TOPIC_SCENARIO]
+    summaries = by_topic[TOPIC_SUMMARY]
+    return RunRecord(
+        scenario=scenarios[-1] if scenarios else {},
+        states=by_topic[TOPIC_STATE],
+        forces=by_topic[TOPIC_FORCE],
+        events=by_topic[TOPIC_EVENTS],
+        telemetry=by_topic[TOPIC_TELEMETRY],
+        summary=summaries[-1] if summaries else None,
+        complete=complete,
+    )
+
+
+def resolve_record_path(run: str | Path) -> Path:
+    """A run given as a file, or as a directory holding run.mcap or other *.mcap (newest wins).
+
+    Raises FileNotFoundError if the path does not exist or the directory holds no .mcap file.
+    """
+    p = Path(run)
+    if p.is_file():
+        return p
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such run (neither a .mcap file nor a directory)")
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: not a regular file or a directory")
+    preferred = p / "run.mcap"
+    if preferred.is_file():
+        return preferred
+    candidates = [c for c in p.glob("*.mcap") if c.is_file()]
+    if not candidates:
+        raise FileNotFoundError(f"{p}: directory holds no run.mcap or *.mcap file")
+    newest = max(candidates, key=lambda c: (c.stat().st_mtime_ns, c.name))
+    if len(candidates) > 1:
+        log.info("%s: %d .mcap files, using the newest, %s", p, len(candidates), newest.name)
+    return newest

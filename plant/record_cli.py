@@ -1,0 +1,266 @@
+"""`eciton show RUN` and `eciton plot RUN`: read a run record and summarise or plot it.
+
+The CLI dispatcher (deploy/cli.py) calls ``register(subparsers)``; each subcommand sets
+``func``, which takes the parsed ``argparse.Namespace`` and returns an exit code (0, or 1 with a
+one-line message on stderr when the run cannot be found or read). ``show`` and ``plot`` are plain
+functions as well, for notebooks and tests. RUN is a .mcap file or a run directory (see
+``plant.record.resolve_record_path``); a crashed run's truncated record works too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from plant.record import RunRecord, read_record, resolve_record_path
+
+log = logging.getLogger(__name__)
+
+SETTLING_THRESHOLD = 0.01  # ||e|| below which a run counts as settled (the plot's dashed line)
+PRESENCE_KINDS = ("join", "leave", "stale")
+EVENT_COLOURS = {"join": "tab:green", "leave": "tab:orange", "stale": "tab:red"}
+MAX_EVENT_ROWS = 100
+MAX_VALUE_CHARS = 90
+
+_RUN_HELP = "a run record (.mcap), or a run directory holding run.mcap (or the newest *.mcap)"
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add the "show" and "plot" subcommands to the eciton CLI."""
+    show_p = subparsers.add_parser(
+        "show",
+        help="summarise a recorded run",
+        description=(
+            "Summarise a recorded run: scenario, duration and ticks, final error, settling "
+            "time, agents seen and dropped, the event table (join/leave/stale/end) and "
+            "rejections. Works on a crashed run's truncated record."
+        ),
+    )
+    show_p.add_argument("run", metavar="RUN", help=_RUN_HELP)
+    show_p.add_argument(
+        "--json",
+        dest="as_json",
+        action="store_true",
+        help="print the run's /summary object as JSON instead (null if the run crashed)",
+    )
+    show_p.set_defaults(func=_show_command)
+
+    plot_p = subparsers.add_parser(
+        "plot",
+        help="plot a recorded run to a PNG",
+        description=(
+            "Plot x, y, theta (dashed: the scenario's target) and ||e|| on a log axis (dashed: "
+            f"the {SETTLING_THRESHOLD} settling threshold) against sim time, with vertical "
+            "markers at join, leave and stale events."
+        ),
+    )
+    plot_p.add_argument("run", metavar="RUN", help=_RUN_HELP)
+    plot_p.add_argument(
+        "--out",
+        metavar="PNG",
+        type=Path,
+        default=None,
+        help="where to write the PNG (default: next to the record, <stem>.png)",
+    )
+    plot_p.set_defaults(func=_plot_command)
+
+
+def _show_command(args: argparse.Namespace) -> int:
+    try:
+        print(show(args.run, as_json=args.as_json))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"eciton show: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _plot_command(args: argparse.Namespace) -> int:
+    try:
+        out = plot(args.run, out=args.out)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"eciton plot: {exc}", file=sys.stderr)
+        return 1
+    print(out)
+    return 0
+
+
+# -- show -------------------------------------------------------------------------------------
+
+
+def show(run: str | Path, as_json: bool = False) -> str:
+    """A readable summary of a recorded run, or (as_json) its /summary object as JSON."""
+    path = resolve_record_path(run)
+    record = read_record(path)
+    if as_json:
+        return json.dumps(record.summary, indent=2, sort_keys=True)
+    summary = record.summary or {}
+    lines = [f"run            {path}"]
+    if record.complete:
+        lines.append("record         complete")
+    else:
+        lines.append("record         TRUNCATED (no footer: the run crashed or is still running)")
+
+    lines.append("scenario")
+    for key, value in record.scenario.items():
+        lines.append(f"  {key:<12} {_short(value)}")
+
+    lines.append(f"duration       {record.duration:.3f} s sim")
+    if record.states:
+        first, last = record.states[0], record.states[-1]
+        lines.append(f"ticks          {len(record.states)} (seq {first['seq']}..{last['seq']})")
+    else:
+        lines.append("ticks          0")
+
+    if "final_error" in summary:
+        lines.append(f"final error    {_num(summary['final_error'])}")
+    elif record.states:
+        lines.append(f"final error    {_num(record.states[-1]['error_norm'])} (last state)")
+    else:
+        lines.append("final error    n/a")
+
+    if record.summary is None:
+        lines.append("settling time  n/a (no summary: the run did not finish)")
+    else:
+        settling = summary.get("settling_time")
+        settled = "not settled" if settling is None else f"{_num(settling)} s"
+        lines.append(f"settling time  {settled}")
+        if "converged" in summary:
+            lines.append(f"converged      {'yes' if summary['converged'] else 'no'}")
+
+    seen = _agents_seen(record)
+    dropped = _agents_dropped(record.events)
+    lines.append(f"agents seen    {len(seen)}: {', '.join(seen) or '-'}")
+    drops = ", ".join(f"{a} ({kind} at {t:.3f} s)" for a, (kind, t) in dropped.items())
+    lines.append(f"agents dropped {len(dropped)}: {drops or '-'}")
+
+    if record.forces:
+        ages = [float(f["age"]) for f in record.forces if "age" in f]
+        age = f", state age mean {_num(sum(ages) / len(ages))} s, max {_num(max(ages))} s"
+        lines.append(f"forces         {len(record.forces)}{age if ages else ''}")
+    lines.append(f"telemetry      {len(record.telemetry)} messages")
+
+    if "rejections" in summary:
+        lines.append(f"rejections     {_short(summary['rejections'])}")
+    shown = {"final_error", "settling_time", "converged", "rejections"}
+    for key, value in summary.items():
+        if key not in shown:
+            lines.append(f"  {key:<12} {_short(value)}")
+
+    lines.append(f"events         {len(record.events)}")
+    if record.events:
+        lines.extend(_event_table(record.events))
+    return "\n".join(lines)
+
+
+def _event_table(events: list[dict]) -> list[str]:
+    rows = [f"  {'t [s]':>10}  {'kind':<8} {'agent':<10} detail"]
+    for ev in events[:MAX_EVENT_ROWS]:
+        detail = ev.get("detail", "")
+        if ev.get("data"):
+            detail = f"{detail} {_short(ev['data'])}".strip()
+        row = f"  {float(ev['t']):>10.3f}  {ev.get('kind', ''):<8} "
+        rows.append(f"{row}{ev.get('agent_id', '') or '-':<10} {detail}".rstrip())
+    if len(events) > MAX_EVENT_ROWS:
+        rows.append(f"  ... and {len(events) - MAX_EVENT_ROWS} more")
+    return rows
+
+
+def _agents_seen(record: RunRecord) -> list[str]:
+    ids: set[str] = set()
+    for msgs in (record.forces, record.events, record.telemetry):
+        ids.update(str(m["agent_id"]) for m in msgs if m.get("agent_id"))
+    return sorted(ids)
+
+
+def _agents_dropped(events: Iterable[dict]) -> dict[str, tuple[str, float]]:
+    """Agents whose last presence event is a leave or a stale: agent -> (kind, t)."""
+    last: dict[str, tuple[str, float]] = {}
+    for ev in events:
+        if ev.get("kind") in PRESENCE_KINDS and ev.get("agent_id"):
+            last[str(ev["agent_id"])] = (str(ev["kind"]), float(ev["t"]))
+    return {a: kt for a, kt in sorted(last.items()) if kt[0] != "join"}
+
+
+def _num(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, int | float) else str(value)
+
+
+def _short(value: Any) -> str:
+    text = value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
+    return text if len(text) <= MAX_VALUE_CHARS else text[: MAX_VALUE_CHARS - 3] + "..."
+
+
+# -- plot -------------------------------------------------------------------------------------
+
+
+def plot(run: str | Path, out: Path | None = None) -> Path:
+    """Plot a run (x, y, theta, ||e||) to a PNG; default next to the record. Returns the path."""
+    path = resolve_record_path(run)
+    record = read_record(path)
+    if not record.states:
+        raise ValueError(f"{path}: no /state messages to plot")
+    out = path.with_suffix(".png") if out is None else Path(out)
+
+    t = record.state_array("t")
+    pose = record.state_array("pose")
+    error_norm = record.state_array("error_norm")
+    target = record.scenario.get("target")
+    has_target = isinstance(target, list | tuple) and len(target) == 3
+
+    fig = Figure(figsize=(10, 9), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(4, 1, sharex=True)
+    for i, (ax, label) in enumerate(zip(axes[:3], ("x [m]", "y [m]", "theta [rad]"), strict=True)):
+        ax.plot(t, pose[:, i], color="tab:blue", label="object")
+        if has_target:
+            ax.axhline(float(target[i]), color="black", linestyle="--", lw=1, label="target")
+        ax.set_ylabel(label)
+    ax_e = axes[3]
+    ax_e.plot(t, error_norm, color="tab:purple", label="||e||")
+    ax_e.set_yscale("log")
+    ax_e.axhline(
+        SETTLING_THRESHOLD,
+        color="black",
+        linestyle="--",
+        lw=1,
+        label=f"settled ({SETTLING_THRESHOLD})",
+    )
+    settling = (record.summary or {}).get("settling_time")
+    if isinstance(settling, int | float):
+        ax_e.axvline(float(settling), color="black", linestyle=":", lw=1, label="settling time")
+    ax_e.set_ylabel("||e||")
+    ax_e.set_xlabel("sim time [s]")
+
+    labelled: set[str] = set()
+    for ev in record.events:
+        kind = ev.get("kind")
+        if kind not in EVENT_COLOURS:
+            continue
+        for ax in axes:
+            ax.axvline(
+                float(ev["t"]),
+                color=EVENT_COLOURS[kind],
+                lw=0.8,
+                alpha=0.7,
+                label=kind if ax is axes[0] and kind not in labelled else None,
+            )
+        labelled.add(kind)
+    axes[0].legend(loc="upper right", fontsize="small")
+    ax_e.legend(loc="upper right", fontsize="small")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+
+    name = record.scenario.get("name", path.stem)
+    fig.suptitle(f"{name}" + ("" if record.complete else " (truncated record)"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    log.info("wrote %s", out)
+    return out
