@@ -1,0 +1,526 @@
+"""Message types of the Eciton wire protocol, and their strict msgpack encoding.
+
+Each message is a frozen dataclass whose vectors are tuples of floats. On the wire a message is
+one msgpack map with ``"v"`` (the schema version), ``"type"`` (the class name) and one entry per
+field, as documented in ``bus/PROTOCOL.md``.
+
+``decode`` is strict: anything that is not exactly a valid message of the expected type raises
+``DecodeError`` with a machine-readable ``reason`` (see ``REASONS``). Two leniencies, both for
+compatibility: an int is accepted where a float is expected, and map entries this version does
+not know are ignored, so a newer sender may add fields without breaking older receivers. A field
+with a default (``PlantState.lockstep``, ``PlantEvent.agent_id/detail/data``) may be omitted on
+the wire; every other field is required.
+
+``encode`` does not judge values (a NaN force is encoded, and every receiver rejects it as
+``non_finite``); it only coerces numbers to plain ``float``/``int`` (so numpy scalars are fine),
+checks vector lengths, and refuses a payload larger than ``MAX_PAYLOAD_BYTES``.
+
+Both directions use per-class field specs computed once at import; a call is a loop over a
+short tuple, with no dataclass reflection.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from collections.abc import Callable, Mapping
+from dataclasses import MISSING, dataclass, field, fields
+from types import MappingProxyType
+from typing import Any, TypeVar
+
+import msgpack
+
+from bus.keys import is_valid_agent_id
+
+SCHEMA_VERSION = 1
+"""Value of the ``"v"`` entry of every message. Bumped only for incompatible changes."""
+
+MAX_PAYLOAD_BYTES = 4096
+"""Largest payload ``decode`` accepts and ``encode`` produces."""
+
+REASONS: tuple[str, ...] = (
+    "oversized",
+    "not_msgpack",
+    "not_a_map",
+    "unknown_version",
+    "wrong_type",
+    "missing_field",
+    "bad_field_type",
+    "non_finite",
+    "bad_shape",
+    "bad_value",
+)
+"""Every possible ``DecodeError.reason``."""
+
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+EventValue = float | int | str | bool | None
+
+
+class DecodeError(Exception):
+    """A payload that is not a valid message of the expected type.
+
+    ``reason`` is one of ``REASONS``; ``detail`` says what was wrong, for the log.
+    """
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+class EncodeError(ValueError):
+    """A message that cannot be encoded (un-coercible value, wrong vector length, too big)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Message types
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PlantState:
+    """The carried object's state at plant tick ``seq``, published by the plant every tick.
+
+    ``t`` is sim time [s]; ``e`` and ``e_dot`` are the error and its rate in the object frame;
+    ``pose`` is (x [m], y [m], theta [rad]) in the world frame; ``velocity`` is
+    (vx [m/s], vy [m/s], omega [rad/s]) in the body frame. ``lockstep`` is true when the plant
+    waits for every live agent's force tagged ``seq`` before integrating the next tick.
+    """
+
+    seq: int
+    t: float
+    e: Vec3
+    e_dot: Vec3
+    pose: Vec3
+    velocity: Vec3
+    lockstep: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class AgentForce:
+    """An agent's force answering PlantState ``seq``.
+
+    ``f`` is the force in the object frame [N]; ``r`` is the agent's true mounting point in the
+    object frame [m], where the plant applies ``f``; ``t_agent`` is the agent's own clock [s].
+    """
+
+    agent_id: str
+    seq: int
+    f: Vec2
+    r: Vec2
+    t_agent: float
+
+
+@dataclass(frozen=True, slots=True)
+class AgentTelemetry:
+    """An agent's firmware counters, published at a low rate (status, not control)."""
+
+    agent_id: str
+    phase: str
+    ticks: int
+    overruns: int
+    failsafe_ticks: int
+    saturated_ticks: int
+    loop_time_p50_us: float
+    loop_time_max_us: float
+    jitter_p99_us: float
+    r_hat: Vec2
+
+
+@dataclass(frozen=True, slots=True)
+class PlantEvent:
+    """Something the plant wants everyone to know (``kind``: start, join, leave, stale, end,
+    barrier_timeout, ...; any non-empty string). ``t`` is sim time [s]; ``agent_id`` is empty
+    when the event concerns no single agent; ``data`` holds flat scalar extras."""
+
+    kind: str
+    t: float
+    agent_id: str = ""
+    detail: str = ""
+    data: dict[str, EventValue] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class AgentAttachment:
+    """Centralized mode: an agent's measured attachment point ``r_hat`` (object frame) [m]."""
+
+    agent_id: str
+    r_hat: Vec2
+
+
+@dataclass(frozen=True, slots=True)
+class ForceCommand:
+    """Centralized mode: the coordinator's force ``f`` (object frame) [N] for ``agent_id``,
+    computed from PlantState ``seq``."""
+
+    agent_id: str
+    seq: int
+    f: Vec2
+
+
+Message = PlantState | AgentForce | AgentTelemetry | PlantEvent | AgentAttachment | ForceCommand
+M = TypeVar("M", PlantState, AgentForce, AgentTelemetry, PlantEvent, AgentAttachment, ForceCommand)
+
+MESSAGE_TYPES: tuple[type, ...] = (
+    PlantState,
+    AgentForce,
+    AgentTelemetry,
+    PlantEvent,
+    AgentAttachment,
+    ForceCommand,
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Field checkers (decode) and coercers (encode), one per field kind
+# --------------------------------------------------------------------------------------------
+
+_isfinite = math.isfinite
+_index = operator.index
+
+
+def _check_float(name: str, v: Any) -> float:
+    t = type(v)
+    if t is float:
+        if _isfinite(v):
+            return v
+        raise DecodeError("non_finite", f"{name} = {v!r}")
+    if t is int:
+        return float(v)
+    raise DecodeError("bad_field_type", f"{name}: expected float, got {t.__name__}")
+
+
+def _check_int(name: str, v: Any) -> int:
+    if type(v) is not int:
+        raise DecodeError("bad_field_type", f"{name}: expected int, got {type(v).__name__}")
+    return v
+
+
+def _check_count(name: str, v: Any) -> int:
+    if type(v) is not int:
+        raise DecodeError("bad_field_type", f"{name}: expected int, got {type(v).__name__}")
+    if v < 0:
+        raise DecodeError("bad_value", f"{name} = {v} is negative")
+    return v
+
+
+def _check_bool(name: str, v: Any) -> bool:
+    if type(v) is not bool:
+        raise DecodeError("bad_field_type", f"{name}: expected bool, got {type(v).__name__}")
+    return v
+
+
+def _check_str(name: str, v: Any) -> str:
+    if type(v) is not str:
+        raise DecodeError("bad_field_type", f"{name}: expected str, got {type(v).__name__}")
+    return v
+
+
+def _check_nonempty_str(name: str, v: Any) -> str:
+    if type(v) is not str:
+        raise DecodeError("bad_field_type", f"{name}: expected str, got {type(v).__name__}")
+    if not v:
+        raise DecodeError("bad_value", f"{name} is empty")
+    return v
+
+
+def _check_agent_id(name: str, v: Any) -> str:
+    if type(v) is not str:
+        raise DecodeError("bad_field_type", f"{name}: expected str, got {type(v).__name__}")
+    if not is_valid_agent_id(v):
+        raise DecodeError("bad_value", f"{name} = {v[:40]!r} is not a valid agent id")
+    return v
+
+
+def _check_optional_agent_id(name: str, v: Any) -> str:
+    if type(v) is not str:
+        raise DecodeError("bad_field_type", f"{name}: expected str, got {type(v).__name__}")
+    if v and not is_valid_agent_id(v):
+        raise DecodeError("bad_value", f"{name} = {v[:40]!r} is not a valid agent id")
+    return v
+
+
+def _vec_checker(n: int) -> Callable[[str, Any], tuple[float, ...]]:
+    def check(name: str, v: Any) -> tuple[float, ...]:
+        # msgpack arrays arrive as tuples (use_list=False). Fast path: n finite floats.
+        if type(v) is tuple and len(v) == n:
+            for x in v:
+                if type(x) is not float or not _isfinite(x):
+                    break
+            else:
+                return v
+        return _slow_vec(name, v, n)
+
+    return check
+
+
+def _slow_vec(name: str, v: Any, n: int) -> tuple[float, ...]:
+    if type(v) is not tuple:
+        raise DecodeError(
+            "bad_field_type", f"{name}: expected array of {n}, got {type(v).__name__}"
+        )
+    if len(v) != n:
+        raise DecodeError("bad_shape", f"{name}: expected {n} elements, got {len(v)}")
+    for x in v:
+        t = type(x)
+        if t is float:
+            if not _isfinite(x):
+                raise DecodeError("non_finite", f"{name} = {v!r}")
+        elif t is not int:
+            raise DecodeError("bad_field_type", f"{name}: element is {t.__name__}, expected float")
+    return tuple(float(x) for x in v)
+
+
+def _check_data(name: str, v: Any) -> dict[str, EventValue]:
+    if type(v) is not dict:
+        raise DecodeError("bad_field_type", f"{name}: expected map, got {type(v).__name__}")
+    out: dict[str, EventValue] = {}
+    for k, x in v.items():
+        if type(k) is not str:
+            raise DecodeError("bad_field_type", f"{name}: key {k!r} is not a str")
+        t = type(x)
+        if t is float:
+            if not _isfinite(x):
+                raise DecodeError("non_finite", f"{name}[{k!r}] = {x!r}")
+        elif not (t is int or t is str or t is bool or x is None):
+            raise DecodeError("bad_field_type", f"{name}[{k!r}] is {t.__name__}")
+        out[k] = x
+    return out
+
+
+def _to_float(v: Any) -> float:
+    return float(v)
+
+
+def _to_int(v: Any) -> int:
+    return _index(v)
+
+
+def _to_bool(v: Any) -> bool:
+    return bool(v)
+
+
+def _to_str(v: Any) -> str:
+    if not isinstance(v, str):
+        raise TypeError(f"expected str, got {type(v).__name__}")
+    return v
+
+
+def _to_vec2(v: Any) -> tuple[float, float]:
+    a, b = v
+    return (float(a), float(b))
+
+
+def _to_vec3(v: Any) -> tuple[float, float, float]:
+    a, b, c = v
+    return (float(a), float(b), float(c))
+
+
+def _to_data(v: Any) -> dict[str, EventValue]:
+    out: dict[str, EventValue] = {}
+    for k, x in v.items():
+        if not isinstance(k, str):
+            raise TypeError(f"data key {k!r} is not a str")
+        if x is None or isinstance(x, bool | str):
+            out[k] = x
+        elif isinstance(x, int):
+            out[k] = int(x)
+        elif isinstance(x, float):
+            out[k] = float(x)
+        elif hasattr(x, "__index__"):
+            out[k] = _index(x)
+        else:
+            out[k] = float(x)
+    return out
+
+
+_Checker = Callable[[str, Any], Any]
+_Coercer = Callable[[Any], Any]
+_KINDS: Mapping[str, tuple[_Checker, _Coercer]] = MappingProxyType(
+    {
+        "float": (_check_float, _to_float),
+        "int": (_check_int, _to_int),
+        "count": (_check_count, _to_int),
+        "bool": (_check_bool, _to_bool),
+        "str": (_check_str, _to_str),
+        "nonempty_str": (_check_nonempty_str, _to_str),
+        "agent_id": (_check_agent_id, _to_str),
+        "optional_agent_id": (_check_optional_agent_id, _to_str),
+        "vec2": (_vec_checker(2), _to_vec2),
+        "vec3": (_vec_checker(3), _to_vec3),
+        "data": (_check_data, _to_data),
+    }
+)
+
+# Field kind of every field of every message; the order must be the dataclass field order.
+_FIELD_KINDS: Mapping[type, tuple[tuple[str, str], ...]] = MappingProxyType(
+    {
+        PlantState: (
+            ("seq", "count"),
+            ("t", "float"),
+            ("e", "vec3"),
+            ("e_dot", "vec3"),
+            ("pose", "vec3"),
+            ("velocity", "vec3"),
+            ("lockstep", "bool"),
+        ),
+        AgentForce: (
+            ("agent_id", "agent_id"),
+            ("seq", "count"),
+            ("f", "vec2"),
+            ("r", "vec2"),
+            ("t_agent", "float"),
+        ),
+        AgentTelemetry: (
+            ("agent_id", "agent_id"),
+            ("phase", "str"),
+            ("ticks", "count"),
+            ("overruns", "count"),
+            ("failsafe_ticks", "count"),
+            ("saturated_ticks", "count"),
+            ("loop_time_p50_us", "float"),
+            ("loop_time_max_us", "float"),
+            ("jitter_p99_us", "float"),
+            ("r_hat", "vec2"),
+        ),
+        PlantEvent: (
+            ("kind", "nonempty_str"),
+            ("t", "float"),
+            ("agent_id", "optional_agent_id"),
+            ("detail", "str"),
+            ("data", "data"),
+        ),
+        AgentAttachment: (
+            ("agent_id", "agent_id"),
+            ("r_hat", "vec2"),
+        ),
+        ForceCommand: (
+            ("agent_id", "agent_id"),
+            ("seq", "count"),
+            ("f", "vec2"),
+        ),
+    }
+)
+
+_NO_DEFAULT = object()
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """Precomputed per-class codec data."""
+
+    cls: type
+    name: str
+    # (field name, checker, default factory or None if required)
+    decode_fields: tuple[tuple[str, _Checker, Callable[[], Any] | None], ...]
+    encode_fields: tuple[tuple[str, _Coercer], ...]
+
+
+def _build_spec(cls: type) -> _Spec:
+    kinds = _FIELD_KINDS[cls]
+    dc_fields = fields(cls)
+    if tuple(f.name for f in dc_fields) != tuple(name for name, _ in kinds):
+        raise AssertionError(f"field kinds of {cls.__name__} do not match its dataclass")
+    dec: list[tuple[str, _Checker, Callable[[], Any] | None]] = []
+    enc: list[tuple[str, _Coercer]] = []
+    for f, (name, kind) in zip(dc_fields, kinds, strict=True):
+        checker, coercer = _KINDS[kind]
+        default: Callable[[], Any] | None
+        if f.default is not MISSING:
+            default = (lambda d: lambda: d)(f.default)
+        elif f.default_factory is not MISSING:
+            default = f.default_factory
+        else:
+            default = None
+        dec.append((name, checker, default))
+        enc.append((name, coercer))
+    return _Spec(cls, cls.__name__, tuple(dec), tuple(enc))
+
+
+_SPECS: Mapping[type, _Spec] = MappingProxyType({cls: _build_spec(cls) for cls in MESSAGE_TYPES})
+_SPECS_BY_NAME: Mapping[str, _Spec] = MappingProxyType({s.name: s for s in _SPECS.values()})
+
+
+# --------------------------------------------------------------------------------------------
+# encode / decode
+# --------------------------------------------------------------------------------------------
+
+
+def encode(msg: Message) -> bytes:
+    """The msgpack bytes of ``msg``: a map of ``v``, ``type`` and every field.
+
+    Raises EncodeError if ``msg`` is not a message, a value cannot be coerced, a vector has the
+    wrong length, or the payload would exceed MAX_PAYLOAD_BYTES.
+    """
+    spec = _SPECS.get(type(msg))
+    if spec is None:
+        raise EncodeError(f"not an Eciton message: {type(msg).__name__}")
+    d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": spec.name}
+    try:
+        for name, coerce in spec.encode_fields:
+            d[name] = coerce(getattr(msg, name))
+        payload = msgpack.packb(d, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise EncodeError(f"{spec.name}: {exc}") from exc
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise EncodeError(
+            f"{spec.name} encodes to {len(payload)} bytes > MAX_PAYLOAD_BYTES={MAX_PAYLOAD_BYTES}"
+        )
+    return payload
+
+
+def _unpack_map(payload: bytes | bytearray | memoryview) -> dict[Any, Any]:
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        obj = msgpack.unpackb(payload, raw=False, use_list=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises many types (ExtraData, ValueError, Unicode...)
+        raise DecodeError("not_msgpack", f"{type(exc).__name__}: {exc}"[:200]) from None
+    if type(obj) is not dict:
+        raise DecodeError("not_a_map", f"top-level {type(obj).__name__}")
+    v = obj.get("v", _NO_DEFAULT)
+    if type(v) is not int or v != SCHEMA_VERSION:
+        shown = "missing" if v is _NO_DEFAULT else repr(v)[:40]
+        raise DecodeError("unknown_version", f"v = {shown}, this decoder knows {SCHEMA_VERSION}")
+    return obj
+
+
+def _build(spec: _Spec, obj: dict[Any, Any]) -> Any:
+    values = []
+    get = obj.get
+    for name, check, default in spec.decode_fields:
+        v = get(name, _NO_DEFAULT)
+        if v is _NO_DEFAULT:
+            if default is None:
+                raise DecodeError("missing_field", f"{spec.name}.{name}")
+            values.append(default())
+        else:
+            values.append(check(name, v))
+    return spec.cls(*values)
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
+    """The message of type ``expected`` in ``payload``; DecodeError if it is anything else.
+
+    Unknown map entries are ignored (forward compatibility). Raises TypeError (a programming
+    error, not a bad payload) if ``expected`` is not one of MESSAGE_TYPES.
+    """
+    spec = _SPECS.get(expected)
+    if spec is None:
+        raise TypeError(f"not an Eciton message type: {expected!r}")
+    obj = _unpack_map(payload)
+    tname = obj.get("type")
+    if tname != spec.name or type(tname) is not str:
+        raise DecodeError("wrong_type", f"type = {repr(tname)[:40]}, expected {spec.name!r}")
+    return _build(spec, obj)
+
+
+def decode_any(payload: bytes | bytearray | memoryview) -> Message:
+    """The message in ``payload``, whatever its type (for recorders and tools)."""
+    obj = _unpack_map(payload)
+    tname = obj.get("type")
+    spec = _SPECS_BY_NAME.get(tname) if type(tname) is str else None
+    if spec is None:
+        raise DecodeError("wrong_type", f"type = {repr(tname)[:40]} is not a known message")
+    return _build(spec, obj)

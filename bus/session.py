@@ -1,0 +1,553 @@
+"""One Zenoh session, wrapped: configuration, typed publish/subscribe, liveliness, bounded close.
+
+``BusConfig`` is the only place in Eciton where Zenoh configuration keys are written. ``Bus``
+owns one session and everything declared on it; subscribers decode strictly on the Zenoh
+callback thread and turn every bad message (and every exception of a handler) into a counted,
+rate-limited log line, never an exception. Zenoh errors surface as ``BusError`` so that no
+other package needs to import zenoh.
+
+Callbacks run on Zenoh-owned threads: keep ``on_message`` / ``on_change`` short (store the
+message, set an Event) and do the work in your own loop.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, TypeVar
+
+import zenoh
+
+from bus.keys import agent_id_in_key
+from bus.messages import (
+    MESSAGE_TYPES,
+    AgentAttachment,
+    AgentForce,
+    AgentTelemetry,
+    DecodeError,
+    ForceCommand,
+    Message,
+    PlantEvent,
+    PlantState,
+    decode,
+    encode,
+)
+
+logger = logging.getLogger(__name__)
+
+M = TypeVar("M", PlantState, AgentForce, AgentTelemetry, PlantEvent, AgentAttachment, ForceCommand)
+
+MODES: tuple[str, ...] = ("peer", "client", "router")
+
+HANDLER_ERROR = "handler_error"
+"""Rejection reason: the user's callback raised."""
+
+KEY_MISMATCH = "key_mismatch"
+"""Rejection reason: a message's ``agent_id`` differs from the ``<id>`` chunk of its key."""
+
+
+class BusError(RuntimeError):
+    """A Zenoh operation failed (open, declare, put)."""
+
+
+class BusClosedError(BusError):
+    """The Bus was used after ``close()`` started."""
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+def _endpoints(value: Any, what: str) -> tuple[str, ...]:
+    if isinstance(value, str):
+        raise ValueError(f"{what} must be a sequence of endpoint strings, not one str")
+    out = tuple(value)
+    for ep in out:
+        if not isinstance(ep, str) or "/" not in ep:
+            raise ValueError(f"{what}: {ep!r} is not an endpoint like 'tcp/127.0.0.1:7447'")
+    return out
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How one process joins the Zenoh network.
+
+    ``listen`` and ``connect`` are written to Zenoh as given, so an empty ``listen`` means the
+    session listens nowhere (Zenoh's own default would listen on every interface). Measured
+    on zenoh 1.10.2: a peer that listens nowhere is reachable only through the session it
+    connects to, and that session (peer or router) does not forward between two such peers;
+    it does forward for ``client`` sessions. So if agents must reach a third party (the
+    centralized coordinator), make them clients, or give each a listener such as
+    ``tcp/127.0.0.1:0`` so gossip can mesh the peers. A peer whose ``connect`` endpoint is not
+    up yet opens anyway (after about 0.5 s) and keeps retrying; a client fails to open.
+
+    ``lease_ms`` sets ``transport/link/tx/lease``: how long the other side waits for silence on
+    this link before it drops it (and withdraws this session's liveliness tokens).
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    lease_ms: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        object.__setattr__(self, "listen", _endpoints(self.listen, "listen"))
+        object.__setattr__(self, "connect", _endpoints(self.connect, "connect"))
+        if not isinstance(self.multicast_scouting, bool):
+            raise ValueError(f"multicast_scouting must be a bool, got {self.multicast_scouting!r}")
+        lease = self.lease_ms
+        if lease is not None and (
+            isinstance(lease, bool) or not isinstance(lease, int) or lease <= 0
+        ):
+            raise ValueError(f"lease_ms must be a positive int or None, got {self.lease_ms!r}")
+
+    def to_zenoh(self) -> zenoh.Config:
+        """The Zenoh configuration; the one place where Zenoh config keys are written."""
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if self.lease_ms is not None:
+            conf.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
+        return conf
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (lists, not tuples), e.g. to hand to a spawned child."""
+        return {
+            "mode": self.mode,
+            "listen": list(self.listen),
+            "connect": list(self.connect),
+            "multicast_scouting": self.multicast_scouting,
+            "lease_ms": self.lease_ms,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BusConfig:
+        """Inverse of ``to_dict``; missing keys take the defaults, unknown keys are an error."""
+        known = {"mode", "listen", "connect", "multicast_scouting", "lease_ms"}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown BusConfig keys: {sorted(unknown)}")
+        kwargs = dict(d)
+        for k in ("listen", "connect"):
+            if k in kwargs:
+                kwargs[k] = _endpoints(kwargs[k], k)
+        return cls(**kwargs)
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (the OS picked it).
+
+    Another process may take it before you bind it; good enough for tests and one-host runs.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_endpoint(port: int) -> str:
+    """``tcp/127.0.0.1:<port>``."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ValueError(f"port must be an int in 0..65535, got {port!r}")
+    return f"tcp/127.0.0.1:{port}"
+
+
+def enable_zenoh_logging(level: str = "error") -> None:
+    """Let Zenoh's own (Rust) logs reach stdout at ``level``, unless RUST_LOG says otherwise."""
+    zenoh.init_log_from_env_or(level)
+
+
+# --------------------------------------------------------------------------------------------
+# Rejection accounting
+# --------------------------------------------------------------------------------------------
+
+
+class RejectionCounter:
+    """Thread-safe counts of rejected messages by reason."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+
+    def count(self, reason: str) -> int:
+        """Add one rejection for ``reason``; returns the new count for that reason."""
+        with self._lock:
+            n = self._counts.get(reason, 0) + 1
+            self._counts[reason] = n
+            return n
+
+    def get(self, reason: str) -> int:
+        """Current count for ``reason`` (0 if never seen)."""
+        with self._lock:
+            return self._counts.get(reason, 0)
+
+    def snapshot(self) -> dict[str, int]:
+        """A copy of the counts, by reason."""
+        with self._lock:
+            return dict(self._counts)
+
+    @property
+    def total(self) -> int:
+        """Sum over all reasons."""
+        with self._lock:
+            return sum(self._counts.values())
+
+
+@dataclass
+class _RateLimitedLog:
+    """Logs a warning per reason at most once per ``interval_s``, saying how many it skipped."""
+
+    interval_s: float
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _last: dict[str, float] = field(default_factory=dict)
+    _skipped: dict[str, int] = field(default_factory=dict)
+
+    def warn(self, reason: str, msg: str, *args: object, exc_info: bool = False) -> None:
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(reason)
+            if last is not None and now - last < self.interval_s:
+                self._skipped[reason] = self._skipped.get(reason, 0) + 1
+                return
+            skipped = self._skipped.pop(reason, 0)
+            self._last[reason] = now
+        if skipped:
+            msg += " (%d more %s since the last report)"
+            args = (*args, skipped, reason)
+        logger.warning(msg, *args, exc_info=exc_info)
+
+
+# --------------------------------------------------------------------------------------------
+# Bus
+# --------------------------------------------------------------------------------------------
+
+
+class Publisher:
+    """A declared publisher on one key; ``put`` encodes and publishes a message."""
+
+    def __init__(self, bus: Bus, key: str, zpub: zenoh.Publisher) -> None:
+        self._bus = bus
+        self._key = key
+        self._zpub = zpub
+
+    @property
+    def key(self) -> str:
+        """The key expression this publisher publishes to."""
+        return self._key
+
+    @property
+    def matched(self) -> bool:
+        """True if at least one subscriber matching this key is known (locally or remotely)."""
+        try:
+            return bool(self._zpub.matching_status.matching)
+        except zenoh.ZError as exc:
+            raise self._bus._error("matching_status", exc) from exc
+
+    def put(self, msg: Message) -> None:
+        """Encode ``msg`` and publish it (EncodeError if it cannot be encoded)."""
+        self.put_raw(encode(msg))
+
+    def put_raw(self, payload: bytes) -> None:
+        """Publish ``payload`` as it is."""
+        self._bus._check_open()
+        try:
+            self._zpub.put(payload)
+        except zenoh.ZError as exc:
+            raise self._bus._error(f"put on {self._key}", exc) from exc
+
+    def wait_for_subscribers(self, timeout: float) -> bool:
+        """Block until a matching subscriber is known, at most ``timeout`` s; True if one is.
+
+        Zenoh drops a put for which no subscriber is known yet, so a sender that must not lose
+        its first message waits here first.
+        """
+        self._bus._check_open()
+        matched = threading.Event()
+
+        def on_status(status: zenoh.MatchingStatus) -> None:
+            if status.matching:
+                matched.set()
+
+        try:
+            listener = self._zpub.declare_matching_listener(on_status)
+        except zenoh.ZError as exc:
+            raise self._bus._error("declare_matching_listener", exc) from exc
+        try:
+            return self.matched or matched.wait(timeout)
+        finally:
+            try:
+                listener.undeclare()
+            except zenoh.ZError:
+                logger.debug("matching listener undeclare failed", exc_info=True)
+
+
+class Bus:
+    """One Zenoh session and everything declared on it. Use as a context manager.
+
+    Thread-safe: publish from any thread; callbacks arrive on Zenoh threads.
+    """
+
+    def __init__(self, config: BusConfig, *, log_interval_s: float = 5.0) -> None:
+        self.config = config
+        self.rejections = RejectionCounter()
+        self._log = _RateLimitedLog(log_interval_s)
+        self._lock = threading.Lock()
+        self._declared: list[Any] = []
+        self._tokens: dict[str, Any] = {}
+        self._closing = False
+        self._close_thread: threading.Thread | None = None
+        try:
+            self._session = zenoh.open(config.to_zenoh())
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open a Zenoh session with {config}: {exc}") from exc
+
+    # -- context manager ---------------------------------------------------------------------
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # -- helpers -----------------------------------------------------------------------------
+
+    @property
+    def closed(self) -> bool:
+        """True once ``close()`` has started."""
+        return self._closing
+
+    def _check_open(self) -> None:
+        if self._closing:
+            raise BusClosedError("the bus is closed")
+
+    def _error(self, what: str, exc: Exception) -> BusError:
+        if self._closing:
+            return BusClosedError(f"{what}: the bus is closed ({exc})")
+        return BusError(f"{what}: {exc}")
+
+    def _track(self, obj: Any) -> None:
+        with self._lock:
+            if self._closing:
+                late = True
+            else:
+                self._declared.append(obj)
+                late = False
+        if late:
+            obj.undeclare()
+            raise BusClosedError("the bus was closed during the declaration")
+
+    def _reject(self, reason: str, key: str, detail: str, *, exc_info: bool = False) -> None:
+        n = self.rejections.count(reason)
+        self._log.warn(
+            reason,
+            "rejected message on %s: %s: %s (#%d)",
+            key,
+            reason,
+            detail,
+            n,
+            exc_info=exc_info,
+        )
+
+    # -- publish -----------------------------------------------------------------------------
+
+    def publisher(self, key: str) -> Publisher:
+        """Declare a publisher on ``key`` (undeclared by ``close``)."""
+        self._check_open()
+        try:
+            zpub = self._session.declare_publisher(key)
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_publisher({key!r})", exc) from exc
+        self._track(zpub)
+        return Publisher(self, key, zpub)
+
+    def put(self, key: str, msg: Message) -> None:
+        """Encode ``msg`` and publish it on ``key`` (EncodeError if it cannot be encoded)."""
+        self.put_raw(key, encode(msg))
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` as it is (tests use it to inject malformed data)."""
+        self._check_open()
+        try:
+            self._session.put(key, payload)
+        except zenoh.ZError as exc:
+            raise self._error(f"put on {key}", exc) from exc
+
+    # -- subscribe ---------------------------------------------------------------------------
+
+    def subscribe(
+        self, key_expr: str, msg_type: type[M], on_message: Callable[[str, M], None]
+    ) -> None:
+        """Call ``on_message(key, msg)`` for every valid ``msg_type`` published on ``key_expr``.
+
+        Decoding is strict and happens on the Zenoh callback thread. A bad payload is counted
+        in ``rejections`` under its DecodeError reason; a message whose ``agent_id`` is not the
+        ``<id>`` of the per-agent key it came on is counted as ``key_mismatch``; an exception
+        raised by ``on_message`` is counted as ``handler_error``. All are logged (rate-limited)
+        and none is raised.
+        """
+        if msg_type not in MESSAGE_TYPES:
+            raise TypeError(f"not an Eciton message type: {msg_type!r}")
+        self._check_open()
+        check_id = "agent_id" in msg_type.__dataclass_fields__
+        reject = self._reject
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            key = str(sample.key_expr)
+            try:
+                msg = decode(sample.payload.to_bytes(), msg_type)
+            except DecodeError as exc:
+                reject(exc.reason, key, exc.detail)
+                return
+            if check_id:
+                key_id = agent_id_in_key(key)
+                if key_id is not None and key_id != msg.agent_id:
+                    reject(KEY_MISMATCH, key, f"agent_id {msg.agent_id!r} on {key_id!r}'s key")
+                    return
+            try:
+                on_message(key, msg)
+            except BusClosedError:
+                if not self._closing:
+                    reject(HANDLER_ERROR, key, "handler used a closed bus", exc_info=True)
+            except Exception as exc:
+                reject(HANDLER_ERROR, key, f"{type(exc).__name__}: {exc}", exc_info=True)
+
+        try:
+            sub = self._session.declare_subscriber(key_expr, on_sample)
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+
+    # -- liveliness --------------------------------------------------------------------------
+
+    def declare_token(self, key: str) -> None:
+        """Declare a liveliness token on ``key``; it lives until ``withdraw_token`` or ``close``."""
+        self._check_open()
+        with self._lock:
+            if key in self._tokens:
+                raise ValueError(f"a token is already declared on {key!r}")
+        try:
+            token = self._session.liveliness().declare_token(key)
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_token({key!r})", exc) from exc
+        with self._lock:
+            if not self._closing:
+                self._tokens[key] = token
+                return
+        token.undeclare()
+        raise BusClosedError("the bus was closed during the declaration")
+
+    def withdraw_token(self, key: str) -> bool:
+        """Undeclare the token on ``key``; False if there was none."""
+        with self._lock:
+            token = self._tokens.pop(key, None)
+        if token is None:
+            return False
+        try:
+            token.undeclare()
+        except zenoh.ZError as exc:
+            raise self._error(f"undeclare token {key!r}", exc) from exc
+        return True
+
+    def watch_liveliness(
+        self,
+        key_expr: str,
+        on_change: Callable[[str, bool], None],
+        history: bool = True,
+    ) -> None:
+        """Call ``on_change(key, True)`` when a token on ``key_expr`` appears and
+        ``on_change(key, False)`` when it is withdrawn (undeclared, session closed, or its link
+        lost). With ``history``, tokens already present are reported as appearing.
+        An exception of ``on_change`` is counted as ``handler_error`` and logged.
+        """
+        self._check_open()
+        reject = self._reject
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                on_change(key, sample.kind == zenoh.SampleKind.PUT)
+            except Exception as exc:
+                reject(HANDLER_ERROR, key, f"{type(exc).__name__}: {exc}", exc_info=True)
+
+        try:
+            sub = self._session.liveliness().declare_subscriber(
+                key_expr, on_sample, history=history
+            )
+        except zenoh.ZError as exc:
+            raise self._error(f"liveliness subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+
+    def wait_for_liveliness(self, key_expr: str, timeout: float) -> bool:
+        """Block until a token on ``key_expr`` is alive, at most ``timeout`` s; True if one is."""
+        self._check_open()
+        seen = threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.set()
+
+        try:
+            sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        except zenoh.ZError as exc:
+            raise self._error(f"liveliness subscriber({key_expr!r})", exc) from exc
+        try:
+            return seen.wait(timeout)
+        finally:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                logger.debug("liveliness subscriber undeclare failed", exc_info=True)
+
+    # -- close -------------------------------------------------------------------------------
+
+    def _teardown(self, declared: list[Any]) -> None:
+        for obj in reversed(declared):
+            try:
+                obj.undeclare()
+            except Exception:
+                logger.debug("undeclare failed during close", exc_info=True)
+        try:
+            self._session.close()
+        except Exception:
+            logger.warning("zenoh session close failed", exc_info=True)
+
+    def close(self, timeout: float = 2.0) -> bool:
+        """Undeclare every token, subscriber and publisher, then close the session.
+
+        The teardown runs in a daemon thread; this waits for it at most ``timeout`` s and
+        returns True if it finished. Idempotent: a later call waits for the same teardown.
+        """
+        with self._lock:
+            if self._close_thread is None:
+                self._closing = True
+                declared = self._declared + list(self._tokens.values())
+                self._declared = []
+                self._tokens = {}
+                self._close_thread = threading.Thread(
+                    target=self._teardown, args=(declared,), name="bus-close", daemon=True
+                )
+                self._close_thread.start()
+            thread = self._close_thread
+        thread.join(timeout)
+        if thread.is_alive():
+            logger.warning("zenoh session did not close within %.1f s", timeout)
+            return False
+        return True

@@ -1,0 +1,492 @@
+"""Integration tests of bus.session: real Zenoh sessions in this process, over 127.0.0.1 only.
+
+One Bus listens on a free loopback port (the plant's side), another connects to it (an agent's
+side); multicast scouting is off. Every wait is on an Event or Condition with a timeout.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import statistics
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Generic, TypeVar
+
+import msgpack
+import pytest
+
+from bus.keys import RunKeys
+from bus.messages import (
+    MAX_PAYLOAD_BYTES,
+    REASONS,
+    AgentForce,
+    PlantEvent,
+    PlantState,
+    encode,
+)
+from bus.session import (
+    HANDLER_ERROR,
+    KEY_MISMATCH,
+    Bus,
+    BusClosedError,
+    BusConfig,
+    BusError,
+    free_loopback_port,
+    loopback_endpoint,
+)
+
+pytestmark = pytest.mark.timeout(60)
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+WAIT = 10.0  # generous: a VM stall is not a failure; a lost message is
+K = RunKeys("itest")
+
+
+class Inbox(Generic[T]):
+    """Items appended from callback threads; ``wait_for`` blocks on a Condition with a timeout."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._items: list[T] = []
+
+    def put(self, item: T) -> None:
+        with self._cond:
+            self._items.append(item)
+            self._cond.notify_all()
+
+    def wait_for(self, pred: Callable[[list[T]], bool], timeout: float = WAIT) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: pred(self._items), timeout)
+
+    @property
+    def items(self) -> list[T]:
+        with self._cond:
+            return list(self._items)
+
+
+def state(seq: int) -> PlantState:
+    return PlantState(seq, seq * 0.01, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0), (1.0, 2.0, 0.5), (0, 0, 0))
+
+
+def force(seq: int, agent_id: str = "a1") -> AgentForce:
+    return AgentForce(agent_id, seq, (1.0, -2.0), (0.3, 0.1), 0.5)
+
+
+def close_threads_alive() -> list[str]:
+    return [t.name for t in threading.enumerate() if t.name == "bus-close" and t.is_alive()]
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return loopback_endpoint(free_loopback_port())
+
+
+@pytest.fixture
+def open_buses() -> Iterator[Callable[[BusConfig], Bus]]:
+    """Factory of Bus instances that are always closed (in reverse order) and checked."""
+    buses: list[Bus] = []
+
+    def make(config: BusConfig) -> Bus:
+        bus = Bus(config)
+        buses.append(bus)
+        return bus
+
+    yield make
+    results = [bus.close(5.0) for bus in reversed(buses)]
+    assert all(results), "a Bus did not close within 5 s"
+    assert close_threads_alive() == []
+
+
+@pytest.fixture
+def pair(endpoint: str, open_buses: Callable[[BusConfig], Bus]) -> tuple[Bus, Bus]:
+    """(plant-side Bus listening on loopback, agent-side Bus connected to it)."""
+    plant = open_buses(BusConfig(listen=(endpoint,)))
+    agent = open_buses(BusConfig(connect=(endpoint,), lease_ms=1000))
+    return plant, agent
+
+
+# --------------------------------------------------------------------------------------------
+# Publish / subscribe
+# --------------------------------------------------------------------------------------------
+
+
+def test_round_trip_plant_agent_plant(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    forces: Inbox[tuple[str, AgentForce]] = Inbox()
+    got = threading.Event()
+
+    def on_force(key: str, msg: AgentForce) -> None:
+        forces.put((key, msg))
+        got.set()
+
+    plant.subscribe(K.all_forces, AgentForce, on_force)
+    force_pub = agent.publisher(K.force("a1"))
+
+    def on_state(_key: str, s: PlantState) -> None:
+        force_pub.put(force(s.seq))
+
+    agent.subscribe(K.state, PlantState, on_state)
+    state_pub = plant.publisher(K.state)
+    assert state_pub.wait_for_subscribers(WAIT)
+    assert force_pub.wait_for_subscribers(WAIT)
+    assert state_pub.matched and force_pub.matched
+
+    rtts_us: list[float] = []
+    for seq in range(300):
+        got.clear()
+        t0 = time.perf_counter()
+        state_pub.put(state(seq))
+        assert got.wait(WAIT), f"no force for seq {seq}"
+        rtts_us.append((time.perf_counter() - t0) * 1e6)
+    received = forces.items
+    assert [m.seq for _, m in received] == list(range(300))
+    assert all(key == K.force("a1") for key, _ in received)
+    assert received[-1][1] == force(299)
+    assert plant.rejections.total == 0 and agent.rejections.total == 0
+    log.info("round trip plant->agent->plant: median %.0f us", statistics.median(rtts_us))
+
+
+def test_bus_put_and_publisher_put_both_deliver(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    events: Inbox[PlantEvent] = Inbox()
+    agent.subscribe(K.events, PlantEvent, lambda _k, m: events.put(m))
+    pub = plant.publisher(K.events)
+    assert pub.wait_for_subscribers(WAIT)
+    pub.put(PlantEvent("start", 0.0))
+    plant.put(K.events, PlantEvent("join", 0.1, "a1", data={"n": 1}))
+    pub.put_raw(encode(PlantEvent("end", 0.2)))
+    assert events.wait_for(lambda xs: len(xs) == 3)
+    assert [e.kind for e in events.items] == ["start", "join", "end"]
+    assert events.items[1].data == {"n": 1}
+
+
+def test_subscribe_to_a_non_message_type_is_a_type_error(pair: tuple[Bus, Bus]) -> None:
+    with pytest.raises(TypeError):
+        pair[0].subscribe(K.state, dict, lambda _k, _m: None)  # type: ignore[type-var]
+
+
+def test_publisher_without_subscriber_does_not_match(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    pub = agent.publisher(K.telemetry("a1"))
+    t0 = time.monotonic()
+    assert not pub.wait_for_subscribers(0.3)
+    assert time.monotonic() - t0 >= 0.25
+    assert not pub.matched
+
+
+def bad_payloads() -> dict[str, bytes]:
+    """One malformed AgentForce payload per DecodeError reason."""
+    good = msgpack.unpackb(encode(force(1)))
+
+    def tweak(**changes: object) -> bytes:
+        d = dict(good)
+        for k, v in changes.items():
+            if v is None:
+                del d[k]
+            else:
+                d[k] = v
+        return msgpack.packb(d)
+
+    payloads = {
+        "oversized": b"\x00" * (MAX_PAYLOAD_BYTES + 1),
+        "not_msgpack": b"\xc1garbage",
+        "not_a_map": msgpack.packb([1, 2, 3]),
+        "unknown_version": tweak(v=99),
+        "wrong_type": tweak(type="PlantState"),
+        "missing_field": tweak(seq=None),
+        "bad_field_type": tweak(seq=True),
+        "non_finite": tweak(f=[float("nan"), 0.0]),
+        "bad_shape": tweak(r=[0.1, 0.2, 0.3]),
+        "bad_value": tweak(seq=-3),
+    }
+    assert set(payloads) == set(REASONS)
+    return payloads
+
+
+def test_malformed_payloads_are_counted_and_the_good_one_arrives(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    forces: Inbox[AgentForce] = Inbox()
+    plant.subscribe(K.all_forces, AgentForce, lambda _k, m: forces.put(m))
+    assert agent.publisher(K.force("a1")).wait_for_subscribers(WAIT)
+
+    for payload in bad_payloads().values():
+        agent.put_raw(K.force("a1"), payload)
+    agent.put(K.force("a1"), force(5, agent_id="a2"))  # a valid message on another agent's key
+    agent.put(K.force("a1"), force(7))
+
+    assert forces.wait_for(lambda xs: len(xs) >= 1)
+    assert forces.items == [force(7)]
+    expected = {reason: 1 for reason in REASONS} | {KEY_MISMATCH: 1}
+    assert plant.rejections.snapshot() == expected
+    assert plant.rejections.total == len(REASONS) + 1
+    assert agent.rejections.total == 0
+
+
+def test_handler_exceptions_are_counted_and_delivery_goes_on(
+    pair: tuple[Bus, Bus], caplog: pytest.LogCaptureFixture
+) -> None:
+    plant, agent = pair
+    seen: Inbox[int] = Inbox()
+
+    def on_state(_key: str, s: PlantState) -> None:
+        if s.seq % 2 == 0:
+            raise RuntimeError(f"handler bug at {s.seq}")
+        seen.put(s.seq)
+
+    agent.subscribe(K.state, PlantState, on_state)
+    pub = plant.publisher(K.state)
+    assert pub.wait_for_subscribers(WAIT)
+    with caplog.at_level(logging.WARNING, logger="bus.session"):
+        for seq in range(6):
+            pub.put(state(seq))
+        assert seen.wait_for(lambda xs: xs == [1, 3, 5])
+    assert agent.rejections.snapshot() == {HANDLER_ERROR: 3}
+    # rate-limited: the first one is logged with its traceback, the next two are not
+    logged = [r for r in caplog.records if "handler_error" in r.getMessage()]
+    assert len(logged) == 1 and logged[0].exc_info is not None
+
+
+# --------------------------------------------------------------------------------------------
+# Liveliness
+# --------------------------------------------------------------------------------------------
+
+
+def test_token_appears_and_is_withdrawn(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    changes: Inbox[tuple[str, bool]] = Inbox()
+    plant.watch_liveliness(K.all_alive, lambda k, alive: changes.put((k, alive)))
+
+    agent.declare_token(K.alive("a1"))
+    assert changes.wait_for(lambda xs: (K.alive("a1"), True) in xs)
+    assert plant.wait_for_liveliness(K.alive("a1"), WAIT)
+    with pytest.raises(ValueError, match="already"):
+        agent.declare_token(K.alive("a1"))
+
+    assert agent.withdraw_token(K.alive("a1"))
+    assert changes.wait_for(lambda xs: (K.alive("a1"), False) in xs)
+    assert changes.items == [(K.alive("a1"), True), (K.alive("a1"), False)]
+    assert not agent.withdraw_token(K.alive("a1"))
+
+
+def test_history_reports_tokens_already_present(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    agent.declare_token(K.alive("early"))
+    assert plant.wait_for_liveliness(K.alive("early"), WAIT)
+
+    with_history: Inbox[tuple[str, bool]] = Inbox()
+    without: Inbox[tuple[str, bool]] = Inbox()
+    plant.watch_liveliness(K.all_alive, lambda k, a: with_history.put((k, a)), history=True)
+    plant.watch_liveliness(K.all_alive, lambda k, a: without.put((k, a)), history=False)
+    assert with_history.wait_for(lambda xs: (K.alive("early"), True) in xs)
+
+    agent.declare_token(K.alive("late"))
+    assert without.wait_for(lambda xs: (K.alive("late"), True) in xs)
+    assert with_history.wait_for(lambda xs: (K.alive("late"), True) in xs)
+    assert (K.alive("early"), True) not in without.items
+
+
+def test_closing_a_bus_withdraws_its_token(
+    pair: tuple[Bus, Bus], endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    plant, _agent = pair
+    changes: Inbox[tuple[str, bool]] = Inbox()
+    plant.watch_liveliness(K.all_alive, lambda k, a: changes.put((k, a)))
+    third = open_buses(BusConfig(connect=(endpoint,), lease_ms=1000))
+    third.declare_token(K.alive("a3"))
+    assert changes.wait_for(lambda xs: (K.alive("a3"), True) in xs)
+    t0 = time.perf_counter()
+    assert third.close(5.0)
+    assert changes.wait_for(lambda xs: (K.alive("a3"), False) in xs)
+    log.info("token withdrawn %.1f ms after close() began", (time.perf_counter() - t0) * 1e3)
+
+
+def test_wait_for_liveliness_times_out_when_nobody_is_there(pair: tuple[Bus, Bus]) -> None:
+    plant, _agent = pair
+    t0 = time.monotonic()
+    assert not plant.wait_for_liveliness(K.alive("nobody"), 0.3)
+    assert 0.25 <= time.monotonic() - t0 < 5.0
+
+
+def test_liveliness_handler_errors_are_counted(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    calls: Inbox[str] = Inbox()
+
+    def on_change(key: str, _alive: bool) -> None:
+        calls.put(key)
+        raise ValueError("bug")
+
+    plant.watch_liveliness(K.all_alive, on_change)
+    agent.declare_token(K.alive("a1"))
+    assert calls.wait_for(lambda xs: len(xs) == 1)
+    assert plant.wait_for_liveliness(K.alive("a1"), WAIT)
+    assert plant.rejections.snapshot() == {HANDLER_ERROR: 1}
+
+
+# --------------------------------------------------------------------------------------------
+# Isolation of runs
+# --------------------------------------------------------------------------------------------
+
+
+def test_two_runs_on_the_same_sessions_never_see_each_other(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    ka, kb = RunKeys("runA"), RunKeys("runB")
+    states = {"A": Inbox[int](), "B": Inbox[int]()}
+    forces = {"A": Inbox[int](), "B": Inbox[int]()}
+    alive = {"A": Inbox[str](), "B": Inbox[str]()}
+    for name, k in (("A", ka), ("B", kb)):
+        agent.subscribe(k.state, PlantState, lambda _k, m, n=name: states[n].put(m.seq))
+        plant.subscribe(k.all_forces, AgentForce, lambda _k, m, n=name: forces[n].put(m.seq))
+        plant.watch_liveliness(k.all_alive, lambda key, _a, n=name: alive[n].put(key))
+    pubs = {
+        "A": (plant.publisher(ka.state), agent.publisher(ka.force("a1"))),
+        "B": (plant.publisher(kb.state), agent.publisher(kb.force("a1"))),
+    }
+    for state_pub, force_pub in pubs.values():
+        assert state_pub.wait_for_subscribers(WAIT) and force_pub.wait_for_subscribers(WAIT)
+
+    agent.declare_token(kb.alive("a1"))
+    for i in range(20):
+        pubs["A"][0].put(state(i))
+        pubs["B"][0].put(state(1000 + i))
+        pubs["A"][1].put(force(i))
+        pubs["B"][1].put(force(1000 + i))
+    agent.declare_token(ka.alive("a1"))
+
+    expect_a, expect_b = list(range(20)), list(range(1000, 1020))
+    for name, expect in (("A", expect_a), ("B", expect_b)):
+        assert states[name].wait_for(lambda xs, e=expect: len(xs) >= len(e))
+        assert forces[name].wait_for(lambda xs, e=expect: len(xs) >= len(e))
+    assert alive["A"].wait_for(lambda xs: len(xs) >= 1)
+    assert alive["B"].wait_for(lambda xs: len(xs) >= 1)
+    assert states["A"].items == expect_a and forces["A"].items == expect_a
+    assert states["B"].items == expect_b and forces["B"].items == expect_b
+    assert alive["A"].items == [ka.alive("a1")]
+    assert alive["B"].items == [kb.alive("a1")]
+
+
+# --------------------------------------------------------------------------------------------
+# Close
+# --------------------------------------------------------------------------------------------
+
+
+def test_close_is_bounded_and_idempotent(endpoint: str) -> None:
+    plant = Bus(BusConfig(listen=(endpoint,)))
+    agent = Bus(BusConfig(connect=(endpoint,)))
+    try:
+        pub = agent.publisher(K.force("a1"))
+        agent.subscribe(K.state, PlantState, lambda _k, _m: None)
+        agent.watch_liveliness(K.all_alive, lambda _k, _a: None)
+        agent.declare_token(K.alive("a1"))
+
+        t0 = time.monotonic()
+        assert agent.close(2.0)
+        assert time.monotonic() - t0 < 2.5
+        assert agent.closed
+        t0 = time.monotonic()
+        assert agent.close(0.5)
+        assert agent.close()
+        assert time.monotonic() - t0 < 0.5
+
+        with pytest.raises(BusClosedError):
+            agent.put(K.force("a1"), force(1))
+        with pytest.raises(BusClosedError):
+            agent.put_raw(K.force("a1"), b"x")
+        with pytest.raises(BusClosedError):
+            pub.put(force(1))
+        with pytest.raises(BusClosedError):
+            agent.subscribe(K.state, PlantState, lambda _k, _m: None)
+        with pytest.raises(BusClosedError):
+            agent.declare_token(K.alive("a2"))
+        with pytest.raises(BusClosedError):
+            agent.publisher(K.force("a2"))
+    finally:
+        assert agent.close(5.0)
+        assert plant.close(5.0)
+    with Bus(BusConfig(listen=(loopback_endpoint(free_loopback_port()),))) as scoped:
+        assert not scoped.closed
+    assert scoped.closed
+    assert close_threads_alive() == []
+
+
+def test_close_while_callbacks_publish(pair: tuple[Bus, Bus]) -> None:
+    """An agent that answers from its callback is closed mid-stream: no late-callback errors."""
+    plant, agent = pair
+    answers: Inbox[int] = Inbox()
+    plant.subscribe(K.all_forces, AgentForce, lambda _k, m: answers.put(m.seq))
+    force_pub = agent.publisher(K.force("a1"))
+    agent.subscribe(K.state, PlantState, lambda _k, s: force_pub.put(force(s.seq)))
+    state_pub = plant.publisher(K.state)
+    assert state_pub.wait_for_subscribers(WAIT) and force_pub.wait_for_subscribers(WAIT)
+
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def flood() -> None:
+        seq = 0
+        try:
+            while not stop.is_set():
+                state_pub.put(state(seq))
+                seq += 1
+        except BaseException as exc:  # surfaced by the assertion below
+            errors.append(exc)
+
+    flooder = threading.Thread(target=flood, name="flood")
+    flooder.start()
+    try:
+        assert answers.wait_for(lambda xs: len(xs) >= 200)
+        assert agent.close(5.0)
+    finally:
+        stop.set()
+        flooder.join(WAIT)
+    assert not flooder.is_alive()
+    assert errors == []
+    assert HANDLER_ERROR not in agent.rejections.snapshot()
+    assert plant.rejections.total == 0
+
+
+# --------------------------------------------------------------------------------------------
+# Session modes and failures
+# --------------------------------------------------------------------------------------------
+
+
+def test_clients_reach_each_other_through_the_plant_session(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    open_buses(BusConfig(listen=(endpoint,)))
+    c1 = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    c2 = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    got: Inbox[AgentForce] = Inbox()
+    c2.subscribe(K.force("a1"), AgentForce, lambda _k, m: got.put(m))
+    pub = c1.publisher(K.force("a1"))
+    assert pub.wait_for_subscribers(WAIT)
+    pub.put(force(3))
+    assert got.wait_for(lambda xs: xs == [force(3)])
+
+
+def test_peers_listening_nowhere_do_not_reach_each_other(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    """Pins the measured Zenoh behaviour documented in BusConfig and PROTOCOL.md section 8."""
+    open_buses(BusConfig(listen=(endpoint,)))
+    p1 = open_buses(BusConfig(connect=(endpoint,)))
+    p2 = open_buses(BusConfig(connect=(endpoint,)))
+    p2.subscribe(K.force("a1"), AgentForce, lambda _k, _m: None)
+    assert not p1.publisher(K.force("a1")).wait_for_subscribers(1.0)
+
+
+def test_listening_on_a_taken_port_is_a_bus_error() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(BusError, match="cannot open"):
+            Bus(BusConfig(listen=(loopback_endpoint(port),)))
+
+
+def test_client_with_nothing_to_connect_to_is_a_bus_error() -> None:
+    with pytest.raises(BusError, match="cannot open"):
+        Bus(BusConfig(mode="client", connect=(loopback_endpoint(free_loopback_port()),)))

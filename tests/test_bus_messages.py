@@ -1,0 +1,478 @@
+"""Tests of bus.messages: round trips, every rejection reason, and the cost of a message."""
+
+from __future__ import annotations
+
+import math
+import timeit
+from dataclasses import MISSING, fields, replace
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bus.messages import (
+    MAX_PAYLOAD_BYTES,
+    MESSAGE_TYPES,
+    REASONS,
+    SCHEMA_VERSION,
+    AgentAttachment,
+    AgentForce,
+    AgentTelemetry,
+    DecodeError,
+    EncodeError,
+    ForceCommand,
+    PlantEvent,
+    PlantState,
+    decode,
+    decode_any,
+    encode,
+)
+
+# --------------------------------------------------------------------------------------------
+# Strategies and samples
+# --------------------------------------------------------------------------------------------
+
+FLOATS = st.floats(allow_nan=False, allow_infinity=False)
+COUNTS = st.integers(min_value=0, max_value=2**63 - 1)
+IDS = st.from_regex(r"[A-Za-z0-9_-]{1,16}", fullmatch=True)
+VEC2 = st.tuples(FLOATS, FLOATS)
+VEC3 = st.tuples(FLOATS, FLOATS, FLOATS)
+SCALARS = st.one_of(FLOATS, st.integers(-(2**63), 2**63 - 1), st.text(max_size=8), st.booleans())
+
+MESSAGES = st.one_of(
+    st.builds(
+        PlantState,
+        seq=COUNTS,
+        t=FLOATS,
+        e=VEC3,
+        e_dot=VEC3,
+        pose=VEC3,
+        velocity=VEC3,
+        lockstep=st.booleans(),
+    ),
+    st.builds(AgentForce, agent_id=IDS, seq=COUNTS, f=VEC2, r=VEC2, t_agent=FLOATS),
+    st.builds(
+        AgentTelemetry,
+        agent_id=IDS,
+        phase=st.text(max_size=16),
+        ticks=COUNTS,
+        overruns=COUNTS,
+        failsafe_ticks=COUNTS,
+        saturated_ticks=COUNTS,
+        loop_time_p50_us=FLOATS,
+        loop_time_max_us=FLOATS,
+        jitter_p99_us=FLOATS,
+        r_hat=VEC2,
+    ),
+    st.builds(
+        PlantEvent,
+        kind=st.text(min_size=1, max_size=16),
+        t=FLOATS,
+        agent_id=st.one_of(st.just(""), IDS),
+        detail=st.text(max_size=64),
+        data=st.dictionaries(st.text(max_size=8), st.one_of(SCALARS, st.none()), max_size=6),
+    ),
+    st.builds(AgentAttachment, agent_id=IDS, r_hat=VEC2),
+    st.builds(ForceCommand, agent_id=IDS, seq=COUNTS, f=VEC2),
+)
+
+STATE = PlantState(7, 0.07, (0.1, 0.2, 0.3), (0.0, -1.0, 2.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
+FORCE = AgentForce("a1", 7, (1.5, -2.0), (0.3, 0.1), 12.5)
+SAMPLES: dict[type, Any] = {
+    PlantState: STATE,
+    AgentForce: FORCE,
+    AgentTelemetry: AgentTelemetry("a1", "run", 10, 1, 2, 3, 50.0, 900.0, 120.0, (0.3, 0.1)),
+    PlantEvent: PlantEvent("join", 1.0, "a1", "joined", {"n": 3, "x": 1.5, "ok": True}),
+    AgentAttachment: AgentAttachment("a1", (0.3, 0.1)),
+    ForceCommand: ForceCommand("a1", 7, (1.0, 2.0)),
+}
+
+
+def as_map(msg: Any) -> dict[str, Any]:
+    """The decoded msgpack map of a message, to be tampered with."""
+    return msgpack.unpackb(encode(msg))
+
+
+def pack(d: Any) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def reason_of(payload: bytes, expected: type) -> str:
+    with pytest.raises(DecodeError) as info:
+        decode(payload, expected)
+    assert info.value.reason in REASONS
+    return info.value.reason
+
+
+# --------------------------------------------------------------------------------------------
+# Round trips
+# --------------------------------------------------------------------------------------------
+
+
+def test_every_message_type_has_a_sample() -> None:
+    assert set(SAMPLES) == set(MESSAGE_TYPES)
+
+
+@given(MESSAGES)
+@settings(max_examples=300)
+def test_round_trip_of_every_type(msg: Any) -> None:
+    payload = encode(msg)
+    assert len(payload) <= MAX_PAYLOAD_BYTES
+    out = decode(payload, type(msg))
+    assert out == msg
+    assert type(out) is type(msg)
+    assert decode_any(payload) == msg
+    for f in fields(out):
+        v = getattr(out, f.name)
+        if isinstance(v, tuple):
+            assert all(type(x) is float for x in v)
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_wire_map_has_version_type_and_every_field(cls: type) -> None:
+    d = as_map(SAMPLES[cls])
+    assert d["v"] == SCHEMA_VERSION
+    assert d["type"] == cls.__name__
+    assert set(d) == {"v", "type"} | {f.name for f in fields(cls)}
+
+
+def test_encode_writes_floats_as_floats_and_coerces_numpy() -> None:
+    msg = AgentForce("a1", np.int64(3), np.array([1, 2]), (np.float32(0.5), 0), 0)  # type: ignore[arg-type]
+    d = as_map(msg)
+    assert type(d["seq"]) is int and d["seq"] == 3
+    assert type(d["t_agent"]) is float
+    assert all(type(x) is float for x in d["f"] + d["r"])
+    assert decode(encode(msg), AgentForce) == AgentForce("a1", 3, (1.0, 2.0), (0.5, 0.0), 0.0)
+
+
+def test_event_data_scalars_survive() -> None:
+    ev = PlantEvent("end", 2.0, data={"i": 1, "f": 1.5, "s": "x", "b": False, "n": None})
+    out = decode(encode(ev), PlantEvent)
+    assert out.data == ev.data
+    assert type(out.data["i"]) is int and type(out.data["b"]) is bool
+
+
+def test_int_is_accepted_where_a_float_is_expected() -> None:
+    d = as_map(FORCE)
+    d["t_agent"] = 12
+    d["f"] = [1, -2]
+    out = decode(pack(d), AgentForce)
+    assert out.t_agent == 12.0 and type(out.t_agent) is float
+    assert out.f == (1.0, -2.0) and all(type(x) is float for x in out.f)
+
+
+def test_float32_on_the_wire_is_accepted() -> None:
+    d = as_map(FORCE)
+    payload = msgpack.packb(d, use_single_float=True)
+    assert decode(payload, AgentForce).f == (1.5, -2.0)
+
+
+def test_unknown_extra_fields_are_ignored() -> None:
+    d = as_map(STATE)
+    d["from_the_future"] = {"anything": [1, 2, 3]}
+    assert decode(pack(d), PlantState) == STATE
+
+
+def test_fields_with_defaults_may_be_omitted() -> None:
+    d = as_map(STATE)
+    del d["lockstep"]
+    assert decode(pack(d), PlantState).lockstep is False
+    d = as_map(PlantEvent("start", 0.0))
+    for k in ("agent_id", "detail", "data"):
+        del d[k]
+    assert decode(pack(d), PlantEvent) == PlantEvent("start", 0.0)
+
+
+def test_decode_accepts_bytearray_and_memoryview() -> None:
+    payload = encode(FORCE)
+    assert decode(bytearray(payload), AgentForce) == FORCE
+    assert decode(memoryview(payload), AgentForce) == FORCE
+
+
+# --------------------------------------------------------------------------------------------
+# Rejections, one reason at a time
+# --------------------------------------------------------------------------------------------
+
+
+def test_oversized() -> None:
+    big = as_map(PlantEvent("end", 0.0))
+    big["detail"] = "x" * MAX_PAYLOAD_BYTES
+    assert reason_of(pack(big), PlantEvent) == "oversized"
+    assert reason_of(b"\x00" * (MAX_PAYLOAD_BYTES + 1), PlantEvent) == "oversized"
+    exact = encode(PlantEvent("end", 0.0))
+    pad = MAX_PAYLOAD_BYTES - len(exact) - 4  # str8/str16 header growth
+    ok = PlantEvent("end", 0.0, detail="y" * pad)
+    assert len(encode(ok)) <= MAX_PAYLOAD_BYTES
+    assert decode(encode(ok), PlantEvent) == ok
+
+
+def test_encode_refuses_an_oversized_message() -> None:
+    with pytest.raises(EncodeError, match="MAX_PAYLOAD_BYTES"):
+        encode(PlantEvent("end", 0.0, detail="x" * MAX_PAYLOAD_BYTES))
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\xc1",  # the one byte msgpack never uses
+        encode(FORCE)[:-3],  # truncated
+        encode(FORCE) + b"\x00",  # trailing data
+        b"\xa2\xff\xfe",  # str with invalid UTF-8
+    ],
+    ids=["empty", "reserved_byte", "truncated", "trailing", "bad_utf8"],
+)
+def test_not_msgpack(payload: bytes) -> None:
+    assert reason_of(payload, AgentForce) == "not_msgpack"
+
+
+@pytest.mark.parametrize("obj", [[1, 2], 3, "AgentForce", None, 1.5, b"bytes"])
+def test_not_a_map(obj: Any) -> None:
+    assert reason_of(pack(obj), AgentForce) == "not_a_map"
+
+
+@pytest.mark.parametrize("v", ["missing", 0, 2, True, "1", 1.0, None])
+def test_unknown_version(v: Any) -> None:
+    d = as_map(FORCE)
+    if v == "missing":
+        del d["v"]
+    else:
+        d["v"] = v
+    assert reason_of(pack(d), AgentForce) == "unknown_version"
+
+
+@pytest.mark.parametrize("t", ["missing", "PlantState", "agentforce", 1, None, b"AgentForce"])
+def test_wrong_type(t: Any) -> None:
+    d = as_map(FORCE)
+    if t == "missing":
+        del d["type"]
+    else:
+        d["type"] = t
+    assert reason_of(pack(d), AgentForce) == "wrong_type"
+
+
+def test_decode_any_rejects_an_unknown_type() -> None:
+    d = as_map(FORCE)
+    d["type"] = "Bogus"
+    with pytest.raises(DecodeError) as info:
+        decode_any(pack(d))
+    assert info.value.reason == "wrong_type"
+
+
+REQUIRED = [
+    (cls, f.name)
+    for cls in MESSAGE_TYPES
+    for f in fields(cls)
+    if f.default is MISSING and f.default_factory is MISSING
+]
+
+
+@pytest.mark.parametrize(("cls", "name"), REQUIRED, ids=lambda x: getattr(x, "__name__", x))
+def test_missing_field(cls: type, name: str) -> None:
+    d = as_map(SAMPLES[cls])
+    del d[name]
+    with pytest.raises(DecodeError) as info:
+        decode(pack(d), cls)
+    assert info.value.reason == "missing_field"
+    assert name in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("cls", "name", "value"),
+    [
+        (PlantState, "seq", True),  # bool is not an int
+        (PlantState, "seq", 1.0),
+        (PlantState, "seq", "1"),
+        (PlantState, "t", "0.1"),
+        (PlantState, "t", None),
+        (PlantState, "t", True),
+        (PlantState, "lockstep", 1),
+        (PlantState, "e", 1.0),
+        (PlantState, "e", {"x": 1.0}),
+        (PlantState, "pose", [1.0, "2", 3.0]),
+        (PlantState, "velocity", [1.0, None, 3.0]),
+        (PlantState, "e_dot", [True, 0.0, 0.0]),
+        (AgentForce, "agent_id", 5),
+        (AgentForce, "agent_id", b"a1"),
+        (AgentForce, "f", "ab"),
+        (AgentTelemetry, "phase", None),
+        (AgentTelemetry, "ticks", 1.5),
+        (PlantEvent, "kind", 3),
+        (PlantEvent, "detail", 3),
+        (PlantEvent, "data", [1, 2]),
+        (PlantEvent, "data", {"nested": [1]}),
+        (PlantEvent, "data", {"nested": {"a": 1}}),
+        (PlantEvent, "data", {1: 1}),
+        (PlantEvent, "data", {"b": b"bytes"}),
+        (ForceCommand, "seq", None),
+    ],
+)
+def test_bad_field_type(cls: type, name: str, value: Any) -> None:
+    d = as_map(SAMPLES[cls])
+    d[name] = value
+    assert reason_of(pack(d), cls) == "bad_field_type"
+
+
+def test_msgpack_extension_types_are_a_bad_field_type() -> None:
+    d = as_map(FORCE)
+    d["t_agent"] = msgpack.ExtType(5, b"xx")
+    assert reason_of(pack(d), AgentForce) == "bad_field_type"
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize(
+    ("cls", "name", "vector"),
+    [
+        (PlantState, "t", False),
+        (PlantState, "e", True),
+        (PlantState, "velocity", True),
+        (AgentForce, "f", True),
+        (AgentForce, "r", True),
+        (AgentForce, "t_agent", False),
+        (AgentTelemetry, "jitter_p99_us", False),
+        (AgentTelemetry, "r_hat", True),
+        (PlantEvent, "t", False),
+        (PlantEvent, "data", False),
+        (ForceCommand, "f", True),
+    ],
+)
+def test_non_finite(cls: type, name: str, vector: bool, bad: float) -> None:
+    d = as_map(SAMPLES[cls])
+    if name == "data":
+        d[name] = {"x": bad}
+    elif vector:
+        d[name] = [*d[name][:-1], bad]
+    else:
+        d[name] = bad
+    assert reason_of(pack(d), cls) == "non_finite"
+
+
+def test_encode_does_not_judge_but_receivers_reject_nan() -> None:
+    payload = encode(replace(FORCE, f=(math.nan, 0.0)))
+    assert reason_of(payload, AgentForce) == "non_finite"
+
+
+@pytest.mark.parametrize(
+    ("cls", "name", "value"),
+    [
+        (AgentForce, "f", [1.0]),
+        (AgentForce, "r", [1.0, 2.0, 3.0]),
+        (AgentForce, "f", []),
+        (PlantState, "e", [0.0, 0.0]),
+        (PlantState, "pose", [0.0, 0.0, 0.0, 0.0]),
+        (AgentAttachment, "r_hat", [0.1]),
+    ],
+)
+def test_bad_shape(cls: type, name: str, value: Any) -> None:
+    d = as_map(SAMPLES[cls])
+    d[name] = value
+    assert reason_of(pack(d), cls) == "bad_shape"
+
+
+@pytest.mark.parametrize(
+    ("cls", "name", "value"),
+    [
+        (AgentForce, "agent_id", ""),
+        (AgentForce, "agent_id", "a/b"),
+        (AgentForce, "agent_id", "*"),
+        (AgentForce, "seq", -1),
+        (PlantState, "seq", -5),
+        (AgentTelemetry, "overruns", -1),
+        (PlantEvent, "kind", ""),
+        (PlantEvent, "agent_id", "x y"),
+        (ForceCommand, "agent_id", "a1/../a2"),
+        (AgentAttachment, "agent_id", "é"),
+    ],
+)
+def test_bad_value(cls: type, name: str, value: Any) -> None:
+    d = as_map(SAMPLES[cls])
+    d[name] = value
+    assert reason_of(pack(d), cls) == "bad_value"
+
+
+def test_event_agent_id_may_be_empty() -> None:
+    assert decode(encode(PlantEvent("start", 0.0, agent_id="")), PlantEvent).agent_id == ""
+
+
+def test_decode_of_a_non_message_type_is_a_programming_error() -> None:
+    with pytest.raises(TypeError):
+        decode(encode(FORCE), dict)  # type: ignore[type-var]
+
+
+def test_encode_of_a_non_message_or_bad_vector_raises_encode_error() -> None:
+    with pytest.raises(EncodeError):
+        encode({"v": 1})  # type: ignore[arg-type]
+    with pytest.raises(EncodeError):
+        encode(replace(FORCE, f=(1.0, 2.0, 3.0)))  # type: ignore[arg-type]
+    with pytest.raises(EncodeError):
+        encode(replace(FORCE, seq=1.5))  # type: ignore[arg-type]
+    with pytest.raises(EncodeError):
+        encode(replace(FORCE, agent_id=None))  # type: ignore[arg-type]
+    with pytest.raises(EncodeError):
+        encode(replace(FORCE, seq=2**64))  # msgpack carries 64-bit integers at most
+
+
+def test_decode_error_carries_reason_and_detail() -> None:
+    err = DecodeError("bad_shape", "f: expected 2 elements, got 3")
+    assert err.reason == "bad_shape"
+    assert "bad_shape" in str(err) and "got 3" in str(err)
+
+
+@given(st.binary(max_size=300))
+@settings(max_examples=500)
+def test_random_bytes_never_raise_anything_but_decode_error(payload: bytes) -> None:
+    for cls in MESSAGE_TYPES:
+        try:
+            decode(payload, cls)
+        except DecodeError as exc:
+            assert exc.reason in REASONS
+
+
+JUNK = st.recursive(
+    st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-(2**63), 2**64 - 1),  # what msgpack can carry
+        st.floats(),
+        st.text(),
+        st.binary(),
+    ),
+    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(), inner)),
+    max_leaves=8,
+)
+
+
+@given(MESSAGES, st.data())
+@settings(max_examples=300)
+def test_tampered_fields_never_raise_anything_but_decode_error(msg: Any, data: Any) -> None:
+    d = as_map(msg)
+    name = data.draw(st.sampled_from([f.name for f in fields(msg)]))
+    d[name] = data.draw(JUNK)
+    try:
+        out = decode(pack(d), type(msg))
+    except DecodeError as exc:
+        assert exc.reason in REASONS
+    else:
+        assert type(out) is type(msg)
+
+
+# --------------------------------------------------------------------------------------------
+# Cost
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("msg", [STATE, FORCE], ids=["PlantState", "AgentForce"])
+def test_encode_plus_decode_is_a_few_microseconds(msg: Any) -> None:
+    payload = encode(msg)
+    cls = type(msg)
+    n = 2000
+    best = min(
+        timeit.repeat(lambda: decode(encode(msg), cls), number=n, repeat=5)
+    )  # best of 5 filters VM stalls
+    per_msg_us = best / n * 1e6
+    # Measured about 4-6 us here; 50 us would mean per-call reflection crept back in.
+    assert per_msg_us < 50.0, f"{per_msg_us:.1f} us per encode+decode"
+    assert len(payload) < 200

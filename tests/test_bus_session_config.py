@@ -1,0 +1,131 @@
+"""Tests of bus.session that need no network: BusConfig, endpoints, RejectionCounter."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+
+import pytest
+
+from bus.session import BusConfig, RejectionCounter, free_loopback_port, loopback_endpoint
+
+
+def test_defaults_are_hermetic_peer() -> None:
+    c = BusConfig()
+    assert (c.mode, c.listen, c.connect, c.multicast_scouting, c.lease_ms) == (
+        "peer",
+        (),
+        (),
+        False,
+        None,
+    )
+
+
+def test_to_zenoh_writes_every_setting() -> None:
+    c = BusConfig(
+        mode="client",
+        connect=("tcp/127.0.0.1:7447",),
+        listen=("tcp/127.0.0.1:7448",),
+        lease_ms=1000,
+    )
+    z = c.to_zenoh()
+    assert json.loads(z.get_json("mode")) == "client"
+    assert json.loads(z.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(z.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7448"]
+    assert json.loads(z.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(z.get_json("transport/link/tx/lease")) == 1000
+
+
+def test_empty_listen_is_written_as_listen_nowhere() -> None:
+    z = BusConfig().to_zenoh()
+    assert json.loads(z.get_json("listen/endpoints")) == []
+    assert json.loads(z.get_json("connect/endpoints")) == []
+
+
+def test_scouting_can_be_turned_on() -> None:
+    z = BusConfig(multicast_scouting=True).to_zenoh()
+    assert json.loads(z.get_json("scouting/multicast/enabled")) is True
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        BusConfig(),
+        BusConfig(mode="router", listen=("tcp/127.0.0.1:7447",)),
+        BusConfig(connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"), lease_ms=500),
+    ],
+)
+def test_dict_round_trip_through_json(config: BusConfig) -> None:
+    d = json.loads(json.dumps(config.to_dict()))
+    assert BusConfig.from_dict(d) == config
+
+
+def test_lists_are_stored_as_tuples() -> None:
+    c = BusConfig(listen=["tcp/127.0.0.1:7447"])  # type: ignore[arg-type]
+    assert c.listen == ("tcp/127.0.0.1:7447",)
+    hash(c)
+
+
+def test_from_dict_rejects_unknown_keys_and_uses_defaults() -> None:
+    with pytest.raises(ValueError, match="unknown"):
+        BusConfig.from_dict({"mode": "peer", "lease": 5})
+    assert BusConfig.from_dict({}) == BusConfig()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"mode": "broker"}, "mode"),
+        ({"listen": "tcp/127.0.0.1:7447"}, "not one str"),
+        ({"connect": ("127.0.0.1:7447",)}, "endpoint"),
+        ({"connect": (7447,)}, "endpoint"),
+        ({"lease_ms": 0}, "lease_ms"),
+        ({"lease_ms": -5}, "lease_ms"),
+        ({"lease_ms": 1.5}, "lease_ms"),
+        ({"lease_ms": True}, "lease_ms"),
+        ({"multicast_scouting": 1}, "multicast_scouting"),
+    ],
+)
+def test_invalid_configs_are_rejected(kwargs: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        BusConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_free_loopback_port_can_be_bound() -> None:
+    port = free_loopback_port()
+    assert 0 < port < 65536
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+
+
+def test_loopback_endpoint() -> None:
+    assert loopback_endpoint(7447) == "tcp/127.0.0.1:7447"
+    for bad in (-1, 70000, "7447", True):
+        with pytest.raises(ValueError):
+            loopback_endpoint(bad)  # type: ignore[arg-type]
+
+
+def test_rejection_counter_is_thread_safe() -> None:
+    counter = RejectionCounter()
+    start = threading.Event()
+
+    def work() -> None:
+        start.wait(5.0)
+        for _ in range(5000):
+            counter.count("non_finite")
+            counter.count("bad_shape")
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for t in threads:
+        t.start()
+    start.set()
+    for t in threads:
+        t.join(10.0)
+    assert counter.snapshot() == {"non_finite": 20000, "bad_shape": 20000}
+    assert counter.total == 40000
+    assert counter.get("bad_shape") == 20000
+    assert counter.get("never") == 0
+    snap = counter.snapshot()
+    snap["x"] = 1
+    assert "x" not in counter.snapshot()
