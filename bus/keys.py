@@ -8,6 +8,7 @@ Layout (see ``bus/PROTOCOL.md``)::
 
     eciton/<run>/plant/state               PlantState      plant -> agents
     eciton/<run>/plant/events              PlantEvent      plant -> anyone
+    eciton/<run>/plant/alive               liveliness token of the plant
     eciton/<run>/agent/<id>/force          AgentForce      agent -> plant
     eciton/<run>/agent/<id>/alive          liveliness token of the agent
     eciton/<run>/agent/<id>/telemetry      AgentTelemetry  agent -> anyone
@@ -103,6 +104,11 @@ class RunKeys:
     def events(self) -> str:
         """Key of PlantEvent, published by the plant on start/join/leave/stale/end/..."""
         return f"{self.root}/plant/events"
+
+    @property
+    def plant_alive(self) -> str:
+        """Key of the plant's liveliness token (not matched by ``all_alive``)."""
+        return f"{self.root}/plant/alive"
 
     def _agent(self, agent_id: str, suffix: str) -> str:
         return f"{self.root}/agent/{validate_agent_id(agent_id)}/{suffix}"

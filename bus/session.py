@@ -83,10 +83,11 @@ class BusConfig:
     session listens nowhere (Zenoh's own default would listen on every interface). Measured
     on zenoh 1.10.2: a peer that listens nowhere is reachable only through the session it
     connects to, and that session (peer or router) does not forward between two such peers;
-    it does forward for ``client`` sessions. So if agents must reach a third party (the
-    centralized coordinator), make them clients, or give each a listener such as
-    ``tcp/127.0.0.1:0`` so gossip can mesh the peers. A peer whose ``connect`` endpoint is not
-    up yet opens anyway (after about 0.5 s) and keeps retrying; a client fails to open.
+    it does forward whenever one end is a ``client`` (client-client, client-peer). So if
+    agents must reach another connecting party (the centralized coordinator), make one side
+    clients, or give each peer a listener such as ``tcp/127.0.0.1:0`` so gossip can mesh them.
+    A peer whose ``connect`` endpoint is not up yet opens anyway (after about 0.5 s) and keeps
+    retrying; a client fails to open.
 
     ``lease_ms`` sets ``transport/link/tx/lease``: how long the other side waits for silence on
     this link before it drops it (and withdraws this session's liveliness tokens).

@@ -17,6 +17,7 @@ def test_exact_key_layout() -> None:
     assert k.all == "eciton/r1/**"
     assert k.state == "eciton/r1/plant/state"
     assert k.events == "eciton/r1/plant/events"
+    assert k.plant_alive == "eciton/r1/plant/alive"
     assert k.force("a7") == "eciton/r1/agent/a7/force"
     assert k.alive("a7") == "eciton/r1/agent/a7/alive"
     assert k.telemetry("a7") == "eciton/r1/agent/a7/telemetry"
@@ -95,6 +96,7 @@ def test_agent_id_round_trips_through_every_per_agent_key(run: str, agent_id: st
         "eciton/other/agent/a1/force",  # another run
         "eciton/r/plant/state",
         "eciton/r/plant/events",
+        "eciton/r/plant/alive",
         "eciton/r/agent/*/force",  # wildcard id
         "eciton/r/agent/a1/force/extra",
         "eciton/r/agent/a1/unknown",

@@ -260,6 +260,8 @@ def test_token_appears_and_is_withdrawn(pair: tuple[Bus, Bus]) -> None:
     changes: Inbox[tuple[str, bool]] = Inbox()
     plant.watch_liveliness(K.all_alive, lambda k, alive: changes.put((k, alive)))
 
+    plant.declare_token(K.plant_alive)  # not an agent: all_alive must not report it
+    assert agent.wait_for_liveliness(K.plant_alive, WAIT)
     agent.declare_token(K.alive("a1"))
     assert changes.wait_for(lambda xs: (K.alive("a1"), True) in xs)
     assert plant.wait_for_liveliness(K.alive("a1"), WAIT)
@@ -465,6 +467,29 @@ def test_clients_reach_each_other_through_the_plant_session(
     assert pub.wait_for_subscribers(WAIT)
     pub.put(force(3))
     assert got.wait_for(lambda xs: xs == [force(3)])
+
+
+def test_a_client_and_a_peer_reach_each_other_through_the_plant_session(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    """The launcher (client) sees a peer agent's token and telemetry, and vice versa."""
+    open_buses(BusConfig(listen=(endpoint,)))
+    agent = open_buses(BusConfig(connect=(endpoint,), lease_ms=1000))
+    launcher = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    agent.declare_token(K.alive("a1"))
+    assert launcher.wait_for_liveliness(K.alive("a1"), WAIT)
+    got: Inbox[AgentForce] = Inbox()
+    launcher.subscribe(K.all_forces, AgentForce, lambda _k, m: got.put(m))
+    pub = agent.publisher(K.force("a1"))
+    assert pub.wait_for_subscribers(WAIT)
+    pub.put(force(4))
+    assert got.wait_for(lambda xs: xs == [force(4)])
+    back: Inbox[AgentForce] = Inbox()
+    agent.subscribe(K.force("a2"), AgentForce, lambda _k, m: back.put(m))
+    pub2 = launcher.publisher(K.force("a2"))
+    assert pub2.wait_for_subscribers(WAIT)
+    pub2.put(force(5, agent_id="a2"))
+    assert back.wait_for(lambda xs: xs == [force(5, agent_id="a2")])
 
 
 def test_peers_listening_nowhere_do_not_reach_each_other(
