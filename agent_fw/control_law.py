@@ -197,6 +197,8 @@ def delta(r: object) -> complex:
     """
     pts = as_points(r)
     d2 = np.einsum("ij,ij->i", pts, pts)
+    if np.any(np.sqrt(d2) < MIN_LEVER_ARM):
+        raise DegenerateFormationError("an attachment point is at the centre of mass")
     sq = (pts[:, 1] / d2).sum() * pts[:, 1].sum() + (pts[:, 0] / d2).sum() * pts[:, 0].sum()
     return complex(np.sqrt(complex(sq)))
 

@@ -58,7 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=scenario_args.positive_float,
         default=None,
         metavar="S",
-        help="fixed horizon [s] (default: adaptive until settled, at most 1200 s)",
+        help="fixed horizon [s] (default: adaptive until settled, at most 1200 s; "
+        "an unstable formation is refused unless a horizon is given)",
     )
     scenario_args.add_object_args(p)
     scenario_args.add_actuator_args(p)
@@ -68,6 +69,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _matrix(m: np.ndarray) -> list[list[float]]:
     return [[float(x) for x in row] for row in m]
+
+
+def _refuse_unstable(scenario: Scenario) -> None:
+    """An unstable formation never settles: refuse the adaptive horizon (up to 1200 s) for it."""
+    T = resultant_map(scenario.r_hat())
+    verdict = stability(T, scenario.gains, scenario.params.m, scenario.params.I)
+    if not verdict.stable:
+        eig = np.array2string(np.real_if_close(verdict.T_eigenvalues, tol=1e3), precision=3)
+        raise DegenerateFormationError(
+            f"the formation is unstable under the decentralized law (eig(T) = {eig}, "
+            "closed-loop poles not all in the left half-plane), so it would never settle; "
+            "give --duration to simulate it anyway"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             rate=args.rate,
         )
+        if scenario.controller == "decentralized" and args.duration is None:
+            _refuse_unstable(scenario)
         result = simulate(
             scenario, t_end=args.duration, method=args.method, rtol=args.rtol, atol=args.atol
         )

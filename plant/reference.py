@@ -186,18 +186,19 @@ def settling_time(
     def g(tau: float) -> float:
         return float(np.linalg.norm(object_error(dense(np.array([tau]))[0], target))) - threshold
 
-    # The band may also be left between later grid points. Only intervals whose ends are near
-    # the band edge can hide such an excursion: sub-sample those and take the last one found.
+    # The band may also be left between grid points: inside the crossing interval itself (which
+    # may hold a crossing, a re-exit and the last crossing) or between later grid points. Only
+    # later intervals whose ends are near the band edge can hide such an excursion: sub-sample
+    # those and the crossing interval, and take the last one found.
     lo, hi = float(t[j]), float(t[j + 1])
     near = np.flatnonzero(np.maximum(error_norm[j + 1 : -1], error_norm[j + 2 :]) > 0.5 * threshold)
-    if near.size:
-        ks = j + 1 + near
-        sub = t[ks, None] + (t[ks + 1] - t[ks])[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
-        en = np.linalg.norm(object_error(dense(sub.ravel()), target), axis=-1).reshape(sub.shape)
-        above = np.argwhere(en > threshold)
-        if above.size:
-            row, col = above[-1]
-            lo, hi = float(sub[row, col]), float(sub[row, col + 1])
+    ks = np.concatenate([[j], j + 1 + near])
+    sub = t[ks, None] + (t[ks + 1] - t[ks])[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
+    en = np.linalg.norm(object_error(dense(sub.ravel()), target), axis=-1).reshape(sub.shape)
+    above = np.argwhere(en[:, :-1] > threshold)
+    if above.size:
+        row, col = above[-1]
+        lo, hi = float(sub[row, col]), float(sub[row, col + 1])
     return float(brentq(g, lo, hi, xtol=1e-12, rtol=1e-14, maxiter=200))
 
 
