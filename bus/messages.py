@@ -102,7 +102,9 @@ class AgentForce:
     """An agent's force answering PlantState ``seq``.
 
     ``f`` is the force in the object frame [N]; ``r`` is the agent's true mounting point in the
-    object frame [m], where the plant applies ``f``; ``t_agent`` is the agent's own clock [s].
+    object frame [m], where the plant applies ``f``; ``t_agent`` is the agent's own clock [s];
+    ``dwell`` is how long the agent held state ``seq`` before publishing this force [s] (0 when
+    not measured), so the plant can split its round trip into transport and the agent's wait.
     """
 
     agent_id: str
@@ -110,6 +112,7 @@ class AgentForce:
     f: Vec2
     r: Vec2
     t_agent: float
+    dwell: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -371,6 +374,7 @@ _FIELD_KINDS: Mapping[type, tuple[tuple[str, str], ...]] = MappingProxyType(
             ("f", "vec2"),
             ("r", "vec2"),
             ("t_agent", "float"),
+            ("dwell", "float"),
         ),
         AgentTelemetry: (
             ("agent_id", "agent_id"),

@@ -89,6 +89,9 @@ class BusConfig:
     A peer whose ``connect`` endpoint is not up yet opens anyway (after about 0.5 s) and keeps
     retrying; a client fails to open.
 
+    ``connect_timeout_ms`` lets a session keep retrying its ``connect`` endpoints on open for
+    that long instead of failing at once (a client's Zenoh default).
+
     ``lease_ms`` sets ``transport/link/tx/lease``: how long the other side waits for silence on
     this link before it drops it (and withdraws this session's liveliness tokens).
     """
@@ -98,6 +101,7 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     lease_ms: int | None = None
+    connect_timeout_ms: int | None = None  # keep retrying `connect` this long on open
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -121,6 +125,16 @@ class BusConfig:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         if self.lease_ms is not None:
             conf.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
+        if self.connect_timeout_ms is not None:
+            # open() retries the connect endpoints (every 50-200 ms) until this timeout, so a
+            # client may start before the session it connects to is listening.
+            conf.insert_json5("connect/timeout_ms", json.dumps(self.connect_timeout_ms))
+            conf.insert_json5(
+                "connect/retry",
+                json.dumps(
+                    {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}
+                ),
+            )
         return conf
 
     def to_dict(self) -> dict[str, Any]:
@@ -131,12 +145,20 @@ class BusConfig:
             "connect": list(self.connect),
             "multicast_scouting": self.multicast_scouting,
             "lease_ms": self.lease_ms,
+            "connect_timeout_ms": self.connect_timeout_ms,
         }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> BusConfig:
         """Inverse of ``to_dict``; missing keys take the defaults, unknown keys are an error."""
-        known = {"mode", "listen", "connect", "multicast_scouting", "lease_ms"}
+        known = {
+            "mode",
+            "listen",
+            "connect",
+            "multicast_scouting",
+            "lease_ms",
+            "connect_timeout_ms",
+        }
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown BusConfig keys: {sorted(unknown)}")

@@ -8,7 +8,15 @@ import sys
 
 import numpy as np
 
-from agent_fw.control_law import DegenerateFormationError, mirrored_T, resultant_map, stability
+from agent_fw.control_law import (
+    DegenerateFormationError,
+    centralized_pinv,
+    decentralized_gains,
+    full_jacobian,
+    mirrored_T,
+    resultant_map,
+    stability,
+)
 from deploy import scenario_args
 from plant.reference import CONTROLLERS, INTEGRATORS, Scenario, simulate
 
@@ -115,17 +123,17 @@ def run(args: argparse.Namespace) -> int:
         "rate_hz": args.rate,
         **result.summary(),
     }
+    # T maps phi(e) to the resultant the object feels: the gains come from the measured points
+    # r_hat, the forces act at the true r (with noise, T differs from what the agents assume).
+    r_hat = scenario.r_hat()
     if scenario.controller == "decentralized":
-        r_hat = scenario.r_hat()
-        T = resultant_map(r_hat)
-        verdict = stability(T, scenario.gains, params.m, params.I)
-        out["T"] = _matrix(T)
-        out["T_closed_form"] = _matrix(mirrored_T(r_hat))
-        out.update(verdict.as_dict())
+        T = full_jacobian(scenario.r) @ decentralized_gains(r_hat).reshape(-1, 3)
+        if scenario.noise == 0:
+            out["T_closed_form"] = _matrix(mirrored_T(r_hat))  # eq. (17)
     else:
-        out["T"] = _matrix(np.eye(3))
-        out["eigenvalues"] = [1.0, 1.0, 1.0]
-        out["stable"] = True
+        T = full_jacobian(scenario.r) @ centralized_pinv(r_hat)  # = I without noise (eq. 12)
+    out["T"] = _matrix(T)
+    out.update(stability(T, scenario.gains, params.m, params.I).as_dict())
     if args.json:
         print(json.dumps(out))
         return 0

@@ -1,0 +1,212 @@
+"""One agent's firmware: a lifecycle and one `step(now, inputs) -> outputs`.
+
+The firmware knows its own configuration and what the plant tells it, nothing else: no bus, no
+process, no wall clock. A clock object drives `step` (agent_fw.clock for real time, the plant's
+tick in lockstep, a plain loop in a unit test), so the same code runs everywhere, and several
+instances can share one process because nothing here is global.
+
+Lifecycle (cf. ros2_control's on_configure / on_activate):
+    BOOT --calibrate()--> WAITING --fresh plant state--> RUNNING
+    RUNNING --no fresh state within watchdog_timeout--> FAILSAFE (commands zero force)
+    FAILSAFE --fresh state again--> RUNNING;   any --shutdown()--> SHUTDOWN (zero force)
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent_fw.control_law import (
+    Gains,
+    as_vector,
+    decentralized_force,
+    local_gain,
+    measured_attachment,
+    phi,
+    saturate,
+)
+
+CONTROLLERS = ("decentralized", "centralized")
+
+
+class Phase(enum.Enum):
+    BOOT = "boot"
+    WAITING = "waiting"
+    RUNNING = "running"
+    FAILSAFE = "failsafe"
+    SHUTDOWN = "shutdown"
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything an agent knows about itself. Nothing about the others."""
+
+    agent_id: str
+    r_i: tuple[float, float]  # true mounting point in {O} [m]: where the plant applies f_i
+    rate: float = 100.0  # control loop rate [Hz]
+    gains: Gains = field(default_factory=Gains)
+    f_max: float | None = None  # actuator saturation |f_i| <= f_max [N]
+    rate_limit: float | None = None  # max |df_i/dt| [N/s]; None = unlimited
+    noise: float = 0.0  # std dev of the boot-time attachment measurement, per axis [m]
+    seed: int = 0
+    index: int = 0  # this agent's noise stream: (seed, index)
+    watchdog_timeout: float = 0.05  # [s] of the driving clock without fresh plant state
+    controller: str = "decentralized"  # or "centralized": apply the coordinator's command
+
+    def __post_init__(self) -> None:
+        r = as_vector(self.r_i, 2, "r_i")
+        object.__setattr__(self, "r_i", (float(r[0]), float(r[1])))
+        if not (np.isfinite(self.rate) and self.rate > 0):
+            raise ValueError(f"rate must be a positive number of Hz, got {self.rate!r}")
+        if self.f_max is not None and not (np.isfinite(self.f_max) and self.f_max > 0):
+            raise ValueError(f"f_max must be a positive force, got {self.f_max!r}")
+        if self.rate_limit is not None and not (self.rate_limit > 0):
+            raise ValueError(f"rate_limit must be a positive N/s, got {self.rate_limit!r}")
+        if not (np.isfinite(self.watchdog_timeout) and self.watchdog_timeout > 0):
+            raise ValueError(f"watchdog_timeout must be > 0 s, got {self.watchdog_timeout!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rate
+
+
+@dataclass(frozen=True)
+class PlantSample:
+    """The latest plant state the agent has, stamped on the agent's own clock on arrival."""
+
+    seq: int
+    e: np.ndarray  # (3,) object-frame error
+    e_dot: np.ndarray  # (3,)
+    received_at: float  # driving clock [s]
+
+
+@dataclass(frozen=True)
+class Command:
+    """Centralized mode: the coordinator's force command for this agent."""
+
+    seq: int
+    f: np.ndarray  # (2,)
+    received_at: float
+
+
+@dataclass(frozen=True)
+class Inputs:
+    state: PlantSample | None = None
+    command: Command | None = None
+
+
+@dataclass(frozen=True)
+class Outputs:
+    f: np.ndarray  # (2,) force to apply, object frame [N], after the actuator model
+    seq: int  # plant state seq the force was computed from (-1: none, e.g. failsafe)
+    phase: Phase
+    saturated: bool
+
+
+class Actuator:
+    """Saturating motors: |f| <= f_max (norm clip, direction kept) and an optional rate limit."""
+
+    def __init__(self, f_max: float | None, rate_limit: float | None) -> None:
+        self.f_max = f_max
+        self.rate_limit = rate_limit
+        self.f = np.zeros(2)
+        self._last_time: float | None = None
+
+    def apply(self, now: float, f_cmd: np.ndarray) -> tuple[np.ndarray, bool]:
+        f = saturate(f_cmd, self.f_max)
+        saturated = bool(np.any(f != f_cmd))
+        if self.rate_limit is not None and self._last_time is not None:
+            max_step = self.rate_limit * max(0.0, now - self._last_time)
+            delta = f - self.f
+            norm = float(np.hypot(delta[0], delta[1]))
+            if norm > max_step:
+                f = self.f + delta * (max_step / norm)
+                saturated = True
+        self._last_time = now
+        self.f = f
+        return f, saturated
+
+
+@dataclass
+class Counters:
+    ticks: int = 0
+    running_ticks: int = 0
+    failsafe_ticks: int = 0
+    saturated_ticks: int = 0
+    failsafe_entries: int = 0
+
+
+class Firmware:
+    """The agent's control firmware; see the module docstring for its lifecycle."""
+
+    def __init__(self, config: AgentConfig) -> None:
+        self.config = config
+        self.phase = Phase.BOOT
+        self.r_hat: np.ndarray | None = None
+        self.K_i: np.ndarray | None = None
+        self.actuator = Actuator(config.f_max, config.rate_limit)
+        self.counters = Counters()
+
+    def calibrate(self) -> np.ndarray:
+        """Boot-time calibration: measure r_hat_i (with sensor noise) and compute K_i once.
+
+        Raises DegenerateFormationError (a ValueError) if the measured point is unusable, e.g.
+        at the centre of mass: the firmware refuses to start rather than command huge forces.
+        """
+        if self.phase is not Phase.BOOT:
+            raise RuntimeError(f"calibrate() in phase {self.phase.value}; only at boot")
+        c = self.config
+        self.r_hat = measured_attachment(c.r_i, c.noise, c.seed, c.index)
+        if c.controller == "decentralized":
+            self.K_i = local_gain(self.r_hat)  # rows 1-2 of J_i+ (eq. 14/16), computed once
+        self.phase = Phase.WAITING
+        return self.r_hat
+
+    def step(self, now: float, inputs: Inputs) -> Outputs:
+        """One control tick at time `now` of the driving clock."""
+        if self.phase is Phase.BOOT:
+            raise RuntimeError("step() before calibrate()")
+        self.counters.ticks += 1
+        if self.phase is Phase.SHUTDOWN:
+            return Outputs(self.actuator.f * 0.0, -1, self.phase, False)
+        f_cmd, seq = self._command(now, inputs)
+        if f_cmd is None:
+            if self.phase is Phase.RUNNING:
+                self.phase = Phase.FAILSAFE
+                self.counters.failsafe_entries += 1
+            if self.phase is Phase.FAILSAFE:
+                self.counters.failsafe_ticks += 1
+            f_cmd, seq = np.zeros(2), -1
+        else:
+            self.phase = Phase.RUNNING
+            self.counters.running_ticks += 1
+        f, saturated = self.actuator.apply(now, f_cmd)
+        if saturated:
+            self.counters.saturated_ticks += 1
+        return Outputs(f, seq, self.phase, saturated)
+
+    def _command(self, now: float, inputs: Inputs) -> tuple[np.ndarray | None, int]:
+        """The commanded force from fresh inputs, or (None, -1) if the watchdog has expired."""
+        timeout = self.config.watchdog_timeout
+        state = inputs.state
+        if self.config.controller == "centralized":
+            cmd = inputs.command
+            if cmd is None or now - cmd.received_at > timeout:
+                return None, -1
+            return np.asarray(cmd.f, dtype=float), cmd.seq
+        if state is None or now - state.received_at > timeout:
+            return None, -1
+        assert self.K_i is not None
+        f = decentralized_force(self.K_i, phi(state.e, state.e_dot, self.config.gains))
+        return f, state.seq
+
+    def shutdown(self, now: float) -> Outputs:
+        """Enter SHUTDOWN and return the zero force to publish last."""
+        self.phase = Phase.SHUTDOWN
+        self.actuator.f = np.zeros(2)
+        self.actuator._last_time = now
+        return Outputs(np.zeros(2), -1, self.phase, False)

@@ -1,0 +1,416 @@
+"""The agent process: one robot's firmware on its own clock, talking only to the plant.
+
+`eciton agent ...` (or `python -m agent_fw ...`) runs this. Boot calibrates (refusing to start
+on a degenerate attachment point), then the firmware steps at its own fixed rate on the
+monotonic clock (real time) or once per plant tick (lockstep), and publishes its force. It
+subscribes to the plant's state and events only, never to another agent. SIGTERM / SIGINT, or
+the plant's end-of-run event, shut it down: a last zero force, its liveliness token withdrawn,
+the session closed within a bounded time, and its counters printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent_fw.clock import FixedRateLoop, LoopStats
+from agent_fw.control_law import DegenerateFormationError, Gains
+from agent_fw.firmware import (
+    CONTROLLERS,
+    AgentConfig,
+    Command,
+    Firmware,
+    Inputs,
+    Outputs,
+    Phase,
+    PlantSample,
+)
+from bus.keys import RunKeys, validate_agent_id
+from bus.messages import (
+    AgentAttachment,
+    AgentForce,
+    AgentTelemetry,
+    ForceCommand,
+    PlantEvent,
+    PlantState,
+)
+from bus.session import Bus, BusConfig
+
+logger = logging.getLogger(__name__)
+
+CLOCKS = ("realtime", "lockstep")
+TELEMETRY_PERIOD = 1.0  # [s] of wall time
+EXIT_DEGENERATE = 3
+
+
+@dataclass
+class _Mailbox:
+    """What the Zenoh callbacks hand to the control loop (latest values only)."""
+
+    lock: threading.Lock
+    new_state: threading.Event
+    state: PlantState | None = None
+    state_received: float = 0.0
+    command: ForceCommand | None = None
+    command_received: float = 0.0
+
+
+class AgentProcess:
+    """Wires one Firmware to the bus and a clock. Holds no process-global state itself."""
+
+    def __init__(self, config: AgentConfig, run: str, bus_config: BusConfig, clock: str) -> None:
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.config = config
+        self.keys = RunKeys(run)
+        self.bus_config = bus_config
+        self.clock = clock
+        self.firmware = Firmware(config)
+        self.stop = threading.Event()
+        self.stop_reason = ""
+        self.mail = _Mailbox(threading.Lock(), threading.Event())
+        self.loop_stats = LoopStats(config.period)
+        self.last_seq = -1
+        self.published = 0
+        self._next_telemetry = 0.0
+        self._parent = os.getppid()
+        self.exit_with_parent = False
+
+    # --- callbacks (Zenoh threads: store and signal only) -------------------------------
+    def _on_state(self, _key: str, msg: PlantState) -> None:
+        now = time.monotonic()
+        with self.mail.lock:
+            self.mail.state, self.mail.state_received = msg, now
+        self.mail.new_state.set()
+
+    def _on_command(self, _key: str, msg: ForceCommand) -> None:
+        now = time.monotonic()
+        with self.mail.lock:
+            self.mail.command, self.mail.command_received = msg, now
+
+    def _on_event(self, _key: str, msg: PlantEvent) -> None:
+        if msg.kind == "end":
+            self.request_stop(f"plant ended the run ({msg.detail or 'end'})")
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop.is_set():
+            self.stop_reason = reason
+            self.stop.set()
+
+    # --- one control tick ---------------------------------------------------------------
+    def _inputs(self, now: float, lockstep: bool) -> tuple[Inputs, float]:
+        with self.mail.lock:
+            state, t_state = self.mail.state, self.mail.state_received
+            cmd, t_cmd = self.mail.command, self.mail.command_received
+        sample = None
+        if state is not None:
+            # In lockstep the firmware's clock is sim time: the sample is as fresh as its tick.
+            received = state.t if lockstep else t_state
+            sample = PlantSample(state.seq, np.array(state.e), np.array(state.e_dot), received)
+        command = None
+        if cmd is not None:
+            received = state.t if (lockstep and state is not None) else t_cmd
+            command = Command(cmd.seq, np.array(cmd.f), received)
+        return Inputs(sample, command), t_state
+
+    def _publish(self, out: Outputs, t_state: float) -> None:
+        seq = out.seq if out.seq >= 0 else self.last_seq
+        if seq < 0:
+            return  # nothing heard from the plant yet: nothing to answer
+        self.last_seq = max(self.last_seq, seq)
+        now = time.monotonic()
+        self.force_pub.put(
+            AgentForce(
+                agent_id=self.config.agent_id,
+                seq=int(seq),
+                f=(float(out.f[0]), float(out.f[1])),
+                r=self.config.r_i,
+                t_agent=now,
+                dwell=max(0.0, now - t_state) if out.seq >= 0 else 0.0,
+            )
+        )
+        self.published += 1
+
+    def tick(self, now: float) -> None:
+        inputs, t_state = self._inputs(now, lockstep=False)
+        out = self.firmware.step(now, inputs)
+        if out.phase is not Phase.WAITING:
+            self._publish(out, t_state)
+        self._housekeeping()
+
+    def _housekeeping(self) -> None:
+        wall = time.monotonic()
+        if wall >= self._next_telemetry:
+            self._next_telemetry = wall + TELEMETRY_PERIOD
+            self.publish_telemetry()
+            if self.exit_with_parent and os.getppid() != self._parent:
+                self.request_stop("parent process exited")
+
+    def publish_telemetry(self) -> None:
+        c, rep = self.firmware.counters, self.loop_stats.report()
+        r_hat = self.firmware.r_hat if self.firmware.r_hat is not None else np.zeros(2)
+        self.telemetry_pub.put(
+            AgentTelemetry(
+                agent_id=self.config.agent_id,
+                phase=self.firmware.phase.value,
+                ticks=c.ticks,
+                overruns=rep.overruns,
+                failsafe_ticks=c.failsafe_ticks,
+                saturated_ticks=c.saturated_ticks,
+                loop_time_p50_us=rep.loop_time_p50_us,
+                loop_time_max_us=rep.loop_time_max_us,
+                jitter_p99_us=rep.jitter_p99_us,
+                r_hat=(float(r_hat[0]), float(r_hat[1])),
+            )
+        )
+
+    # --- drivers ------------------------------------------------------------------------
+    def _run_realtime(self) -> None:
+        loop = FixedRateLoop(self.config.rate)
+        self.loop_stats = loop.stats
+        loop.run(self.tick, self.stop)
+
+    def _run_lockstep(self) -> None:
+        """Step once per plant tick, on that tick's data; the clock is the plant's sim time."""
+        period = self.config.period
+        next_deadline = 0.0
+        held: Outputs | None = None
+        last_done = -1
+        while not self.stop.is_set():
+            if not self.mail.new_state.wait(0.2):
+                self._housekeeping()
+                continue
+            self.mail.new_state.clear()
+            with self.mail.lock:
+                state = self.mail.state
+            if state is None or state.seq <= last_done:
+                continue
+            started = time.monotonic()
+            now = state.t
+            if held is None or now >= next_deadline - 1e-9:
+                inputs, _ = self._inputs(now, lockstep=True)
+                held = self.firmware.step(now, inputs)
+                next_deadline = now + period
+            t_state = started
+            self._publish(Outputs(held.f, state.seq, held.phase, held.saturated), t_state)
+            last_done = state.seq
+            self.loop_stats.record(started, started, time.monotonic())
+            self._housekeeping()
+
+    def run(self) -> int:
+        """Boot, run until stopped, shut down. Returns the process exit code."""
+        try:
+            r_hat = self.firmware.calibrate()
+        except DegenerateFormationError as exc:
+            print(f"agent {self.config.agent_id}: refusing to start: {exc}", file=sys.stderr)
+            return EXIT_DEGENERATE
+        logger.info("agent %s calibrated: r_hat = %s", self.config.agent_id, r_hat.tolist())
+        with Bus(self.bus_config) as bus:
+            self.force_pub = bus.publisher(self.keys.force(self.config.agent_id))
+            self.telemetry_pub = bus.publisher(self.keys.telemetry(self.config.agent_id))
+            bus.subscribe(self.keys.state, PlantState, self._on_state)
+            bus.subscribe(self.keys.events, PlantEvent, self._on_event)
+            if self.config.controller == "centralized":
+                bus.subscribe(
+                    self.keys.command(self.config.agent_id), ForceCommand, self._on_command
+                )
+                bus.declare_token(self.keys.alive(self.config.agent_id))
+                bus.put(
+                    self.keys.attachment(self.config.agent_id),
+                    AgentAttachment(self.config.agent_id, (float(r_hat[0]), float(r_hat[1]))),
+                )
+            else:
+                bus.declare_token(self.keys.alive(self.config.agent_id))
+            try:
+                if self.clock == "realtime":
+                    self._run_realtime()
+                else:
+                    self._run_lockstep()
+            finally:
+                out = self.firmware.shutdown(time.monotonic())
+                try:
+                    self._publish(out, time.monotonic())
+                    self.publish_telemetry()
+                except Exception:  # the bus may already be gone; shutting down regardless
+                    logger.debug("final publish failed", exc_info=True)
+            closed = bus.close(timeout=2.0)
+        self.print_status(closed)
+        return 0
+
+    def print_status(self, closed: bool) -> None:
+        c, rep = self.firmware.counters, self.loop_stats.report()
+        status = {
+            "agent_id": self.config.agent_id,
+            "stop_reason": self.stop_reason,
+            "ticks": c.ticks,
+            "running_ticks": c.running_ticks,
+            "failsafe_ticks": c.failsafe_ticks,
+            "failsafe_entries": c.failsafe_entries,
+            "saturated_ticks": c.saturated_ticks,
+            "forces_published": self.published,
+            "session_closed": closed,
+            **rep.as_dict(),
+        }
+        print(json.dumps(status), flush=True)
+
+
+# --- command line ---------------------------------------------------------------------------
+
+
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(s) for s in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    return (x, y)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The agent's options (shared by `eciton agent` and `python -m agent_fw`)."""
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument(
+        "--angle",
+        type=float,
+        metavar="DEG",
+        help="mounting point on the rim at DEG from the object's x axis",
+    )
+    where.add_argument(
+        "--r", type=_pair, metavar="X,Y", help="mounting point in the object frame [m]"
+    )
+    p.add_argument("--run", required=True, help="name of the run to join")
+    p.add_argument(
+        "--id", dest="agent_id", default=None, help="agent id, [A-Za-z0-9_-] (default: agent-<pid>)"
+    )
+    p.add_argument("--radius", type=float, default=0.2, help="object radius for --angle [m]")
+    p.add_argument("--rate", type=float, default=100.0, help="control loop rate [Hz] (100)")
+    p.add_argument("--fmax", type=float, default=None, help="actuator saturation [N]")
+    p.add_argument("--rate-limit", type=float, default=None, help="force slew limit [N/s]")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="std dev of the boot-time attachment measurement [m] (0)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (0)")
+    p.add_argument("--index", type=int, default=0, help="noise stream index (0)")
+    p.add_argument(
+        "--watchdog",
+        type=float,
+        default=None,
+        help="failsafe after this long without fresh plant state [s] (default: 5 control periods)",
+    )
+    p.add_argument("--kp", type=float, default=Gains().K_p, help="K_p (10)")
+    p.add_argument("--kd", type=float, default=Gains().K_d, help="K_d (5)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="decentralized")
+    p.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="realtime",
+        help="realtime: own fixed-rate loop; lockstep: one step per plant tick",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the plant, e.g. tcp/127.0.0.1:7447 (default: read "
+        "from RUNS_DIR/RUN/run.json)",
+    )
+    p.add_argument(
+        "--mode", choices=("client", "peer"), default="client", help="Zenoh session mode (client)"
+    )
+    p.add_argument("--runs-dir", default="runs", help="where `eciton run` writes runs (./runs)")
+    p.add_argument(
+        "--lease-ms",
+        type=int,
+        default=1000,
+        help="Zenoh link lease: how fast a frozen agent is noticed [ms] (1000)",
+    )
+    p.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=20.0,
+        metavar="S",
+        help="keep trying to reach the plant this long at boot [s] (20)",
+    )
+    p.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="shut down if the launching process dies (used by `eciton run`)",
+    )
+
+
+def connect_endpoints(args: argparse.Namespace) -> tuple[str, ...]:
+    if args.connect:
+        return tuple(args.connect)
+    run_file = Path(args.runs_dir) / args.run / "run.json"
+    if not run_file.exists():
+        raise ValueError(
+            f"no --connect endpoint given and {run_file} does not exist: is run {args.run!r} "
+            f"live? (start one with `eciton run`, or pass --connect tcp/HOST:PORT)"
+        )
+    info = json.loads(run_file.read_text())
+    return tuple(info["connect"])
+
+
+def config_from_args(args: argparse.Namespace) -> AgentConfig:
+    agent_id = validate_agent_id(args.agent_id or f"agent-{os.getpid()}")
+    if args.r is not None:
+        r_i = args.r
+    else:
+        a = np.deg2rad(args.angle)
+        r_i = (args.radius * float(np.cos(a)), args.radius * float(np.sin(a)))
+    watchdog = args.watchdog if args.watchdog is not None else 5.0 / args.rate
+    return AgentConfig(
+        agent_id=agent_id,
+        r_i=r_i,
+        rate=args.rate,
+        gains=Gains(K_p=args.kp, K_d=args.kd),
+        f_max=args.fmax,
+        rate_limit=args.rate_limit,
+        noise=args.noise,
+        seed=args.seed,
+        index=args.index,
+        watchdog_timeout=watchdog,
+        controller=args.controller,
+    )
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    try:
+        config = config_from_args(args)
+        bus_config = BusConfig(
+            mode=args.mode,
+            connect=connect_endpoints(args),
+            lease_ms=args.lease_ms,
+            connect_timeout_ms=int(args.connect_timeout * 1000),
+        )
+    except ValueError as exc:
+        print(f"eciton agent: error: {exc}", file=sys.stderr)
+        return 2
+    agent = AgentProcess(config, args.run, bus_config, args.clock)
+    agent.exit_with_parent = args.exit_with_parent
+
+    def on_signal(signum: int, _frame: object) -> None:
+        agent.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    return agent.run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agent_fw", description=__doc__)
+    add_arguments(parser)
+    logging.basicConfig(level=logging.WARNING)
+    return run_from_args(parser.parse_args(argv))

@@ -1,0 +1,428 @@
+"""Start a run: the plant and N agent processes, watched over the bus, always cleaned up.
+
+Children are separate OS processes started with subprocess (a fresh interpreter each: nothing is
+forked from a process that holds a Zenoh session). The plant leads a new process group and every
+agent joins it, so each child is tracked by PID and the whole run by its group. Whatever happens
+(success, an exception, Ctrl-C), `Launcher.close()` asks each child to stop (SIGTERM), waits a
+bounded time, SIGKILLs what is left and reaps everything.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.keys import RunKeys
+from bus.messages import PlantEvent, PlantState
+from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
+
+logger = logging.getLogger(__name__)
+
+PLANT_READY_TIMEOUT = 20.0  # [s] for the plant's session to come up
+STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    agent_id: str
+    r_i: tuple[float, float]
+    index: int  # noise stream
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Fault schedule entry: SIGKILL (or SIGSTOP) an agent when the plant's sim time passes t."""
+
+    t: float
+    agent_id: str
+    signal: int = signal.SIGKILL
+
+
+@dataclass(frozen=True)
+class Join:
+    """Start an extra agent when sim time passes t."""
+
+    t: float
+    agent: AgentSpec
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    run: str
+    agents: tuple[AgentSpec, ...]
+    out_dir: Path
+    rate: float = 100.0  # agents' control rate and the plant's tick rate [Hz]
+    clock: str = "realtime"
+    controller: str = "decentralized"
+    f_max: float | None = None
+    rate_limit: float | None = None
+    noise: float = 0.0
+    seed: int = 0
+    kp: float = 10.0
+    kd: float = 5.0
+    target: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    mass: float = 1.0
+    inertia: float = 1.0
+    radius: float = 0.2
+    duration: float = 60.0
+    settle_hold: float = 1.0
+    end_on_settle: bool = True
+    stale_timeout: float | None = None
+    barrier_timeout: float = 1.0
+    watchdog: float | None = None
+    faults: tuple[Fault, ...] = ()
+    joins: tuple[Join, ...] = ()
+    extra_plant_args: tuple[str, ...] = field(default=())
+
+    @property
+    def run_dir(self) -> Path:
+        return self.out_dir / self.run
+
+    @property
+    def record_path(self) -> Path:
+        return self.run_dir / "run.mcap"
+
+    def scenario(self) -> dict[str, Any]:
+        return {
+            "run": self.run,
+            "agents": [
+                {"agent_id": a.agent_id, "r": list(a.r_i), "index": a.index} for a in self.agents
+            ],
+            "rate": self.rate,
+            "clock": self.clock,
+            "controller": self.controller,
+            "f_max": self.f_max,
+            "noise": self.noise,
+            "seed": self.seed,
+            "gains": {"K_p": self.kp, "K_d": self.kd},
+            "target": list(self.target),
+            "object": {"m": self.mass, "I": self.inertia, "R": self.radius},
+            "duration": self.duration,
+            "faults": [{"t": f.t, "agent_id": f.agent_id, "signal": f.signal} for f in self.faults],
+            "joins": [
+                {"t": j.t, "agent_id": j.agent.agent_id, "r": list(j.agent.r_i)} for j in self.joins
+            ],
+        }
+
+
+def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:
+    out = []
+    for i, a in enumerate(angles_deg):
+        rad = np.deg2rad(a)
+        out.append(
+            AgentSpec(f"a{i}", (radius * float(np.cos(rad)), radius * float(np.sin(rad))), i)
+        )
+    return tuple(out)
+
+
+class Monitor:
+    """The launcher's own bus client: live progress from the plant's state and events."""
+
+    def __init__(self, keys: RunKeys, endpoint: str) -> None:
+        self.keys = keys
+        self.lock = threading.Lock()
+        self.t = 0.0
+        self.error_norm = float("nan")
+        self.agents_alive: set[str] = set()
+        self.events: list[PlantEvent] = []
+        self.plant_up = threading.Event()
+        self.ended = threading.Event()
+        self.bus = Bus(
+            BusConfig(
+                mode="client",
+                connect=(endpoint,),
+                connect_timeout_ms=int(PLANT_READY_TIMEOUT * 1000),
+            )
+        )
+        self.bus.subscribe(keys.state, PlantState, self._on_state)
+        self.bus.subscribe(keys.events, PlantEvent, self._on_event)
+        self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
+        self.bus.watch_liveliness(keys.all_alive, self._on_agent)
+
+    def _on_state(self, _key: str, msg: PlantState) -> None:
+        with self.lock:
+            self.t = msg.t
+            self.error_norm = float(np.linalg.norm(msg.e))
+
+    def _on_event(self, _key: str, msg: PlantEvent) -> None:
+        with self.lock:
+            self.events.append(msg)
+        if msg.kind == "end":
+            self.ended.set()
+
+    def _on_plant(self, _key: str, alive: bool) -> None:
+        if alive:
+            self.plant_up.set()
+
+    def _on_agent(self, key: str, alive: bool) -> None:
+        try:
+            agent_id = self.keys.agent_id_from_key(key)
+        except ValueError:
+            return
+        with self.lock:
+            (self.agents_alive.add if alive else self.agents_alive.discard)(agent_id)
+
+    def snapshot(self) -> tuple[float, float, int]:
+        with self.lock:
+            return self.t, self.error_norm, len(self.agents_alive)
+
+    def close(self) -> None:
+        self.bus.close(timeout=2.0)
+
+
+class Launcher:
+    """Owns every process of one run. Use as a context manager."""
+
+    def __init__(self, spec: RunSpec, python: str = sys.executable) -> None:
+        self.spec = spec
+        self.python = python
+        self.keys = RunKeys(spec.run)
+        self.port = free_loopback_port()
+        self.endpoint = loopback_endpoint(self.port)
+        self.plant: subprocess.Popen | None = None
+        self.agents: dict[str, subprocess.Popen] = {}
+        self.monitor: Monitor | None = None
+        self.launched_at = 0.0
+        self.failed: dict[str, int] = {}  # agents that exited with an error on their own
+        self._logs: list[Any] = []
+
+    # --- starting -------------------------------------------------------------------------
+    def __enter__(self) -> Launcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _log_file(self, name: str):
+        f = open(self.spec.run_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in close()
+        self._logs.append(f)
+        return f
+
+    def start(self) -> None:
+        spec = self.spec
+        spec.run_dir.mkdir(parents=True, exist_ok=True)
+        (spec.run_dir / "run.json").write_text(
+            json.dumps({"run": spec.run, "connect": [self.endpoint], "pid": os.getpid()})
+        )
+        self.launched_at = time.monotonic()
+        self.start_plant()
+        self.monitor = Monitor(self.keys, self.endpoint)
+        if not self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT):
+            raise RuntimeError(
+                f"the plant did not come up within {PLANT_READY_TIMEOUT:g} s; see "
+                f"{spec.run_dir / 'plant.log'}"
+            )
+        for agent in spec.agents:
+            self.start_agent(agent)
+
+    def _await(self, event: threading.Event, timeout: float) -> bool:
+        """Wait for event, failing early if the plant process has died."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if event.wait(0.05):
+                return True
+            if self.plant is not None and self.plant.poll() is not None:
+                return event.is_set()
+        return event.is_set()
+
+    def plant_command(self) -> list[str]:
+        s = self.spec
+        cmd = [
+            self.python, "-m", "plant",
+            "--run", s.run,
+            "--listen", self.endpoint,
+            "--record", str(s.record_path),
+            "--summary-out", str(s.run_dir / "summary.json"),
+            "--clock", s.clock,
+            "--agents", str(len(s.agents)),
+            "--rate", repr(s.rate),
+            "--duration", repr(s.duration),
+            "--settle-hold", repr(s.settle_hold),
+            "--barrier-timeout", repr(s.barrier_timeout),
+            "--target", ",".join(repr(v) for v in s.target),
+            "--mass", repr(s.mass), "--inertia", repr(s.inertia), "--radius", repr(s.radius),
+            "--scenario-json", json.dumps(s.scenario()),
+        ]  # fmt: skip
+        if s.stale_timeout is not None:
+            cmd += ["--stale-timeout", repr(s.stale_timeout)]
+        if not s.end_on_settle:
+            cmd.append("--no-end-on-settle")
+        return cmd + list(s.extra_plant_args)
+
+    def agent_command(self, agent: AgentSpec) -> list[str]:
+        s = self.spec
+        cmd = [
+            self.python, "-m", "agent_fw",
+            "--run", s.run,
+            "--id", agent.agent_id,
+            f"--r={agent.r_i[0]!r},{agent.r_i[1]!r}",  # '=': a leading minus is no option
+            "--index", str(agent.index),
+            "--rate", repr(s.rate),
+            "--noise", repr(s.noise), "--seed", str(s.seed),
+            "--kp", repr(s.kp), "--kd", repr(s.kd),
+            "--controller", s.controller,
+            "--clock", s.clock,
+            "--connect", self.endpoint,
+            "--exit-with-parent",
+        ]  # fmt: skip
+        if s.f_max is not None:
+            cmd += ["--fmax", repr(s.f_max)]
+        if s.rate_limit is not None:
+            cmd += ["--rate-limit", repr(s.rate_limit)]
+        if s.watchdog is not None:
+            cmd += ["--watchdog", repr(s.watchdog)]
+        return cmd
+
+    def start_plant(self) -> None:
+        self.plant = subprocess.Popen(
+            self.plant_command(),
+            stdout=self._log_file("plant"),
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            process_group=0,  # a new group, led by the plant; agents join it
+        )
+
+    def start_agent(self, agent: AgentSpec) -> subprocess.Popen:
+        if agent.agent_id in self.agents and self.agents[agent.agent_id].poll() is None:
+            raise ValueError(f"agent {agent.agent_id} is already running")
+        assert self.plant is not None
+        proc = subprocess.Popen(
+            self.agent_command(agent),
+            stdout=self._log_file(f"agent-{agent.agent_id}"),
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            process_group=self.plant.pid,
+        )
+        self.agents[agent.agent_id] = proc
+        return proc
+
+    def signal_agent(self, agent_id: str, sig: int) -> None:
+        proc = self.agents[agent_id]
+        if proc.poll() is None:
+            proc.send_signal(sig)
+
+    # --- waiting --------------------------------------------------------------------------
+    def wait(self, progress: bool = False, timeout: float | None = None) -> dict[str, Any]:
+        """Run the fault/join schedule and wait for the plant to end; returns its summary."""
+        assert self.plant is not None and self.monitor is not None
+        spec = self.spec
+        faults = sorted(spec.faults, key=lambda f: f.t)
+        joins = sorted(spec.joins, key=lambda j: j.t)
+        limit = timeout if timeout is not None else spec.duration * 20 + 60
+        deadline = time.monotonic() + limit
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(
+                disable=None,  # no bar when stderr is not a terminal
+                mininterval=0.25,
+                total=round(spec.duration, 2),
+                unit="sim s",
+                file=sys.stderr,
+                bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} sim s [{elapsed}] {postfix}",
+            )
+        try:
+            while self.plant.poll() is None:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"the run did not end within {limit:.0f} s")
+                t, err, alive = self.monitor.snapshot()
+                while faults and t >= faults[0].t:
+                    f = faults.pop(0)
+                    logger.info("fault: signal %d to %s at t=%.2f", f.signal, f.agent_id, t)
+                    self.signal_agent(f.agent_id, f.signal)
+                while joins and t >= joins[0].t:
+                    self.start_agent(joins.pop(0).agent)
+                self._check_agents(killed={f.agent_id for f in spec.faults if f not in faults})
+                if bar is not None:
+                    bar.n = round(min(t, spec.duration), 2)
+                    bar.set_postfix_str(f"||e||={err:.4f} agents={alive}", refresh=False)
+                    bar.refresh()
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.plant.wait(timeout=0.1)
+        finally:
+            if bar is not None:
+                bar.close()
+        summary_file = spec.run_dir / "summary.json"
+        if self.plant.returncode != 0 or not summary_file.exists():
+            raise RuntimeError(
+                f"the plant exited with code {self.plant.returncode}; see "
+                f"{spec.run_dir / 'plant.log'}"
+            )
+        summary = json.loads(summary_file.read_text())
+        mono = summary.get("all_forces_monotonic")
+        summary["cold_start_s"] = None if mono is None else mono - self.launched_at
+        summary["record"] = str(spec.record_path)
+        summary["agents_failed"] = dict(self.failed)
+        return summary
+
+    def _check_agents(self, killed: set[str]) -> None:
+        """Report (once) every agent that exited on its own with an error."""
+        for agent_id, proc in self.agents.items():
+            code = proc.poll()
+            if code not in (None, 0) and agent_id not in killed and agent_id not in self.failed:
+                self.failed[agent_id] = code
+                log = self.spec.run_dir / f"agent-{agent_id}.log"
+                tail = log.read_text(errors="replace").strip().splitlines()[-1:] or [""]
+                logger.warning("agent %s exited with code %s: %s", agent_id, code, tail[0])
+                print(
+                    f"warning: agent {agent_id} exited with code {code}: {tail[0]} (log: {log})",
+                    file=sys.stderr,
+                )
+
+    # --- stopping -------------------------------------------------------------------------
+    def children(self) -> list[subprocess.Popen]:
+        procs = list(self.agents.values())
+        if self.plant is not None:
+            procs.append(self.plant)
+        return procs
+
+    def close(self) -> dict[str, int | None]:
+        """Stop every child (agents first, then the plant), bounded; returns exit codes."""
+        if self.monitor is not None:
+            self.monitor.close()
+            self.monitor = None
+        # Agents usually exit on the plant's end event; give them a moment, then insist.
+        deadline = time.monotonic() + STOP_GRACE
+        for proc in self.agents.values():
+            _wait(proc, max(0.0, deadline - time.monotonic()))
+        for proc in self.children():
+            if proc.poll() is None:
+                proc.terminate()
+        deadline = time.monotonic() + STOP_GRACE
+        for proc in self.children():
+            if not _wait(proc, max(0.0, deadline - time.monotonic())):
+                logger.warning("pid %d ignored SIGTERM; killing it", proc.pid)
+                proc.kill()
+                _wait(proc, 2.0)
+        if self.plant is not None and any(p.returncode is None for p in self.children()):
+            # a child that survived SIGKILL's reaping: take the whole group down
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.plant.pid, signal.SIGKILL)
+        for f in self._logs:
+            f.close()
+        self._logs.clear()
+        codes = {name: p.returncode for name, p in self.agents.items()}
+        if self.plant is not None:
+            codes["plant"] = self.plant.returncode
+        return codes
+
+
+def _wait(proc: subprocess.Popen, timeout: float) -> bool:
+    try:
+        proc.wait(timeout=timeout)
+        return True
+    except subprocess.TimeoutExpired:
+        return False

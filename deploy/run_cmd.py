@@ -1,0 +1,232 @@
+"""`eciton run`: the plant and N agent processes over Zenoh, with live progress and a summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from deploy import scenario_args
+from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a swarm: the plant and one process per agent, over Zenoh",
+        description=(
+            "Start the plant and one firmware process per agent, each on its own clock, "
+            "meeting only through the object. Shows live progress, prints a summary, writes "
+            "an MCAP record and a plot to OUT/RUN/, and leaves no process behind. With no "
+            "formation option it runs the paper's Fig. 3 formation (0, 90, 100, 220 deg)."
+        ),
+    )
+    form = p.add_mutually_exclusive_group()
+    form.add_argument("--agents", type=int, metavar="N", help="N agents evenly spaced on the rim")
+    form.add_argument(
+        "--angles",
+        type=scenario_args.float_list,
+        metavar="A,B,...",
+        help="agent angles on the rim [deg]",
+    )
+    form.add_argument(
+        "--random", type=int, metavar="N", help="N agents at uniformly random angles (see --seed)"
+    )
+    p.add_argument(
+        "--rate",
+        type=scenario_args.positive_float,
+        default=100.0,
+        metavar="HZ",
+        help="control rate of every agent and tick rate of the plant (100)",
+    )
+    p.add_argument(
+        "--clock",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="realtime (default): every agent on its own wall clock; lockstep: "
+        "the plant waits for every agent each tick, deterministic",
+    )
+    p.add_argument(
+        "--duration",
+        type=scenario_args.positive_float,
+        default=30.0,
+        metavar="S",
+        help="end after S sim seconds at the latest (30); a run also ends 1 s after it settles",
+    )
+    p.add_argument(
+        "--no-end-on-settle", action="store_true", help="run the whole duration even after settling"
+    )
+    p.add_argument(
+        "--rate-limit",
+        type=scenario_args.positive_float,
+        default=None,
+        metavar="N_PER_S",
+        help="actuator slew-rate limit [N/s]",
+    )
+    p.add_argument(
+        "--kill",
+        action="append",
+        default=[],
+        metavar="ID@T",
+        help="fault injection: SIGKILL agent ID (a0, a1, ...) at sim time T",
+    )
+    p.add_argument(
+        "--join",
+        action="append",
+        default=[],
+        metavar="DEG@T",
+        help="start an extra agent at DEG on the rim at sim time T",
+    )
+    p.add_argument(
+        "--run-name",
+        default=None,
+        metavar="NAME",
+        help="run name, also its Zenoh namespace (default: run-<time>)",
+    )
+    p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
+    p.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    scenario_args.add_object_args(p)
+    scenario_args.add_actuator_args(p)
+    p.set_defaults(func=run)
+
+
+def _at(text: str, what: str) -> tuple[str, float]:
+    name, sep, t = text.partition("@")
+    try:
+        if not sep:
+            raise ValueError
+        return name, float(t)
+    except ValueError:
+        raise ValueError(f"{what} must look like X@T, got {text!r}") from None
+
+
+def spec_from_args(args: argparse.Namespace) -> RunSpec:
+    R = args.radius
+    if args.agents is not None:
+        if args.agents < 1:
+            raise ValueError("--agents must be at least 1")
+        angles = list(np.arange(args.agents) * 360.0 / args.agents)
+    elif args.random is not None:
+        if args.random < 1:
+            raise ValueError("--random must be at least 1")
+        angles = list(np.random.default_rng(args.seed).uniform(0.0, 360.0, args.random))
+    else:
+        angles = list(args.angles or scenario_args.FIG3_ANGLES)
+    agents = rim_agents(angles, R)
+    ids = {a.agent_id for a in agents}
+    faults = []
+    for text in args.kill:
+        agent_id, t = _at(text, "--kill")
+        if agent_id not in ids:
+            raise ValueError(f"--kill names {agent_id!r}, but the agents are {sorted(ids)}")
+        faults.append(Fault(t, agent_id))
+    joins = []
+    for k, text in enumerate(args.join):
+        deg, t = _at(text, "--join")
+        a = np.deg2rad(float(deg))
+        joins.append(
+            Join(
+                t, AgentSpec(f"j{k}", (R * float(np.cos(a)), R * float(np.sin(a))), len(agents) + k)
+            )
+        )
+    return RunSpec(
+        run=args.run_name or time.strftime("run-%Y%m%d-%H%M%S"),
+        agents=agents,
+        out_dir=Path(args.out),
+        rate=args.rate,
+        clock=args.clock,
+        f_max=args.fmax,
+        rate_limit=args.rate_limit,
+        noise=args.noise,
+        seed=args.seed,
+        kp=args.kp,
+        kd=args.kd,
+        target=args.target,
+        mass=args.mass,
+        inertia=args.inertia,
+        radius=R,
+        duration=args.duration,
+        end_on_settle=not args.no_end_on_settle,
+        faults=tuple(faults),
+        joins=tuple(joins),
+    )
+
+
+def _fmt(v: object, unit: str = "", spec: str = ".3f") -> str:
+    return "n/a" if v is None else f"{v:{spec}}{unit}"
+
+
+def print_summary(s: dict) -> None:
+    print(
+        f"run {s['run']} ({s['clock']}): ended by {s['end_reason']} at "
+        f"t = {s['sim_time']:.2f} s after {s['wall_time']:.2f} s of wall time "
+        f"(x{_fmt(s.get('real_time_factor'), '', '.2f')} real time)"
+    )
+    print(
+        f"  settling time   : {_fmt(s['settling_time'], ' s')}   converged: {s['converged']}"
+        f"   final ||e|| = {s['final_error']:.3g}"
+    )
+    print(
+        f"  agents          : {len(s['agents_seen'])} seen, dropped: "
+        f"{', '.join(s['agents_dropped']) or 'none'}"
+    )
+    print(
+        f"  latency p50/p99 : {_fmt(s['latency_p50_ms'], ' ms', '.2f')} / "
+        f"{_fmt(s['latency_p99_ms'], ' ms', '.2f')} (plant -> agent -> plant, transport)"
+    )
+    print(
+        f"  control delay   : {_fmt(s['control_delay_p50_ms'], ' ms', '.2f')} / "
+        f"{_fmt(s['control_delay_p99_ms'], ' ms', '.2f')} (state published -> its force acts)"
+    )
+    share = s.get("fresh_tick_share")
+    print(
+        f"  fresh ticks     : {_fmt(None if share is None else 100 * share, ' %', '.1f')} "
+        f"(every live agent's force from state <= 2 ticks old)"
+    )
+    print(
+        f"  overruns        : {s['agent_overruns']} of {s['agent_ticks']} agent ticks; "
+        f"plant stalls: {s['plant_stalls']}; barrier timeouts: {s['barrier_timeouts']}"
+    )
+    print(f"  cold start      : {_fmt(s.get('cold_start_s'), ' s', '.2f')}")
+    rej = s.get("rejections") or {}
+    print(f"  rejected msgs   : {sum(rej.values())} {rej if rej else ''}")
+    print(
+        f"  record          : {s['record']}"
+        + (f"\n  plot            : {s['plot']}" if s.get("plot") else "")
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        spec = spec_from_args(args)
+    except ValueError as exc:
+        print(f"eciton run: error: {exc}", file=sys.stderr)
+        return 2
+    if not args.json:
+        print(
+            f"run {spec.run}: {len(spec.agents)} agents at {spec.rate:g} Hz ({spec.clock}); "
+            f"join it with: eciton agent --run {spec.run} --angle DEG --runs-dir {args.out}",
+            file=sys.stderr,
+        )
+    try:
+        with Launcher(spec) as launcher:
+            launcher.start()
+            summary = launcher.wait(progress=not args.json)
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"eciton run: error: {exc}", file=sys.stderr)
+        return 1
+    if not args.no_plot:
+        from plant.record_cli import plot
+
+        summary["plot"] = str(plot(spec.record_path))
+    (spec.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print_summary(summary)
+    return 0 if summary["converged"] or not spec.end_on_settle else 1

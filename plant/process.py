@@ -1,0 +1,469 @@
+"""The plant process: integrates the carried object, publishes its state, aggregates the forces.
+
+Real time: physics steps at a fixed rate on the monotonic clock (late wake-ups catch up, so sim
+time follows wall time), each agent's latest force held and applied at its true contact point;
+every tick period the state is published. A force older than the staleness timeout stops acting;
+presence comes from the agents' liveliness tokens.
+
+Lockstep: the plant publishes tick k and waits until every live agent has answered with a force
+tagged k, or until the per-tick wall-clock deadline; only answers tagged k act on tick k. An
+agent that dies or stalls is released by its liveliness withdrawal or by the deadline, recorded
+as an event, so the run never hangs.
+
+The run ends on settling (||e|| in the band for settle_hold) or at the duration; the plant then
+publishes an `end` event, on which agents shut down, and writes the summary into the record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.keys import RunKeys
+from bus.messages import AgentForce, AgentTelemetry, PlantEvent, PlantState
+from bus.session import Bus, BusConfig
+from plant.core import PlantConfig, PlantCore
+from plant.model import ObjectParams
+from plant.record import RunRecorder
+
+logger = logging.getLogger(__name__)
+
+CLOCKS = ("realtime", "lockstep")
+FRESH_TICKS = 2  # a force is fresh if computed from state at most this many ticks old
+MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its clock
+
+
+@dataclass(frozen=True)
+class PlantRunConfig:
+    run: str
+    bus: BusConfig
+    record_path: Path
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    clock: str = "realtime"
+    expected_agents: int = 0  # start the clock once this many agents are present
+    start_timeout: float = 30.0  # [s] wall; start anyway after this, recording who is missing
+    barrier_timeout: float = 1.0  # [s] wall per lockstep tick
+    scenario: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+
+
+def _percentiles_ms(values: list[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    a = np.asarray(values) * 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+class PlantProcess:
+    """One run of the plant: the bus callbacks feed it, one loop drives PlantCore."""
+
+    def __init__(self, config: PlantRunConfig) -> None:
+        self.config = config
+        self.keys = RunKeys(config.run)
+        self.core = PlantCore(config.plant)
+        self.stop = threading.Event()
+        self.stop_reason = ""
+        self.cond = threading.Condition()
+        # Shared with the Zenoh callbacks, guarded by self.cond:
+        self.live: set[str] = set()
+        self.inbox: dict[str, tuple[AgentForce, float]] = {}
+        self.presence: list[tuple[str, bool, float]] = []
+        self.telemetry: dict[str, AgentTelemetry] = {}
+        self.sent_at: dict[int, float] = {}
+        self.latency: list[float] = []  # plant -> agent -> plant, less the agent's dwell [s]
+        self.control_delay: list[float] = []  # state publication -> its force acting [s]
+        self.lockstep_seq = -1
+        # Main-loop only:
+        self.seen: dict[str, float] = {}  # agent -> sim time first seen
+        self.dropped: dict[str, str] = {}  # agent -> why, while it is gone
+        self.fresh_ticks = 0
+        self.counted_ticks = 0
+        self.all_in_wall: float | None = None  # monotonic time of the first tick with all N
+        self.barrier_timeouts = 0
+        self.stalls = 0
+
+    # --- Zenoh callbacks: store and signal --------------------------------------------------
+    def _on_force(self, _key: str, msg: AgentForce) -> None:
+        now = time.monotonic()
+        with self.cond:
+            self.inbox[msg.agent_id] = (msg, now)
+            sent = self.sent_at.get(msg.seq)
+            if sent is not None and msg.dwell > 0:
+                self.control_delay.append(now - sent)
+                self.latency.append(max(0.0, now - sent - msg.dwell))
+            if msg.seq == self.lockstep_seq:
+                self.cond.notify_all()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        try:
+            agent_id = self.keys.agent_id_from_key(key)
+        except ValueError:
+            return
+        with self.cond:
+            if alive:
+                self.live.add(agent_id)
+            else:
+                self.live.discard(agent_id)
+                self.inbox.pop(agent_id, None)
+            self.presence.append((agent_id, alive, time.monotonic()))
+            self.cond.notify_all()
+
+    def _on_telemetry(self, _key: str, msg: AgentTelemetry) -> None:
+        with self.cond:
+            self.telemetry[msg.agent_id] = msg
+
+    def request_stop(self, reason: str) -> None:
+        self.stop_reason = reason
+        self.stop.set()
+        with self.cond:
+            self.cond.notify_all()
+
+    # --- events ---------------------------------------------------------------------------
+    def _event(self, kind: str, agent_id: str = "", detail: str = "", **data: Any) -> None:
+        t = self.core.t
+        self.recorder.event(
+            {"t": t, "kind": kind, "agent_id": agent_id, "detail": detail, "data": data}
+        )
+        try:
+            self.events_pub.put(PlantEvent(kind, t, agent_id, detail, data))
+        except Exception:
+            logger.warning("could not publish %s event", kind, exc_info=True)
+
+    def _process_presence(self) -> None:
+        with self.cond:
+            changes, self.presence = self.presence, []
+        for agent_id, alive, _wall in changes:
+            if alive:
+                first = agent_id not in self.seen
+                self.seen.setdefault(agent_id, self.core.t)
+                self.dropped.pop(agent_id, None)
+                self._event("join", agent_id, "first join" if first else "rejoined")
+            else:
+                self.core.drop(agent_id)
+                self.dropped[agent_id] = "left"
+                self._event("leave", agent_id, "liveliness token withdrawn")
+
+    def _drain_forces(self, only_seq: int | None = None) -> None:
+        with self.cond:
+            items = list(self.inbox.items())
+            live = set(self.live)
+        for agent_id, (msg, received) in items:
+            if agent_id not in live:
+                continue
+            if only_seq is not None and msg.seq != only_seq:
+                continue
+            self.core.receive_force(agent_id, msg.f, msg.r, msg.seq, received)
+
+    # --- one control tick's bookkeeping -----------------------------------------------------
+    def _publish_state(self, lockstep: bool) -> None:
+        core = self.core
+        e, e_dot = core.error()
+        now = time.monotonic()
+        with self.cond:
+            self.sent_at[core.seq] = now
+            self.sent_at.pop(core.seq - 1000, None)
+            if lockstep:
+                self.lockstep_seq = core.seq
+        y = core.y
+        self.state_pub.put(
+            PlantState(
+                seq=core.seq,
+                t=core.t,
+                e=(float(e[0]), float(e[1]), float(e[2])),
+                e_dot=(float(e_dot[0]), float(e_dot[1]), float(e_dot[2])),
+                pose=(float(y[0]), float(y[1]), float(y[2])),
+                velocity=(float(y[3]), float(y[4]), float(y[5])),
+                lockstep=lockstep,
+            )
+        )
+
+    def _record_tick(self) -> None:
+        core = self.core
+        e, e_dot = core.error()
+        with self.cond:
+            live = set(self.live)
+        self.recorder.state(
+            {
+                "seq": core.seq,
+                "t": core.t,
+                "pose": core.y[:3],
+                "velocity": core.y[3:],
+                "e": e,
+                "e_dot": e_dot,
+                "error_norm": float(np.sqrt(e @ e)),
+                "agents_alive": len(live),
+            }
+        )
+        period = self.config.plant.tick_period
+        for agent_id, slot in core.forces.items():
+            self.recorder.force(
+                {
+                    "t": core.t,
+                    "seq": core.seq,
+                    "agent_id": agent_id,
+                    "f": slot.f,
+                    "r": slot.r,
+                    "state_seq": slot.seq,
+                    "age": (core.seq - slot.seq) * period,
+                }
+            )
+        # Fresh-tick share: every live agent's force from state at most FRESH_TICKS old.
+        expected = self.config.expected_agents
+        if self.all_in_wall is None:
+            if len(core.forces) >= max(expected, 1):
+                self.all_in_wall = time.monotonic()
+            else:
+                return
+        if live:
+            self.counted_ticks += 1
+            fresh = all(
+                a in core.forces and core.seq - core.forces[a].seq <= FRESH_TICKS for a in live
+            )
+            self.fresh_ticks += int(fresh)
+
+    def _expire(self) -> None:
+        for agent_id in self.core.expire(time.monotonic()):
+            self.dropped[agent_id] = "stale"
+            self._event("stale", agent_id, f"no force for {self.config.plant.stale_timeout:g} s")
+
+    # --- drivers --------------------------------------------------------------------------
+    def _wait_for_agents(self) -> None:
+        n = self.config.expected_agents
+        if n <= 0:
+            return
+        with self.cond:
+            ok = self.cond.wait_for(
+                lambda: len(self.live) >= n or self.stop.is_set(), self.config.start_timeout
+            )
+            present = len(self.live)
+        if not ok:
+            self._event("start_timeout", detail=f"{present} of {n} agents present")
+
+    def _run_realtime(self) -> str:
+        core, cfg = self.core, self.config.plant
+        dt, substeps = cfg.physics_dt, cfg.substeps
+        self._publish_state(lockstep=False)
+        t0 = time.monotonic()
+        k = 0  # physics steps done
+        while not self.stop.is_set():
+            behind = int((time.monotonic() - t0) / dt) - k
+            if behind * dt > MAX_CATCH_UP:
+                self.stalls += 1
+                self._event("stall", detail=f"plant {behind * dt:.2f} s behind wall time")
+                t0 = time.monotonic() - k * dt
+                behind = 0
+            if behind <= 0:
+                if self.stop.wait(max(0.0, t0 + (k + 1) * dt - time.monotonic())):
+                    break
+                continue
+            self._process_presence()
+            self._drain_forces()
+            for _ in range(behind):
+                core.physics_step(core.resultant())
+                k += 1
+                core.observe()
+                if k % substeps == 0:
+                    core.seq += 1
+                    self._expire()
+                    self._record_tick()
+                    self._publish_state(lockstep=False)
+                    reason = core.finished()
+                    if reason:
+                        return reason
+        return self.stop_reason or "stopped"
+
+    def _run_lockstep(self) -> str:
+        core = self.core
+        core.observe()
+        while not self.stop.is_set():
+            self._process_presence()
+            k = core.seq
+            self._publish_state(lockstep=True)
+            deadline = time.monotonic() + self.config.barrier_timeout
+            with self.cond:
+
+                def answered(k: int = k) -> bool:
+                    return self.stop.is_set() or all(
+                        a in self.inbox and self.inbox[a][0].seq == k for a in self.live
+                    )
+
+                done = self.cond.wait_for(answered, max(0.0, deadline - time.monotonic()))
+                missing = sorted(
+                    a for a in self.live if a not in self.inbox or self.inbox[a][0].seq != k
+                )
+            if self.stop.is_set():
+                break
+            if not done:
+                self.barrier_timeouts += 1
+                self._event("barrier_timeout", detail="no answer from " + ",".join(missing))
+            self._process_presence()
+            core.forces.clear()  # only answers tagged k act on tick k
+            self._drain_forces(only_seq=k)
+            self._record_tick()
+            core.advance_tick(core.resultant(only_seq=k))
+            core.observe()
+            reason = core.finished()
+            if reason:
+                return reason
+        return self.stop_reason or "stopped"
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.config
+        cfg.record_path.parent.mkdir(parents=True, exist_ok=True)
+        wall_start = time.monotonic()
+        with Bus(cfg.bus) as bus, RunRecorder(cfg.record_path, cfg.scenario) as recorder:
+            self.recorder = recorder
+            self.state_pub = bus.publisher(self.keys.state)
+            self.events_pub = bus.publisher(self.keys.events)
+            bus.subscribe(self.keys.all_forces, AgentForce, self._on_force)
+            bus.subscribe(self.keys.all_telemetry, AgentTelemetry, self._on_telemetry)
+            bus.watch_liveliness(self.keys.all_alive, self._on_alive)
+            bus.declare_token(self.keys.plant_alive)
+            self._wait_for_agents()
+            self._process_presence()
+            self._event("start", detail=cfg.clock, agents=len(self.seen))
+            sim_wall_start = time.monotonic()
+            run = self._run_lockstep if cfg.clock == "lockstep" else self._run_realtime
+            reason = run()
+            sim_wall = time.monotonic() - sim_wall_start
+            self._process_presence()
+            summary = self.summary(reason, sim_wall, wall_start, bus.rejections.snapshot())
+            self._event("end", detail=reason)
+            for t in self.telemetry.values():
+                recorder.telemetry({"t": self.core.t, **asdict(t)})
+            recorder.summary(summary)
+            bus.close(timeout=2.0)
+        return summary
+
+    def summary(
+        self, reason: str, sim_wall: float, wall_start: float, rejections: dict[str, int]
+    ) -> dict[str, Any]:
+        core = self.core
+        settled = core.settle.entered_at
+        with self.cond:
+            latency = list(self.latency)
+            delay = list(self.control_delay)
+            telemetry = dict(self.telemetry)
+        lat50, lat99 = _percentiles_ms(latency)
+        del50, del99 = _percentiles_ms(delay)
+        return {
+            "run": self.config.run,
+            "clock": self.config.clock,
+            "end_reason": reason,
+            "settling_time": settled,
+            "converged": reason == "settled",
+            "final_error": core.error_norm(),
+            "final_pose": core.y[:3].tolist(),
+            "sim_time": core.t,
+            "wall_time": sim_wall,
+            "real_time_factor": core.t / sim_wall if sim_wall > 0 else None,
+            "ticks": core.seq,
+            "agents_seen": sorted(self.seen),
+            "agents_dropped": sorted(self.dropped),
+            "fresh_tick_share": self.fresh_ticks / self.counted_ticks
+            if self.counted_ticks
+            else None,
+            "latency_p50_ms": lat50,
+            "latency_p99_ms": lat99,
+            "control_delay_p50_ms": del50,
+            "control_delay_p99_ms": del99,
+            "cold_start_plant_s": None
+            if self.all_in_wall is None
+            else self.all_in_wall - wall_start,
+            "all_forces_monotonic": self.all_in_wall,
+            "barrier_timeouts": self.barrier_timeouts,
+            "plant_stalls": self.stalls,
+            "agent_overruns": int(sum(t.overruns for t in telemetry.values())),
+            "agent_ticks": int(sum(t.ticks for t in telemetry.values())),
+            "rejections": rejections,
+        }
+
+
+# --- command line (the launcher starts `python -m plant` with these options) ----------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True)
+    p.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
+    p.add_argument("--mode", choices=("router", "peer"), default="router")
+    p.add_argument("--record", required=True, type=Path)
+    p.add_argument("--clock", choices=CLOCKS, default="realtime")
+    p.add_argument("--agents", type=int, default=0, help="wait for this many agents")
+    p.add_argument("--start-timeout", type=float, default=30.0)
+    p.add_argument("--barrier-timeout", type=float, default=1.0)
+    p.add_argument("--rate", type=float, default=100.0, help="tick (state) rate [Hz]")
+    p.add_argument("--physics-dt", type=float, default=1e-3)
+    p.add_argument("--stale-timeout", type=float, default=None)
+    p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument("--settle-hold", type=float, default=1.0)
+    p.add_argument("--no-end-on-settle", action="store_true")
+    p.add_argument("--target", default="1,1,1")
+    p.add_argument("--mass", type=float, default=1.0)
+    p.add_argument("--inertia", type=float, default=1.0)
+    p.add_argument("--radius", type=float, default=0.2)
+    p.add_argument("--scenario-json", default="{}")
+    p.add_argument("--summary-out", type=Path, default=None)
+
+
+def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
+    target = tuple(float(v) for v in args.target.split(","))
+    params = ObjectParams(m=args.mass, I=args.inertia, R=args.radius, target=target)
+    stale = args.stale_timeout if args.stale_timeout is not None else 5.0 / args.rate
+    plant = PlantConfig(
+        params=params,
+        tick_rate=args.rate,
+        physics_dt=args.physics_dt,
+        stale_timeout=stale,
+        settle_hold=args.settle_hold,
+        duration=args.duration,
+        end_on_settle=not args.no_end_on_settle,
+    )
+    return PlantRunConfig(
+        run=args.run,
+        bus=BusConfig(mode=args.mode, listen=tuple(args.listen)),
+        record_path=args.record,
+        plant=plant,
+        clock=args.clock,
+        expected_agents=args.agents,
+        start_timeout=args.start_timeout,
+        barrier_timeout=args.barrier_timeout,
+        scenario=json.loads(args.scenario_json),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m plant", description=__doc__)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        print(f"plant: error: {exc}", file=sys.stderr)
+        return 2
+    plant = PlantProcess(config)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        plant.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    summary = plant.run()
+    text = json.dumps(summary)
+    if args.summary_out:
+        args.summary_out.write_text(text)
+    print(text, flush=True)
+    return 0
