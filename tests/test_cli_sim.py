@@ -49,7 +49,7 @@ def test_json_centralized(capsys):
     assert out["controller"] == "centralized"
     assert out["converged"] is True and out["settling_time"] > 0
     np.testing.assert_allclose(out["T"], np.eye(3), atol=1e-12)
-    assert out["eigenvalues"] == [1.0, 1.0, 1.0]
+    np.testing.assert_allclose(out["eigenvalues"], [1.0, 1.0, 1.0], atol=1e-12)
     assert out["stable"] is True
     # The centralized settling time does not depend on the formation.
     rc, other = run_json(capsys, "--controller", "centralized", "--angles", "10,130,250,300,45")
