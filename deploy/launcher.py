@@ -26,7 +26,7 @@ import numpy as np
 
 from bus.keys import RunKeys
 from bus.messages import PlantEvent, PlantState
-from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
+from bus.session import Bus, BusConfig, BusError, free_loopback_port, loopback_endpoint
 
 logger = logging.getLogger(__name__)
 
@@ -39,6 +39,9 @@ class AgentSpec:
     agent_id: str
     r_i: tuple[float, float]
     index: int  # noise stream
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "r_i", (float(self.r_i[0]), float(self.r_i[1])))
 
 
 @dataclass(frozen=True)
@@ -193,6 +196,7 @@ class Launcher:
         self.endpoint = loopback_endpoint(self.port)
         self.plant: subprocess.Popen | None = None
         self.agents: dict[str, subprocess.Popen] = {}
+        self.helpers: dict[str, subprocess.Popen] = {}  # side processes, e.g. a bench's probe
         self.monitor: Monitor | None = None
         self.launched_at = 0.0
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
@@ -218,14 +222,25 @@ class Launcher:
         )
         self.launched_at = time.monotonic()
         self.start_plant()
-        self.monitor = Monitor(self.keys, self.endpoint)
-        if not self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT):
-            raise RuntimeError(
-                f"the plant did not come up within {PLANT_READY_TIMEOUT:g} s; see "
-                f"{spec.run_dir / 'plant.log'}"
-            )
+        try:
+            self.monitor = Monitor(self.keys, self.endpoint)
+            up = self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT)
+        except BusError:
+            up = False
+        if not up:
+            raise RuntimeError(f"the plant did not come up: {self._plant_log_tail()}")
         for agent in spec.agents:
             self.start_agent(agent)
+
+    def _plant_log_tail(self) -> str:
+        assert self.plant is not None
+        log = self.spec.run_dir / "plant.log"
+        code = self.plant.poll()
+        for f in self._logs:
+            f.flush()
+        lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
+        state = "still running" if code is None else f"exited with code {code}"
+        return f"plant {state}; last log line: {lines[-1] if lines else '(empty)'} (log: {log})"
 
     def _await(self, event: threading.Event, timeout: float) -> bool:
         """Wait for event, failing early if the plant process has died."""
@@ -251,7 +266,7 @@ class Launcher:
             "--duration", repr(s.duration),
             "--settle-hold", repr(s.settle_hold),
             "--barrier-timeout", repr(s.barrier_timeout),
-            "--target", ",".join(repr(v) for v in s.target),
+            "--target=" + ",".join(repr(v) for v in s.target),  # '=': may start with '-'
             "--mass", repr(s.mass), "--inertia", repr(s.inertia), "--radius", repr(s.radius),
             "--scenario-json", json.dumps(s.scenario()),
         ]  # fmt: skip
@@ -308,6 +323,19 @@ class Launcher:
         self.agents[agent.agent_id] = proc
         return proc
 
+    def start_helper(self, name: str, argv: list[str]) -> subprocess.Popen:
+        """Start a side process (not an agent) in the run's group; close() stops and reaps it."""
+        assert self.plant is not None
+        proc = subprocess.Popen(
+            argv,
+            stdout=self._log_file(name),
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            process_group=self.plant.pid,
+        )
+        self.helpers[name] = proc
+        return proc
+
     def signal_agent(self, agent_id: str, sig: int) -> None:
         proc = self.agents[agent_id]
         if proc.poll() is None:
@@ -357,10 +385,7 @@ class Launcher:
                 bar.close()
         summary_file = spec.run_dir / "summary.json"
         if self.plant.returncode != 0 or not summary_file.exists():
-            raise RuntimeError(
-                f"the plant exited with code {self.plant.returncode}; see "
-                f"{spec.run_dir / 'plant.log'}"
-            )
+            raise RuntimeError(f"the run failed: {self._plant_log_tail()}")
         summary = json.loads(summary_file.read_text())
         mono = summary.get("all_forces_monotonic")
         summary["cold_start_s"] = None if mono is None else mono - self.launched_at
@@ -384,7 +409,7 @@ class Launcher:
 
     # --- stopping -------------------------------------------------------------------------
     def children(self) -> list[subprocess.Popen]:
-        procs = list(self.agents.values())
+        procs = list(self.agents.values()) + list(self.helpers.values())
         if self.plant is not None:
             procs.append(self.plant)
         return procs

@@ -1,0 +1,226 @@
+"""The swarm over the bus: plant and agent processes, real Zenoh on 127.0.0.1, on 2 cores.
+
+Each test starts real processes through deploy.launcher and reads the MCAP record the plant
+wrote. Waits are bounded (the launcher's wait has a timeout; the fixture reaps everything).
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import replace
+
+import msgpack
+import numpy as np
+import pytest
+
+from bus.keys import RunKeys
+from bus.messages import AgentForce, encode
+from bus.session import Bus, BusConfig
+from deploy.launcher import AgentSpec, Fault, Join
+from plant.model import ObjectParams, rim_points
+from plant.record import read_record
+from plant.reference import Scenario, simulate
+from tests.integration.conftest import pid_alive
+
+pytestmark = pytest.mark.timeout(180)
+
+FIG3 = (0.0, 90.0, 100.0, 220.0)
+RATE = 100.0
+
+
+def reference_settling(angles, rate=RATE) -> float:
+    scenario = Scenario(r=rim_points(angles, 0.2), params=ObjectParams(), rate=rate)
+    return simulate(scenario).settling_time
+
+
+def forces_by_agent(record) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for f in record.forces:
+        out.setdefault(f["agent_id"], []).append(f)
+    return out
+
+
+def events_of(record, kind: str, agent_id: str | None = None) -> list[dict]:
+    return [
+        e
+        for e in record.events
+        if e["kind"] == kind and (agent_id is None or e["agent_id"] == agent_id)
+    ]
+
+
+def test_fig3_over_the_bus_matches_the_sampled_reference(make_spec, launch):
+    spec = make_spec(FIG3, prefix="fig3")
+    summary = launch(spec).wait(timeout=120)
+    assert summary["converged"], summary
+    ref = reference_settling(FIG3)
+    assert abs(summary["settling_time"] - ref) <= 0.10 * ref, (summary["settling_time"], ref)
+    assert sorted(summary["agents_seen"]) == ["a0", "a1", "a2", "a3"]
+    assert summary["agents_dropped"] == []
+    # The record reads back complete and agrees with the summary.
+    record = read_record(summary["record"])
+    assert record.complete and record.summary is not None
+    assert record.summary["settling_time"] == summary["settling_time"]
+    seqs = [s["seq"] for s in record.states]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "a tick is missing in /state"
+    assert len(record.states) == summary["ticks"]
+    assert {f["agent_id"] for f in record.forces} == {"a0", "a1", "a2", "a3"}
+    assert [e["kind"] for e in record.events][-1] == "end"
+    assert record.scenario["run"] == spec.run
+
+
+def test_sigkilled_agent_stops_acting_within_staleness_and_run_converges(make_spec, launch):
+    stale = 0.05
+    spec = make_spec(
+        FIG3, prefix="kill", stale_timeout=stale, faults=(Fault(1.0, "a1", signal.SIGKILL),)
+    )
+    launcher = launch(spec)
+    summary = launcher.wait(timeout=120)
+    assert launcher.agents["a1"].returncode == -signal.SIGKILL
+    assert summary["converged"], summary
+    assert "a1" in summary["agents_dropped"]
+    record = read_record(summary["record"])
+    leave = events_of(record, "leave", "a1") + events_of(record, "stale", "a1")
+    assert leave, record.events
+    last = forces_by_agent(record)["a1"][-1]
+    # The last tick a1's force acted vs the state its last force came from (its last sign of
+    # life): no longer than the staleness timeout, plus one tick of bookkeeping.
+    assert last["t"] - last["state_seq"] / RATE <= stale + 1.0 / RATE + 1e-9, last
+    assert all(f["t"] <= leave[0]["t"] for f in forces_by_agent(record)["a1"])
+    # The three survivors went on and settled.
+    assert max(s["t"] for s in record.states) > last["t"] + 1.0
+
+
+def test_frozen_agent_is_dropped_by_the_staleness_timeout(make_spec, launch):
+    stale = 0.05
+    spec = make_spec(
+        FIG3, prefix="stop", stale_timeout=stale, faults=(Fault(1.0, "a2", signal.SIGSTOP),)
+    )
+    launcher = launch(spec)
+    try:
+        summary = launcher.wait(timeout=120)
+    finally:
+        launcher.agents["a2"].send_signal(signal.SIGKILL)
+    record = read_record(summary["record"])
+    stale_events = events_of(record, "stale", "a2")
+    assert stale_events, record.events
+    last = forces_by_agent(record)["a2"][-1]
+    assert last["t"] - last["state_seq"] / RATE <= stale + 1.0 / RATE + 1e-9, last
+    assert summary["converged"], summary
+
+
+def test_agent_started_mid_run_joins_and_is_recorded(make_spec, launch):
+    join_at = 1.0
+    newcomer = AgentSpec("j0", tuple(rim_points([45.0], 0.2)[0]), 4)
+    spec = make_spec(FIG3, prefix="join", joins=(Join(join_at, newcomer),))
+    summary = launch(spec).wait(timeout=120)
+    assert "j0" in summary["agents_seen"]
+    record = read_record(summary["record"])
+    joins = events_of(record, "join", "j0")
+    assert joins and joins[0]["t"] >= join_at
+    j0_forces = forces_by_agent(record)["j0"]
+    assert j0_forces and min(f["t"] for f in j0_forces) >= joins[0]["t"]
+    assert summary["converged"], summary
+
+
+def test_two_runs_in_parallel_do_not_cross_talk(make_spec, launch):
+    spec_a = make_spec((0.0, 180.0), prefix="para")
+    spec_b = make_spec((90.0, 270.0), prefix="parb", target=(-1.0, 0.5, -0.5))
+    spec_b = replace(
+        spec_b, agents=tuple(replace(a, agent_id=f"b{i}") for i, a in enumerate(spec_b.agents))
+    )
+    la, lb = launch(spec_a), launch(spec_b)
+    results: dict[str, dict] = {}
+
+    def wait(name, launcher):
+        results[name] = launcher.wait(timeout=120)
+
+    t = threading.Thread(target=wait, args=("a", la))
+    t.start()
+    wait("b", lb)
+    t.join(timeout=130)
+    assert not t.is_alive()
+    assert sorted(results["a"]["agents_seen"]) == ["a0", "a1"]
+    assert sorted(results["b"]["agents_seen"]) == ["b0", "b1"]
+    for name, target in (("a", (1.0, 1.0, 1.0)), ("b", (-1.0, 0.5, -0.5))):
+        assert results[name]["converged"], results[name]
+        np.testing.assert_allclose(results[name]["final_pose"], target, atol=0.02)
+        assert sum(results[name]["rejections"].values()) == 0
+        record = read_record(results[name]["record"])
+        assert {f["agent_id"] for f in record.forces} == set(results[name]["agents_seen"])
+
+
+def test_malformed_messages_are_rejected_and_counted_while_the_run_goes_on(make_spec, launch):
+    spec = make_spec(FIG3, prefix="bad", end_on_settle=False, duration=4.0)
+    launcher = launch(spec)
+    keys = RunKeys(spec.run)
+    good = AgentForce("a0", 1, (0.0, 0.0), (0.2, 0.0), 0.0)
+    wrong_version = msgpack.packb({**msgpack.unpackb(encode(good)), "v": 99})
+    bad = {
+        "not_msgpack": b"\xc1\xc1\xc1",
+        "not_a_map": msgpack.packb([1, 2, 3]),
+        "unknown_version": wrong_version,
+        "non_finite": encode(good).replace(msgpack.packb(0.0), msgpack.packb(float("nan")), 1),
+        "oversized": b"\x00" * 10_000,
+        "missing_field": msgpack.packb({"v": 1, "type": "AgentForce", "agent_id": "a0"}),
+    }
+    with Bus(BusConfig(mode="client", connect=(launcher.endpoint,))) as intruder:
+        pub_key = keys.force("a0")
+        for _ in range(3):
+            for payload in bad.values():
+                intruder.put_raw(pub_key, payload)
+        summary = launcher.wait(timeout=120)
+    rejections = summary["rejections"]
+    for reason in bad:
+        assert rejections.get(reason, 0) >= 3, (reason, rejections)
+    assert summary["final_error"] < 0.01, summary  # the run went on and settled
+    assert summary["agents_dropped"] == []
+
+
+def test_agent_joined_by_hand_leaves_cleanly_on_ctrl_c(make_spec, launch, tmp_path):
+    spec = make_spec(FIG3, prefix="hand", end_on_settle=False, duration=30.0)
+    launcher = launch(spec)
+    keys = RunKeys(spec.run)
+    joined = threading.Event()
+
+    def on_alive(key: str, alive: bool) -> None:
+        if alive and key == keys.alive("hand"):
+            joined.set()
+
+    with Bus(BusConfig(mode="client", connect=(launcher.endpoint,))) as watcher:
+        watcher.watch_liveliness(keys.all_alive, on_alive)
+        agent = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "agent_fw",
+                "--run",
+                spec.run,
+                "--angle",
+                "45",
+                "--id",
+                "hand",
+                "--runs-dir",
+                str(spec.out_dir),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            assert joined.wait(30), "the hand-started agent never joined"
+            agent.send_signal(signal.SIGINT)
+            out, _ = agent.communicate(timeout=15)
+        finally:
+            if agent.poll() is None:
+                agent.kill()
+                agent.wait(5)
+    assert agent.returncode == 0, out
+    assert b'"stop_reason": "SIGINT"' in out and b'"session_closed": true' in out
+    launcher.plant.send_signal(signal.SIGTERM)  # end the run early; the plant writes its record
+    summary = launcher.wait(timeout=60)
+    record = read_record(summary["record"])
+    assert events_of(record, "join", "hand") and events_of(record, "leave", "hand")
+    assert "hand" in summary["agents_seen"]
+    assert not pid_alive(agent.pid)
