@@ -110,6 +110,11 @@ class RunKeys:
         """Key of the plant's liveliness token (not matched by ``all_alive``)."""
         return f"{self.root}/plant/alive"
 
+    @property
+    def coordinator_alive(self) -> str:
+        """Key of the centralized coordinator's liveliness token (centralized mode only)."""
+        return f"{self.root}/coord/alive"
+
     def _agent(self, agent_id: str, suffix: str) -> str:
         return f"{self.root}/agent/{validate_agent_id(agent_id)}/{suffix}"
 

@@ -227,6 +227,24 @@ class RejectionCounter:
             return sum(self._counts.values())
 
 
+class TrafficCounter:
+    """Thread-safe count of messages and bytes seen by ``Bus.count_traffic``."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.messages = 0
+        self.bytes = 0
+
+    def add(self, size: int) -> None:
+        with self._lock:
+            self.messages += 1
+            self.bytes += size
+
+    def snapshot(self) -> tuple[int, int]:
+        with self._lock:
+            return self.messages, self.bytes
+
+
 @dataclass
 class _RateLimitedLog:
     """Logs a warning per reason at most once per ``interval_s``, saying how many it skipped."""
@@ -457,6 +475,25 @@ class Bus:
         except zenoh.ZError as exc:
             raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
         self._track(sub)
+
+    def count_traffic(self, key_expr: str) -> TrafficCounter:
+        """Count messages and payload bytes published on ``key_expr`` (no decoding).
+
+        For measurements such as messages and bytes per tick on a run's keys.
+        """
+        self._check_open()
+        counter = TrafficCounter()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                counter.add(len(sample.payload))
+
+        try:
+            sub = self._session.declare_subscriber(key_expr, on_sample)
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+        return counter
 
     # -- liveliness --------------------------------------------------------------------------
 

@@ -141,6 +141,7 @@ class Monitor:
         self.agents_alive: set[str] = set()
         self.events: list[PlantEvent] = []
         self.plant_up = threading.Event()
+        self.coordinator_up = threading.Event()
         self.ended = threading.Event()
         self.bus = Bus(
             BusConfig(
@@ -152,6 +153,8 @@ class Monitor:
         self.bus.subscribe(keys.state, PlantState, self._on_state)
         self.bus.subscribe(keys.events, PlantEvent, self._on_event)
         self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
+        self.bus.watch_liveliness(keys.coordinator_alive, self._on_coordinator)
+        self.traffic = self.bus.count_traffic(keys.all)  # every message of the run
         self.bus.watch_liveliness(keys.all_alive, self._on_agent)
 
     def _on_state(self, _key: str, msg: PlantState) -> None:
@@ -168,6 +171,10 @@ class Monitor:
     def _on_plant(self, _key: str, alive: bool) -> None:
         if alive:
             self.plant_up.set()
+
+    def _on_coordinator(self, _key: str, alive: bool) -> None:
+        if alive:
+            self.coordinator_up.set()
 
     def _on_agent(self, key: str, alive: bool) -> None:
         try:
@@ -195,6 +202,7 @@ class Launcher:
         self.port = free_loopback_port()
         self.endpoint = loopback_endpoint(self.port)
         self.plant: subprocess.Popen | None = None
+        self.coordinator: subprocess.Popen | None = None
         self.agents: dict[str, subprocess.Popen] = {}
         self.helpers: dict[str, subprocess.Popen] = {}  # side processes, e.g. a bench's probe
         self.monitor: Monitor | None = None
@@ -229,6 +237,12 @@ class Launcher:
             up = False
         if not up:
             raise RuntimeError(f"the plant did not come up: {self._plant_log_tail()}")
+        if spec.controller == "centralized":
+            self.start_coordinator()
+            if not self._await(self.monitor.coordinator_up, PLANT_READY_TIMEOUT):
+                raise RuntimeError(
+                    f"the coordinator did not come up; see {spec.run_dir / 'coordinator.log'}"
+                )
         for agent in spec.agents:
             self.start_agent(agent)
 
@@ -308,6 +322,19 @@ class Launcher:
             stdin=subprocess.DEVNULL,
             process_group=0,  # a new group, led by the plant; agents join it
         )
+
+    def start_coordinator(self) -> None:
+        """Centralized mode: the process that computes J+ and commands every agent (eq. 8)."""
+        assert self.plant is not None
+        s = self.spec
+        self.coordinator = subprocess.Popen(
+            [self.python, "-m", "agent_fw.coordinator", "--run", s.run,
+             "--connect", self.endpoint, "--kp", repr(s.kp), "--kd", repr(s.kd)],
+            stdout=self._log_file("coordinator"),
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            process_group=self.plant.pid,
+        )  # fmt: skip
 
     def start_agent(self, agent: AgentSpec) -> subprocess.Popen:
         if agent.agent_id in self.agents and self.agents[agent.agent_id].poll() is None:
@@ -391,6 +418,10 @@ class Launcher:
         summary["cold_start_s"] = None if mono is None else mono - self.launched_at
         summary["record"] = str(spec.record_path)
         summary["agents_failed"] = dict(self.failed)
+        messages, size = self.monitor.traffic.snapshot()
+        ticks = max(1, summary.get("ticks") or 1)
+        summary["bus_messages_per_tick"] = messages / ticks
+        summary["bus_bytes_per_tick"] = size / ticks
         return summary
 
     def _check_agents(self, killed: set[str]) -> None:
@@ -410,6 +441,8 @@ class Launcher:
     # --- stopping -------------------------------------------------------------------------
     def children(self) -> list[subprocess.Popen]:
         procs = list(self.agents.values()) + list(self.helpers.values())
+        if self.coordinator is not None:
+            procs.append(self.coordinator)
         if self.plant is not None:
             procs.append(self.plant)
         return procs

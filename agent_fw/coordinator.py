@@ -1,0 +1,154 @@
+"""The centralized coordinator: the paper's benchmark controller (eq. 8) as one process.
+
+It is allowed the communication the decentralized law does without: every agent publishes its
+measured attachment point r_hat_i at boot; the coordinator builds the full Jacobian J from the
+agents present, computes J+ (again whenever an agent joins or leaves), and on each plant state
+publishes each agent's force command f_i = (J+ phi(e))_i, tagged with the state's seq. Agent
+firmware in centralized mode applies the command through its own saturation and watchdog.
+
+The control computation (CentralizedLaw) is independent of the bus, so it can be timed and
+tested on its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+from agent_fw.control_law import DegenerateFormationError, Gains, centralized_pinv, phi
+from bus.keys import RunKeys
+from bus.messages import AgentAttachment, ForceCommand, PlantEvent, PlantState
+from bus.session import Bus, BusConfig
+
+logger = logging.getLogger(__name__)
+
+
+class CentralizedLaw:
+    """f = J+ phi(e) for the agents currently present (eq. 8)."""
+
+    def __init__(self, gains: Gains) -> None:
+        self.gains = gains
+        self.r_hat: dict[str, np.ndarray] = {}
+        self.present: set[str] = set()
+        self.ids: list[str] = []
+        self.J_pinv: np.ndarray | None = None
+        self.rebuilds = 0
+
+    def set_attachment(self, agent_id: str, r_hat) -> bool:
+        r = np.asarray(r_hat, dtype=float)
+        old = self.r_hat.get(agent_id)
+        self.r_hat[agent_id] = r
+        return old is None or not np.array_equal(old, r)
+
+    def set_present(self, agent_id: str, present: bool) -> None:
+        (self.present.add if present else self.present.discard)(agent_id)
+
+    def rebuild(self) -> None:
+        """Recompute J+ for the present agents whose attachment is known."""
+        ids = sorted(a for a in self.present if a in self.r_hat)
+        self.ids = ids
+        self.rebuilds += 1
+        if len(ids) < 2:
+            self.J_pinv = None  # eq. 6 is under-actuated for N < 2: command nothing
+            return
+        try:
+            self.J_pinv = centralized_pinv(np.stack([self.r_hat[a] for a in ids]))
+        except DegenerateFormationError as exc:
+            logger.warning("cannot build J+ for %s: %s", ids, exc)
+            self.J_pinv = None
+
+    def forces(self, e, e_dot) -> dict[str, np.ndarray]:
+        if self.J_pinv is None:
+            return {}
+        f = (self.J_pinv @ phi(np.asarray(e), np.asarray(e_dot), self.gains)).reshape(-1, 2)
+        return dict(zip(self.ids, f, strict=True))
+
+
+class CoordinatorProcess:
+    def __init__(self, run: str, bus_config: BusConfig, gains: Gains) -> None:
+        self.keys = RunKeys(run)
+        self.bus_config = bus_config
+        self.law = CentralizedLaw(gains)
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.compute_s: list[float] = []
+        self.commands = 0
+
+    def _on_attachment(self, _key: str, msg: AgentAttachment) -> None:
+        with self.lock:
+            if self.law.set_attachment(msg.agent_id, msg.r_hat):
+                self.law.rebuild()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        try:
+            agent_id = self.keys.agent_id_from_key(key)
+        except ValueError:
+            return
+        with self.lock:
+            self.law.set_present(agent_id, alive)
+            self.law.rebuild()
+
+    def _on_state(self, _key: str, msg: PlantState) -> None:
+        started = time.perf_counter()
+        with self.lock:
+            forces = self.law.forces(msg.e, msg.e_dot)
+        self.compute_s.append(time.perf_counter() - started)
+        for agent_id, f in forces.items():
+            self.bus.put(
+                self.keys.command(agent_id),
+                ForceCommand(agent_id, msg.seq, (float(f[0]), float(f[1]))),
+            )
+            self.commands += 1
+
+    def _on_event(self, _key: str, msg: PlantEvent) -> None:
+        if msg.kind == "end":
+            self.stop.set()
+
+    def run(self) -> dict:
+        with Bus(self.bus_config) as bus:
+            self.bus = bus
+            bus.subscribe(self.keys.all_attachments, AgentAttachment, self._on_attachment)
+            bus.watch_liveliness(self.keys.all_alive, self._on_alive)
+            bus.subscribe(self.keys.events, PlantEvent, self._on_event)
+            bus.subscribe(self.keys.state, PlantState, self._on_state)
+            bus.declare_token(self.keys.coordinator_alive)
+            while not self.stop.wait(0.5):
+                pass
+            bus.close(timeout=2.0)
+        c = np.asarray(self.compute_s or [0.0]) * 1e6
+        return {
+            "commands": self.commands,
+            "rebuilds": self.law.rebuilds,
+            "compute_p50_us": float(np.percentile(c, 50)),
+            "compute_p99_us": float(np.percentile(c, 99)),
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m agent_fw.coordinator", description=__doc__)
+    p.add_argument("--run", required=True)
+    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
+    p.add_argument("--kp", type=float, default=Gains().K_p)
+    p.add_argument("--kd", type=float, default=Gains().K_d)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    coordinator = CoordinatorProcess(
+        args.run,
+        BusConfig(mode="client", connect=tuple(args.connect), connect_timeout_ms=20000),
+        Gains(K_p=args.kp, K_d=args.kd),
+    )
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: coordinator.stop.set())
+    print(json.dumps(coordinator.run()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
