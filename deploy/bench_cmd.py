@@ -1,0 +1,46 @@
+"""`eciton bench`: the benchmarks, one sub-command each (`eciton bench paper`, ...).
+
+A sub-bench is a module with `register(subparsers)` that adds its parser and sets
+`func=<callable taking the parsed args and returning an exit code>`; adding one is one entry in
+_SUB_BENCHES. Benchmarks measure and report; they are not tests and assert no timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+from types import ModuleType
+
+# (module, required): optional sub-benches are skipped while their module does not exist yet.
+_SUB_BENCHES = (
+    ("deploy.bench_paper", True),
+    ("deploy.bench_runtime", False),
+    ("deploy.bench_lockstep", False),
+)
+
+
+def _sub_bench_modules() -> list[ModuleType]:
+    modules = []
+    for name, required in _SUB_BENCHES:
+        try:
+            modules.append(__import__(name, fromlist=["register"]))
+        except ModuleNotFoundError as exc:  # a sub-bench not built yet must not break the others
+            if required or exc.name != name:
+                raise
+    return modules
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="benchmarks (eciton bench paper, ...)",
+        description="Benchmarks: each sub-command measures one thing and reports it.",
+    )
+    benches = p.add_subparsers(dest="bench", metavar="BENCH")
+    for module in _sub_bench_modules():
+        module.register(benches)
+
+    def no_bench(_args: argparse.Namespace) -> int:
+        p.print_help()
+        return 2
+
+    p.set_defaults(func=no_bench)
