@@ -3,12 +3,17 @@
 Runs the sweep of `eciton paper` (N = 4..20, --per-n random decentralized formations each,
 settling times included) twice in one invocation: with plant.batched.simulate_batch and with
 plant.reference.simulate once per formation. Prints both wall times, their ratio and the
-largest |difference of settling time| over the runs. Both sides use solve_ivp's RK45 with
-plant.reference's tolerances (rtol 1e-8, atol 1e-10): against DOP853 at rtol 1e-13 the
-reference's settling times are then accurate to ~2e-8 s on this sweep, bunched formations
-included, so 1e-6 s agreement is a statement about accuracy, not only about two copies of one
-algorithm agreeing. Exit code 1 if the settling times disagree by more than 1e-6 s (or one
-side settles where the other does not); timings never fail it.
+largest |difference of settling time| over the runs.
+
+Both sides use solve_ivp's RK45 with plant.reference's tolerances (rtol 1e-8, atol 1e-10):
+against DOP853 at rtol 1e-13, atol 1e-15 the settling times of this sweep (seed 0) are then
+accurate to 4.1e-8 s (largest of the 340 runs, measured once), so 1e-6 s agreement is a
+statement about accuracy, not only about two copies of one algorithm agreeing.
+
+Wall times are the headline; CPU times (process_time) are printed too, because on a shared
+machine other processes' load lands on the short batched run. Exit code 1 if the settling times
+disagree by more than 1e-6 s (or one side settles where the other does not); timings never
+fail it.
 """
 
 from __future__ import annotations
@@ -62,17 +67,17 @@ def run(args: argparse.Namespace) -> int:
         for f in fig7_formations(args.seed, args.per_n)
     ]
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     batched = simulate_batch(scenarios, rtol=RTOL, atol=ATOL)
-    t_batched = time.perf_counter() - t0
+    t_batched, c_batched = time.perf_counter() - t0, time.process_time() - c0
 
     reference = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for s in tqdm(
         scenarios, desc="one at a time", file=sys.stderr, disable=args.no_progress, leave=False
     ):
         reference.append(simulate(s, rtol=RTOL, atol=ATOL))
-    t_reference = time.perf_counter() - t0
+    t_reference, c_reference = time.perf_counter() - t0, time.process_time() - c0
 
     deltas = [
         abs(b.settling_time - r.settling_time)
@@ -85,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
     )
     max_delta = max(deltas, default=0.0)
     ratio = t_reference / t_batched if t_batched > 0 else float("inf")
+    cpu_ratio = c_reference / c_batched if c_batched > 0 else float("inf")
     agree = one_sided == 0 and max_delta <= AGREEMENT
     out = {
         "runs": len(scenarios),
@@ -96,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
         "batched_s": t_batched,
         "one_at_a_time_s": t_reference,
         "ratio": ratio,
+        "batched_cpu_s": c_batched,
+        "one_at_a_time_cpu_s": c_reference,
+        "cpu_ratio": cpu_ratio,
         "max_abs_delta_settling_time_s": max_delta,
         "settled_on_one_side_only": one_sided,
         "settled_batched": sum(b.settling_time is not None for b in batched),
@@ -112,11 +121,16 @@ def run(args: argparse.Namespace) -> int:
             f"{args.per_n} random formations each, seed {args.seed}), RK45 rtol {RTOL:g} "
             f"atol {ATOL:g}, adaptive horizon (longest {out['max_horizon_s']:g} s)"
         )
-        print(f"  batched (plant.batched)              : {t_batched:8.3f} s")
-        print(f"  one at a time (solve_ivp, reference) : {t_reference:8.3f} s")
+        print(
+            f"  batched (plant.batched)              : {t_batched:8.3f} s  (CPU {c_batched:.3f} s)"
+        )
+        print(
+            f"  one at a time (solve_ivp, reference) : {t_reference:8.3f} s  "
+            f"(CPU {c_reference:.3f} s)"
+        )
         print(
             f"  ratio                                : {ratio:8.1f}x "
-            f"(target >= {TARGET_RATIO:g}x on the full sweep)"
+            f"(target >= {TARGET_RATIO:g}x on the full sweep; CPU-time ratio {cpu_ratio:.1f}x)"
         )
         print(
             f"  max |delta settling time|            : {max_delta:.3g} s over {len(deltas)} runs "
