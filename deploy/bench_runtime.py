@@ -1,0 +1,742 @@
+"""`eciton bench runtime`: the real-time swarm at N agent processes, set beside the VM's own floor.
+
+For each N (default 4, 16, 32, 64) it runs the plant and N agent processes at 100 Hz in real time
+for --seconds of sim time (end-on-settle off) through deploy.launcher, and reports:
+
+- fresh-tick share: the plant's share of control ticks at which every live agent's applied force
+  came from plant state at most two ticks old (plant/process.py, FRESH_TICKS);
+- latency p50/p99 (plant -> agent -> plant, less the agent's dwell) and control delay p50/p99
+  (state published -> its force acting), from the plant's summary;
+- loop-interval jitter p99: each agent's own jitter_p99 from its last telemetry in the record;
+  the median over agents and the max;
+- cold start: launch to the first tick with all N forces (the launcher's cold_start_s);
+- RSS per agent: /proc/<pid>/status VmRSS of every agent process at mid-run (MiB = 1024 kB),
+  mean and max, with RssAnon (private memory) beside it;
+- CPU over the middle half of the run, from /proc: system busy and steal (% of all CPUs), CPU
+  pressure (/proc/pressure/cpu "some": share of time in which a runnable task waited), the
+  plant's share of a core, each agent's CPU time per agent tick and its run-queue wait per tick
+  (/proc/<pid>/task/*/schedstat, all threads: how long they were runnable but not running), and
+  the agents' tick-body time p50 from their telemetry (the rest of the CPU is waking up).
+
+The floor. The VM stalls now and then, so a bare fixed-rate loop is measured in the same
+invocation, twice: in a helper process started by the launcher alongside the swarm (the same
+stalls, plus whatever CPU contention the swarm causes) and, right before the run, in this
+process while nothing else of the bench runs (the idle floor). The loop waits on
+threading.Event.wait to absolute deadlines start + k * T, T = 1 / 100 Hz (as the agents'
+FixedRateLoop does), and does no work. Deadline k is *on time* if the loop was running within
+one period after it: lateness_k <= T, where lateness_k is the time from deadline k to the loop's
+first wake-up at or after it. A deadline passed during a stall counts once, like a plant tick:
+a stall of d ms makes about d / T - 1 deadlines late. This matches the fresh-tick criterion,
+which gives the state -> agent -> plant chain two periods, of which the agent's wait for its
+own next tick takes up to one: what is left for wake-ups and transport is one period. Only the
+deadlines inside the plant's counting window (from its first tick with all N forces to the
+run's end) count for the concurrent floor. The gap is fresh share - floor, in percentage points.
+
+Targets (2-core machine): at N = 32 the fresh share within 1 pp of the floor and latency p50
+<= 3 ms; at N = 64 within 3 pp; cold start for 32 agents <= 3 s; RSS per agent <= 60 MiB.
+PASS / MISS lines follow the table; a MISS is a measurement, not an error (exit code 0; 1 if a
+run failed, 2 for bad options).
+
+`python -m deploy.bench_runtime --probe-out FILE` is the floor helper process itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RATE = 100.0  # [Hz] control rate of the agents and tick rate of the plant
+DEFAULT_NS = (4, 16, 32, 64)
+DEFAULT_SECONDS = 12.0  # [s] of sim time per run
+RADIUS = 0.2  # [m] object radius; agents evenly spaced on the rim
+PROBE_STOP_TIMEOUT = 5.0  # [s] for the floor helper to write its result after SIGTERM
+SAMPLE_POLL = 0.05  # [s] the sampler's poll of the plant's sim time
+BUSY_MACHINE_PCT = 5.0  # [% of all CPUs] used by other processes: the table says so
+
+
+# --- the floor: a bare fixed-rate loop -------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Floor:
+    """On-time share of a bare loop's deadlines (see the module docstring for the definition)."""
+
+    ticks: int  # deadlines counted
+    on_time: int  # of those, woken within one period
+    late_p99_ms: float | None
+    late_max_ms: float | None
+
+    @property
+    def share(self) -> float | None:
+        return self.on_time / self.ticks if self.ticks else None
+
+
+def bare_loop(
+    rate: float,
+    stop: threading.Event,
+    max_seconds: float,
+    clock: Callable[[], float] = time.monotonic,
+    every: Callable[[], None] | None = None,
+) -> tuple[float, np.ndarray]:
+    """Wait to absolute deadlines start + k / rate until stop or max_seconds; no work per tick.
+
+    Returns (start, lateness): lateness[k] is the time [s] from deadline k to the first wake-up
+    at or after it (no deadline is skipped: after a stall the passed ones are stamped in turn).
+    `every`, if given, is called about once a second, right after a deadline is stamped.
+    """
+    period = 1.0 / rate
+    start = clock()
+    end = start + max_seconds
+    n_max = int(max_seconds * rate) + 1
+    lateness = np.empty(n_max)
+    per_second = max(1, round(rate))
+    k = 0
+    while k < n_max and not stop.is_set():
+        deadline = start + k * period
+        if deadline > end:
+            break
+        now = clock()
+        if now < deadline:
+            if stop.wait(deadline - now):
+                break
+            now = clock()
+        lateness[k] = now - deadline
+        k += 1
+        if every is not None and k % per_second == 0:
+            every()
+    return start, lateness[:k]
+
+
+def floor_from_lateness(
+    start: float,
+    period: float,
+    lateness: np.ndarray,
+    window: tuple[float, float] | None = None,
+) -> Floor:
+    """Count the deadlines (inside window, monotonic [t0, t1], if given) woken within a period."""
+    lateness = np.asarray(lateness, dtype=float)
+    if window is not None:
+        deadlines = start + np.arange(len(lateness)) * period
+        lateness = lateness[(deadlines >= window[0]) & (deadlines <= window[1])]
+    if len(lateness) == 0:
+        return Floor(0, 0, None, None)
+    late_ms = lateness * 1e3
+    return Floor(
+        ticks=len(lateness),
+        on_time=int(np.count_nonzero(lateness <= period)),
+        late_p99_ms=float(np.percentile(late_ms, 99)),
+        late_max_ms=float(late_ms.max()),
+    )
+
+
+def measure_floor(seconds: float, rate: float = RATE) -> Floor:
+    """The bare loop in this process for `seconds`, and its on-time share."""
+    start, lateness = bare_loop(rate, threading.Event(), seconds)
+    return floor_from_lateness(start, 1.0 / rate, lateness)
+
+
+def probe_main(argv: Sequence[str] | None = None) -> int:
+    """The floor helper process: run the bare loop until SIGTERM, write the lateness as JSON."""
+    p = argparse.ArgumentParser(prog="python -m deploy.bench_runtime", description=__doc__)
+    p.add_argument("--probe-out", type=Path, required=True, metavar="FILE")
+    p.add_argument("--rate", type=float, default=RATE)
+    p.add_argument("--max-seconds", type=float, default=600.0)
+    args = p.parse_args(argv)
+    stop = threading.Event()
+    parent = os.getppid()
+
+    def on_signal(_signum: int, _frame: object) -> None:
+        stop.set()
+
+    def check_parent() -> None:
+        if os.getppid() != parent:
+            stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    start, lateness = bare_loop(args.rate, stop, args.max_seconds, every=check_parent)
+    tmp = args.probe_out.with_suffix(".tmp")
+    tmp.write_text(
+        json.dumps({"start": start, "period": 1.0 / args.rate, "lateness": lateness.tolist()})
+    )
+    tmp.replace(args.probe_out)
+    return 0
+
+
+# --- /proc sampling --------------------------------------------------------------------------
+
+
+def rss_kib(pid: int) -> dict[str, int]:
+    """VmRSS and RssAnon [kB] of a live process ({} if it is gone)."""
+    out: dict[str, int] = {}
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key in ("VmRSS", "RssAnon"):
+                    out[key] = int(value.split()[0])
+    except (FileNotFoundError, ProcessLookupError):
+        return {}
+    return out
+
+
+def sched_ns(pid: int) -> tuple[int, int] | None:
+    """(on-CPU, runnable-waiting) ns summed over the process's threads; None if it is gone."""
+    cpu = wait = 0
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                fields = f.read().split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # a thread that just ended
+        cpu += int(fields[0])
+        wait += int(fields[1])
+    return cpu, wait
+
+
+def system_cpu() -> tuple[float, float, float | None]:
+    """(idle, steal) CPU-seconds summed over all CPUs since boot, from /proc/stat, and the CPU
+    pressure total [s] from /proc/pressure/cpu ("some": time in which at least one runnable
+    task waited for a CPU), or None without PSI. Busy time is taken as wall time x CPUs less
+    idle: user/system in /proc/stat are sampled at timer ticks, which a workload that wakes on
+    a 1 kHz / 100 Hz grid fools (measured here: 10 % busy where schedstat showed 24 %)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    with open("/proc/stat") as f:
+        fields = [int(v) for v in f.readline().split()[1:9]]
+    idle = (fields[3] + fields[4]) / hz
+    steal = fields[7] / hz
+    psi = None
+    try:
+        with open("/proc/pressure/cpu") as f:
+            for line in f:
+                if line.startswith("some"):
+                    psi = int(line.rsplit("total=", 1)[1]) * 1e-6
+    except (FileNotFoundError, OSError, ValueError, IndexError):
+        psi = None
+    return idle, steal, psi
+
+
+@dataclass
+class _CpuSample:
+    wall: float
+    system: tuple[float, float, float | None]
+    plant: tuple[int, int] | None
+    agents: dict[int, tuple[int, int]]
+    bench: dict[int, tuple[int, int]]  # this process and the floor probe
+
+
+def _cpu_sample(plant_pid: int, agent_pids: list[int], bench_pids: list[int]) -> _CpuSample:
+    def sample(pids: list[int]) -> dict[int, tuple[int, int]]:
+        return {pid: s for pid in pids if (s := sched_ns(pid)) is not None}
+
+    return _CpuSample(
+        time.monotonic(), system_cpu(), sched_ns(plant_pid), sample(agent_pids), sample(bench_pids)
+    )
+
+
+def cpu_figures(a: _CpuSample, b: _CpuSample, rate: float) -> dict[str, float | None]:
+    """CPU use between two samples: system busy/steal [% of all CPUs], CPU pressure [% of wall
+    time], plant [% of a core], agents in total [% of a core], per agent tick [us] of CPU and of
+    run-queue wait, and what processes outside the run used [% of all CPUs]: busy time less the
+    plant's, the agents', this process's and the probe's (other sessions on a shared machine)."""
+    wall = b.wall - a.wall
+    capacity = wall * (os.cpu_count() or 1)
+    idle, steal = b.system[0] - a.system[0], b.system[1] - a.system[1]
+    psi = None if a.system[2] is None or b.system[2] is None else b.system[2] - a.system[2]
+    both = [pid for pid in b.agents if pid in a.agents]
+    agent_cpu = [(b.agents[p][0] - a.agents[p][0]) * 1e-9 for p in both]
+    agent_wait = [(b.agents[p][1] - a.agents[p][1]) * 1e-9 for p in both]
+    ticks = wall * rate
+    plant = None
+    if a.plant is not None and b.plant is not None and wall > 0:
+        plant = 100.0 * (b.plant[0] - a.plant[0]) * 1e-9 / wall
+    bench = sum((b.bench[p][0] - a.bench[p][0]) * 1e-9 for p in b.bench if p in a.bench)
+    ours = sum(agent_cpu) + bench + (0.0 if plant is None else plant / 100.0 * wall)
+    other = None
+    if capacity > 0:
+        other = 100.0 * max(0.0, (capacity - idle) - ours) / capacity
+    return {
+        "window_s": wall,
+        "system_busy_pct": 100.0 * max(0.0, 1.0 - idle / capacity) if capacity > 0 else None,
+        "steal_pct": 100.0 * steal / capacity if capacity > 0 else None,
+        "cpu_pressure_pct": 100.0 * psi / wall if psi is not None and wall > 0 else None,
+        "other_processes_pct": other,
+        "bench_core_pct": 100.0 * bench / wall if wall > 0 else None,
+        "plant_core_pct": plant,
+        "agents_core_pct": 100.0 * sum(agent_cpu) / wall if wall > 0 and both else None,
+        "agent_cpu_us_per_tick": 1e6 * statistics.fmean(agent_cpu) / ticks
+        if both and ticks > 0
+        else None,
+        "agent_runq_wait_us_per_tick": 1e6 * statistics.fmean(agent_wait) / ticks
+        if both and ticks > 0
+        else None,
+    }
+
+
+class _Sampler:
+    """A thread that samples /proc at fixed points of the run: CPU at 1/4 and 3/4 of it, RSS at
+    1/2. The points are on the wall clock from the plant's first state with t > 0 (sim time
+    follows wall time in real time; the monitor's sim time stops if the state goes non-finite,
+    which the bus rejects)."""
+
+    def __init__(self, launcher: Any, seconds: float, rate: float, probe_pid: int) -> None:
+        self.launcher = launcher
+        self.bench_pids = [os.getpid(), probe_pid]
+        self.seconds = seconds
+        self.rate = rate
+        self.stop = threading.Event()
+        self.rss: dict[str, dict[str, int]] = {}
+        self.cpu: dict[str, float | None] = {}
+        self.plant_rss: dict[str, int] = {}
+        self.started = 0.0  # monotonic time of the first state with t > 0
+        self.thread = threading.Thread(target=self._run, name="bench-sampler", daemon=True)
+
+    def __enter__(self) -> _Sampler:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(timeout=5.0)
+
+    def _sim_time(self) -> float:
+        monitor = self.launcher.monitor
+        return monitor.snapshot()[0] if monitor is not None else 0.0
+
+    def _wait_until(self, t: float) -> bool:
+        """Wait until t [s] of wall time after the sim started; False if stopped first."""
+        return not self.stop.wait(max(0.0, self.started + t - time.monotonic()))
+
+    def _run(self) -> None:
+        plant_pid = self.launcher.plant.pid
+        pids = {name: p.pid for name, p in self.launcher.agents.items()}
+        while self._sim_time() <= 0.0:
+            if self.stop.wait(SAMPLE_POLL):
+                return
+        self.started = time.monotonic()
+        if not self._wait_until(0.25 * self.seconds):
+            return
+        first = _cpu_sample(plant_pid, list(pids.values()), self.bench_pids)
+        if not self._wait_until(0.5 * self.seconds):
+            return
+        self.rss = {name: rss_kib(pid) for name, pid in pids.items()}
+        self.plant_rss = rss_kib(plant_pid)
+        if not self._wait_until(0.75 * self.seconds):
+            return
+        last = _cpu_sample(plant_pid, list(pids.values()), self.bench_pids)
+        self.cpu = cpu_figures(first, last, self.rate)
+
+
+# --- one run ---------------------------------------------------------------------------------
+
+
+def _telemetry_by_agent(record_path: Path) -> dict[str, dict]:
+    from plant.record import read_record
+
+    latest: dict[str, dict] = {}
+    for msg in read_record(record_path).telemetry:
+        latest[msg["agent_id"]] = msg  # file order: the last one wins
+    return latest
+
+
+def _pp(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else 100.0 * (a - b)
+
+
+def bench_one(
+    n: int,
+    seconds: float,
+    out_dir: Path,
+    run: str,
+    idle_floor: bool = True,
+    progress: bool = False,
+    log: Callable[[str], None] = lambda _msg: None,
+) -> dict[str, Any]:
+    """One swarm run of n agents for `seconds` of sim time, with its floors; returns a flat dict.
+
+    Raises RuntimeError / TimeoutError if the run fails (the launcher reaps everything first).
+    """
+    from deploy.launcher import Launcher, RunSpec, rim_agents
+
+    idle = None
+    if idle_floor:
+        log(f"N={n}: idle floor, bare loop for {seconds:g} s")
+        idle = measure_floor(seconds)
+    spec = RunSpec(
+        run=run,
+        agents=rim_agents(list(np.arange(n) * 360.0 / n), RADIUS),
+        out_dir=out_dir,
+        rate=RATE,
+        clock="realtime",
+        radius=RADIUS,
+        duration=seconds,
+        end_on_settle=False,
+    )
+    probe_file = spec.run_dir / "floor-probe.json"
+    log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
+    with Launcher(spec) as launcher:
+        launcher.start()
+        probe = launcher.start_helper(
+            "floor-probe",
+            [
+                launcher.python, "-m", "deploy.bench_runtime",
+                "--probe-out", str(probe_file),
+                "--rate", repr(RATE),
+                "--max-seconds", repr(seconds * 20 + 120),
+            ],
+        )  # fmt: skip
+        with _Sampler(launcher, seconds, RATE, probe.pid) as sampler:
+            summary = launcher.wait(progress=progress)
+        ended = time.monotonic()
+        probe.terminate()
+        try:
+            probe.wait(timeout=PROBE_STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:  # close() kills and reaps it
+            log(f"N={n}: the floor probe did not stop within {PROBE_STOP_TIMEOUT:g} s")
+    # The launcher has reaped every child here.
+    concurrent = None
+    start_mono = summary.get("all_forces_monotonic")
+    # The plant counts fresh ticks from its first tick with all N forces; if it never had all
+    # N at once, the probe's whole life (launch to end) is the floor's window instead.
+    floor_window = "all forces in -> end" if start_mono is not None else "whole run"
+    if probe_file.exists():
+        data = json.loads(probe_file.read_text())
+        t0 = start_mono if start_mono is not None else data["start"]
+        concurrent = floor_from_lateness(
+            data["start"], data["period"], np.asarray(data["lateness"]),
+            (t0, min(ended, t0 + seconds) if start_mono is not None else ended),
+        )  # fmt: skip
+    telemetry = _telemetry_by_agent(spec.record_path)
+    jitter_ms = [t["jitter_p99_us"] / 1e3 for t in telemetry.values() if "jitter_p99_us" in t]
+    body_us = [t["loop_time_p50_us"] for t in telemetry.values() if "loop_time_p50_us" in t]
+    rss = [v["VmRSS"] / 1024 for v in sampler.rss.values() if "VmRSS" in v]
+    anon = [v["RssAnon"] / 1024 for v in sampler.rss.values() if "RssAnon" in v]
+    fresh = summary.get("fresh_tick_share")
+    floor_share = concurrent.share if concurrent is not None else None
+    idle_share = idle.share if idle is not None else None
+    return {
+        "n": n,
+        "run": spec.run,
+        "seconds": seconds,
+        "fresh_tick_share": fresh,
+        "floor_share": floor_share,
+        "gap_pp": _pp(fresh, floor_share),
+        "idle_floor_share": idle_share,
+        "gap_idle_pp": _pp(fresh, idle_share),
+        "floor": None if concurrent is None else {**asdict(concurrent), "share": floor_share},
+        "idle_floor": None if idle is None else {**asdict(idle), "share": idle_share},
+        "floor_window": floor_window,
+        "latency_p50_ms": summary.get("latency_p50_ms"),
+        "latency_p99_ms": summary.get("latency_p99_ms"),
+        "control_delay_p50_ms": summary.get("control_delay_p50_ms"),
+        "control_delay_p99_ms": summary.get("control_delay_p99_ms"),
+        "jitter_p99_ms_median": statistics.median(jitter_ms) if jitter_ms else None,
+        "jitter_p99_ms_max": max(jitter_ms) if jitter_ms else None,
+        "telemetry_agents": len(jitter_ms),
+        "agent_loop_time_p50_us": statistics.median(body_us) if body_us else None,
+        "cold_start_s": summary.get("cold_start_s"),
+        "rss_mib_mean": statistics.fmean(rss) if rss else None,
+        "rss_mib_max": max(rss) if rss else None,
+        "rss_anon_mib_mean": statistics.fmean(anon) if anon else None,
+        "rss_agents_sampled": len(rss),
+        "plant_rss_mib": sampler.plant_rss["VmRSS"] / 1024
+        if "VmRSS" in sampler.plant_rss
+        else None,
+        "cpu": sampler.cpu,
+        "agent_overruns": summary.get("agent_overruns"),
+        "agent_ticks": summary.get("agent_ticks"),
+        "plant_stalls": summary.get("plant_stalls"),
+        "ticks": summary.get("ticks"),
+        "real_time_factor": summary.get("real_time_factor"),
+        "final_error": summary.get("final_error"),
+        "agents_seen": len(summary.get("agents_seen") or []),
+        "agents_dropped": list(summary.get("agents_dropped") or []),
+        "agents_failed": dict(summary.get("agents_failed") or {}),
+        "record": summary.get("record"),
+        "error": None,
+    }
+
+
+# --- targets and the table -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Target:
+    text: str
+    n: int | None  # the run it is judged on; None: every run
+    key: str
+    limit: float
+    at_least: bool  # True: value >= limit passes; False: value <= limit passes
+    unit: str
+    aggregate: str = "max"  # over runs, when n is None
+
+
+TARGETS = (
+    Target("N=32: fresh-tick share within 1 pp of the floor", 32, "gap_pp", -1.0, True, " pp"),
+    Target("N=32: latency p50 <= 3 ms", 32, "latency_p50_ms", 3.0, False, " ms"),
+    Target("N=64: fresh-tick share within 3 pp of the floor", 64, "gap_pp", -3.0, True, " pp"),
+    Target("N=32: cold start <= 3 s", 32, "cold_start_s", 3.0, False, " s"),
+    Target("RSS per agent <= 60 MiB (max over agents and runs)", None, "rss_mib_max", 60.0, False,
+           " MiB"),
+)  # fmt: skip
+
+
+NO_VALUE_WHY = {
+    "gap_pp": "no value: no tick ever had all N forces, so no tick was counted",
+    "cold_start_s": "no value: no tick ever had all N forces",
+    "latency_p50_ms": "no value: no force answered a known state",
+    "rss_mib_max": "no value: no agent was sampled",
+}
+
+
+def evaluate_targets(results: Sequence[dict]) -> list[dict]:
+    """One dict per target: text, value, limit, status (PASS, MISS or n/a) and why if n/a."""
+    out = []
+    for t in TARGETS:
+        runs = [r for r in results if t.n is None or r.get("n") == t.n]
+        values = [r.get(t.key) for r in runs if r.get(t.key) is not None]
+        value = None
+        if t.n is None and values:
+            value = max(values) if t.aggregate == "max" else min(values)
+        elif values:
+            value = values[0]
+        if value is None:
+            completed = [r for r in runs if not r.get("error")]
+            if completed:  # the run ended normally but never produced the figure: a miss
+                status, why = "MISS", NO_VALUE_WHY.get(t.key, "no value")
+            else:
+                status = "n/a"
+                why = f"N={t.n} was not run" if not runs else "the run failed"
+            out.append({"target": t.text, "value": None, "limit": t.limit, "status": status,
+                        "why": why, "unit": t.unit})  # fmt: skip
+            continue
+        ok = value >= t.limit if t.at_least else value <= t.limit
+        out.append({"target": t.text, "value": value, "limit": t.limit,
+                    "status": "PASS" if ok else "MISS", "why": "", "unit": t.unit})  # fmt: skip
+    return out
+
+
+def _f(v: Any, spec: str = ".2f", sign: bool = False) -> str:
+    if v is None:
+        return "n/a"
+    return f"{v:+{spec}}" if sign else f"{v:{spec}}"
+
+
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100.0 * v:.2f}"
+
+
+def _pair(a: Any, b: Any, spec: str = ".2f") -> str:
+    return f"{_f(a, spec)} / {_f(b, spec)}"
+
+
+def _cpu(r: dict, key: str, spec: str = ".1f") -> str:
+    return _f((r.get("cpu") or {}).get(key), spec)
+
+
+ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
+    ("fresh-tick share [%]", lambda r: _pct(r.get("fresh_tick_share"))),
+    ("floor: bare loop alongside [%]", lambda r: _pct(r.get("floor_share"))),
+    ("  gap fresh - floor [pp]", lambda r: _f(r.get("gap_pp"), ".2f", sign=True)),
+    ("floor: bare loop idle, before [%]", lambda r: _pct(r.get("idle_floor_share"))),
+    ("  gap fresh - idle floor [pp]", lambda r: _f(r.get("gap_idle_pp"), ".2f", sign=True)),
+    ("floor lateness p99 / max [ms]",
+     lambda r: _pair((r.get("floor") or {}).get("late_p99_ms"),
+                     (r.get("floor") or {}).get("late_max_ms"), ".1f")),
+    ("latency p50 / p99 [ms]", lambda r: _pair(r.get("latency_p50_ms"), r.get("latency_p99_ms"))),
+    ("control delay p50 / p99 [ms]",
+     lambda r: _pair(r.get("control_delay_p50_ms"), r.get("control_delay_p99_ms"))),
+    ("jitter p99: agents' median / max [ms]",
+     lambda r: _pair(r.get("jitter_p99_ms_median"), r.get("jitter_p99_ms_max"))),
+    ("cold start [s]", lambda r: _f(r.get("cold_start_s"))),
+    ("RSS per agent: mean / max [MiB]",
+     lambda r: _pair(r.get("rss_mib_mean"), r.get("rss_mib_max"), ".1f")),
+    ("  of it private (RssAnon), mean [MiB]", lambda r: _f(r.get("rss_anon_mib_mean"), ".1f")),
+    ("plant RSS [MiB]", lambda r: _f(r.get("plant_rss_mib"), ".1f")),
+    ("CPU: system busy / steal [% all]",
+     lambda r: f"{_cpu(r, 'system_busy_pct')} / {_cpu(r, 'steal_pct')}"),
+    ("CPU pressure, some [% of time]", lambda r: _cpu(r, "cpu_pressure_pct")),
+    ("CPU: plant / all agents [% core]",
+     lambda r: f"{_cpu(r, 'plant_core_pct')} / {_cpu(r, 'agents_core_pct')}"),
+    ("CPU per agent tick [us]", lambda r: _cpu(r, "agent_cpu_us_per_tick", ".0f")),
+    ("agent tick body p50, median [us]", lambda r: _f(r.get("agent_loop_time_p50_us"), ".0f")),
+    ("run-queue wait per agent tick [us]",
+     lambda r: _cpu(r, "agent_runq_wait_us_per_tick", ".0f")),
+    ("agent overruns / ticks",
+     lambda r: f"{_f(r.get('agent_overruns'), 'd')} / {_f(r.get('agent_ticks'), 'd')}"),
+    ("CPU: other processes [% all]", lambda r: _cpu(r, "other_processes_pct")),
+    ("plant sim/wall rate; stalls",
+     lambda r: f"{_f(r.get('real_time_factor'), '.3f')}; {_f(r.get('plant_stalls'), 'd')}"),
+    ("agents ever stale or gone", lambda r: str(len(r.get("agents_dropped") or []))),
+    ("final ||e||", lambda r: _f(r.get("final_error"), ".1e")),
+)  # fmt: skip
+
+
+def format_table(results: Sequence[dict], targets: Sequence[dict], header: str = "") -> str:
+    """The results as a table (one column per N) and one PASS/MISS line per target."""
+    lines = [header] if header else []
+    label_w = max(len(label) for label, _ in ROWS)
+    cols = []
+    for r in results:
+        if r.get("error"):
+            cells = [f"failed: {r['error']}"[:40]] + [""] * (len(ROWS) - 1)
+        else:
+            cells = [fn(r) for _, fn in ROWS]
+        cols.append([f"N={r.get('n')}", *cells])
+    widths = [max(len(c) for c in col) for col in cols]
+    rows = [["", *(c[0] for c in cols)]]
+    for i, (label, _) in enumerate(ROWS):
+        rows.append([label, *(c[i + 1] for c in cols)])
+    for row in rows:
+        cells = [row[0].ljust(label_w)] + [
+            cell.rjust(w) for cell, w in zip(row[1:], widths, strict=True)
+        ]
+        lines.append("  ".join(cells).rstrip())
+    others = [
+        (r.get("n"), (r.get("cpu") or {}).get("other_processes_pct"))
+        for r in results
+        if (r.get("cpu") or {}).get("other_processes_pct") is not None
+    ]
+    busy = [f"N={n}: {v:.0f} %" for n, v in others if v > BUSY_MACHINE_PCT]
+    if busy:
+        lines.append("")
+        lines.append(
+            "note: processes outside the bench used CPU during the runs ("
+            + ", ".join(busy)
+            + " of all CPUs): the figures for those runs are pessimistic"
+        )
+    lines.append("")
+    lines.append("targets:")
+    for t in targets:
+        if t["value"] is None:
+            lines.append(f"  {t['status']:<4}  {t['target']}: {t['why']}")
+        else:
+            spec = "+.2f" if t["unit"] == " pp" else ".2f"
+            lines.append(f"  {t['status']:<4}  {t['target']}: {t['value']:{spec}}{t['unit']}")
+    return "\n".join(lines)
+
+
+# --- the command -----------------------------------------------------------------------------
+
+
+def _agent_counts(text: str) -> tuple[int, ...]:
+    try:
+        ns = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N,N,... (integers), got {text!r}") from None
+    if not ns or any(n < 1 for n in ns):
+        raise argparse.ArgumentTypeError(f"agent counts must be >= 1, got {text!r}")
+    return ns
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (np.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "runtime",
+        help="real-time swarm at N = 4..64 agent processes against a bare loop's floor",
+        description=(
+            "Run the plant and N agent processes at 100 Hz in real time for each N; report the "
+            "fresh-tick share beside a bare fixed-rate loop's on-time share measured alongside "
+            "(and idle, right before), latency and control delay, the agents' loop jitter, cold "
+            "start, RSS and CPU per agent, and PASS/MISS per target. Progress goes to stderr. "
+            "Exit code 0 when every run completed, whatever the targets; 1 if a run failed."
+        ),
+    )
+    p.add_argument(
+        "--agents",
+        type=_agent_counts,
+        default=DEFAULT_NS,
+        metavar="N,N,...",
+        help="agent counts, one run each (4,16,32,64)",
+    )
+    p.add_argument(
+        "--seconds",
+        type=_positive,
+        default=DEFAULT_SECONDS,
+        metavar="S",
+        help=f"sim seconds per run, run in full (no end on settle) ({DEFAULT_SECONDS:g})",
+    )
+    p.add_argument(
+        "--no-idle-floor",
+        action="store_true",
+        help="skip the idle bare-loop floor before each run (saves S seconds per run)",
+    )
+    p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+
+    def log(msg: str) -> None:
+        if not args.no_progress:
+            print(f"bench runtime: {msg}", file=sys.stderr, flush=True)
+
+    results: list[dict] = []
+    for n in args.agents:
+        try:
+            r = bench_one(
+                n,
+                args.seconds,
+                Path(args.out),
+                run=f"bench-rt-{stamp}-n{n}",
+                idle_floor=not args.no_idle_floor,
+                progress=not args.no_progress,
+                log=log,
+            )
+        except (RuntimeError, TimeoutError, OSError) as exc:
+            log(f"N={n}: run failed: {exc}")
+            r = {"n": n, "error": str(exc)}
+        else:
+            log(
+                f"N={n}: fresh {_pct(r['fresh_tick_share'])} % beside a floor of "
+                f"{_pct(r['floor_share'])} % (idle {_pct(r['idle_floor_share'])} %), latency "
+                f"p50 {_f(r['latency_p50_ms'])} ms, cold start {_f(r['cold_start_s'])} s"
+            )
+        results.append(r)
+    targets = evaluate_targets(results)
+    failed = any(r.get("error") for r in results)
+    if args.json:
+        print(json.dumps({
+            "rate": RATE, "seconds": args.seconds, "cpus": os.cpu_count(),
+            "results": results, "targets": targets,
+        }))  # fmt: skip
+    else:
+        header = (
+            f"eciton bench runtime: {RATE:g} Hz, real time, {args.seconds:g} s of sim per run, "
+            f"{os.cpu_count()} CPUs"
+        )
+        print(format_table(results, targets, header))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(probe_main())

@@ -1,0 +1,110 @@
+"""Smoke tests of `eciton bench runtime`: the floor's on-time definition, the table, one tiny run.
+
+No timing is asserted: a benchmark measures, it does not pass or fail on a noisy VM. The tiny
+run (2 agents, 2 s) starts real processes through the launcher and checks none is left.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.bench_runtime import (
+    bare_loop,
+    evaluate_targets,
+    floor_from_lateness,
+    format_table,
+    measure_floor,
+)
+from deploy.cli import main
+
+pytestmark = pytest.mark.timeout(60)
+
+PERIOD = 0.01
+
+
+def test_on_time_is_woken_within_one_period_and_a_stall_costs_each_passed_deadline():
+    # a 35 ms stall at deadline 1: deadlines 1, 2, 3 are stamped 35, 25, 15 ms late, 4 is 5 ms
+    lateness = np.array([0.0005, 0.035, 0.025, 0.015, 0.005, 0.0001])
+    floor = floor_from_lateness(0.0, PERIOD, lateness)
+    assert (floor.ticks, floor.on_time) == (6, 3)
+    assert floor.share == pytest.approx(0.5)
+    assert floor.late_max_ms == pytest.approx(35.0)
+    assert floor_from_lateness(0.0, PERIOD, np.array([PERIOD])).on_time == 1  # boundary: on time
+
+
+def test_floor_window_keeps_only_deadlines_inside_it():
+    lateness = np.array([0.05, 0.0, 0.0, 0.05])  # deadlines at 10.00, 10.01, 10.02, 10.03
+    floor = floor_from_lateness(10.0, PERIOD, lateness, window=(10.005, 10.025))
+    assert (floor.ticks, floor.on_time) == (2, 2)
+    empty = floor_from_lateness(10.0, PERIOD, lateness, window=(20.0, 21.0))
+    assert empty.ticks == 0 and empty.share is None and empty.late_p99_ms is None
+
+
+def test_bare_loop_runs_to_its_deadlines_and_stops_on_request():
+    start, lateness = bare_loop(100.0, threading.Event(), max_seconds=0.2)
+    assert 1 <= len(lateness) <= 21 and np.all(lateness >= 0.0)
+    stop = threading.Event()
+    stop.set()
+    assert len(bare_loop(100.0, stop, max_seconds=5.0)[1]) == 0
+    floor = measure_floor(0.2)
+    assert floor.ticks >= 1 and 0.0 <= floor.share <= 1.0
+
+
+def test_table_and_targets_with_missing_and_failed_runs():
+    results = [
+        {"n": 4, "fresh_tick_share": 0.99, "floor_share": 0.995, "gap_pp": -0.5,
+         "latency_p50_ms": 0.8, "cold_start_s": 1.2, "rss_mib_max": 44.0, "cpu": {}},
+        {"n": 32, "fresh_tick_share": 0.9, "floor_share": 0.97, "gap_pp": -7.0,
+         "latency_p50_ms": 2.5, "cold_start_s": None, "rss_mib_max": 70.0},
+        {"n": 64, "error": "the plant exited with code 1"},
+    ]  # fmt: skip
+    targets = evaluate_targets(results)
+    # N=32 gap, N=32 latency, N=64 gap (the run failed: n/a), N=32 cold start (the run
+    # completed without one: a miss), RSS (max over the runs)
+    assert [t["status"] for t in targets] == ["MISS", "PASS", "n/a", "MISS", "MISS"]
+    assert targets[4]["value"] == 70.0
+    table = format_table(results, targets, header="hdr")
+    assert table.splitlines()[0] == "hdr"
+    for text in ("N=4", "N=32", "N=64", "failed: the plant exited", "MISS", "PASS", "n/a"):
+        assert text in table
+    assert "-7.00" in table and "99.00" in table
+
+
+def test_tiny_run_through_the_cli(tmp_path, capsys):
+    rc = main(
+        ["bench", "runtime", "--agents", "2", "--seconds", "2", "--no-idle-floor",
+         "--no-progress", "--json", "--out", str(tmp_path / "runs")]
+    )  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    (r,) = out["results"]
+    assert r["error"] is None and r["n"] == 2 and r["agents_seen"] == 2
+    assert r["floor"]["ticks"] > 0 and r["rss_agents_sampled"] == 2
+    for key in ("fresh_tick_share", "latency_p50_ms", "jitter_p99_ms_max", "cold_start_s"):
+        assert r[key] is not None, key
+    assert (tmp_path / "runs" / r["run"] / "floor-probe.json").exists()
+    table = format_table(out["results"], out["targets"])
+    assert "N=2" in table and "fresh-tick share" in table
+    assert not _live_pids_mentioning(r["run"]), "the run left processes behind"
+
+
+def _live_pids_mentioning(text: str) -> list[int]:
+    """Live (non-zombie) processes whose command line contains text: the plant, agents and
+    probe of a run all carry its name (--run NAME, or the probe's file under OUT/NAME/)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if text in cmdline and state != "Z":
+            found.append(int(entry.name))
+    return found
