@@ -258,7 +258,7 @@ def plot(run: str | Path, out: Path | None = None) -> Path:
     for ax in axes:
         ax.grid(True, alpha=0.3)
 
-    name = record.scenario.get("name", path.stem)
+    name = record.scenario.get("run") or record.scenario.get("name") or path.stem
     fig.suptitle(f"{name}" + ("" if record.complete else " (truncated record)"))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
