@@ -32,6 +32,13 @@ own next tick takes up to one: what is left for wake-ups and transport is one pe
 deadlines inside the plant's counting window (from its first tick with all N forces to the
 run's end) count for the concurrent floor. The gap is fresh share - floor, in percentage points.
 
+Gains. For N evenly spaced agents the decentralized law's resultant map is T = (N / 2) I, so
+with Table 1's gains the loop gain grows with N and the delay margin falls to ~19 ms at N = 32
+and ~10 ms at N = 64, within reach of the control delay the agents' own phase alone causes:
+the object diverges, the plant's state goes non-finite, the bus rejects it, and the fresh-tick
+share then measures that, not the runtime. By default (--gains scaled) each run uses
+K_p, K_d times 4 / N, the N = 4 closed loop at every N; --gains paper keeps 10 and 5.
+
 Targets (2-core machine): at N = 32 the fresh share within 1 pp of the floor and latency p50
 <= 3 ms; at N = 64 within 3 pp; cold start for 32 agents <= 3 s; RSS per agent <= 60 MiB.
 PASS / MISS lines follow the table; a MISS is a measurement, not an error (exit code 0; 1 if a
@@ -62,6 +69,8 @@ RATE = 100.0  # [Hz] control rate of the agents and tick rate of the plant
 DEFAULT_NS = (4, 16, 32, 64)
 DEFAULT_SECONDS = 12.0  # [s] of sim time per run
 RADIUS = 0.2  # [m] object radius; agents evenly spaced on the rim
+PAPER_GAINS = (10.0, 5.0)  # (K_p, K_d) of the paper's Table 1
+GAINS_REFERENCE_N = 4  # --gains scaled keeps the closed loop of this N at every N
 PROBE_STOP_TIMEOUT = 5.0  # [s] for the floor helper to write its result after SIGTERM
 SAMPLE_POLL = 0.05  # [s] the sampler's poll of the plant's sim time
 BUSY_MACHINE_PCT = 5.0  # [% of all CPUs] used by other processes: the table says so
@@ -360,12 +369,31 @@ def _pp(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None else 100.0 * (a - b)
 
 
+def bench_gains(n: int, gains: str) -> tuple[float, float]:
+    """(K_p, K_d) for a run of n evenly spaced agents.
+
+    "paper": Table 1's gains at every N. "scaled": the paper's gains times 4 / n. For n evenly
+    spaced agents the decentralized law's resultant map is T = (n / 2) I, so the loop gain grows
+    with n and the closed loop's delay margin shrinks (about 135, 38, 19, 10 ms at n = 4, 16,
+    32, 64 with Table 1's gains; the agents' own phase alone adds 0-10 ms); scaling keeps the
+    n = 4 loop at every n, so a runtime figure is not a diverging object's.
+    """
+    kp, kd = PAPER_GAINS
+    if gains == "paper":
+        return kp, kd
+    if gains != "scaled":
+        raise ValueError(f"gains must be 'scaled' or 'paper', got {gains!r}")
+    k = GAINS_REFERENCE_N / n
+    return kp * k, kd * k
+
+
 def bench_one(
     n: int,
     seconds: float,
     out_dir: Path,
     run: str,
     idle_floor: bool = True,
+    gains: str = "scaled",
     progress: bool = False,
     log: Callable[[str], None] = lambda _msg: None,
 ) -> dict[str, Any]:
@@ -374,6 +402,8 @@ def bench_one(
     Raises RuntimeError / TimeoutError if the run fails (the launcher reaps everything first).
     """
     from deploy.launcher import Launcher, RunSpec, rim_agents
+
+    kp, kd = bench_gains(n, gains)
 
     idle = None
     if idle_floor:
@@ -386,6 +416,8 @@ def bench_one(
         rate=RATE,
         clock="realtime",
         radius=RADIUS,
+        kp=kp,
+        kd=kd,
         duration=seconds,
         end_on_settle=False,
     )
@@ -435,6 +467,9 @@ def bench_one(
         "n": n,
         "run": spec.run,
         "seconds": seconds,
+        "gains": gains,
+        "kp": kp,
+        "kd": kd,
         "fresh_tick_share": fresh,
         "floor_share": floor_share,
         "gap_pp": _pp(fresh, floor_share),
@@ -687,6 +722,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="skip the idle bare-loop floor before each run (saves S seconds per run)",
     )
+    p.add_argument(
+        "--gains",
+        choices=("scaled", "paper"),
+        default="scaled",
+        help="scaled (default): K_p, K_d times 4/N, the same closed loop at every N (the "
+        "decentralized T is N/2 I here, so with fixed gains the delay margin falls to ~10 ms "
+        "at N=64 and the object diverges); paper: K_p=10, K_d=5 at every N",
+    )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress on stderr")
@@ -709,6 +752,7 @@ def run(args: argparse.Namespace) -> int:
                 Path(args.out),
                 run=f"bench-rt-{stamp}-n{n}",
                 idle_floor=not args.no_idle_floor,
+                gains=args.gains,
                 progress=not args.no_progress,
                 log=log,
             )
@@ -726,13 +770,14 @@ def run(args: argparse.Namespace) -> int:
     failed = any(r.get("error") for r in results)
     if args.json:
         print(json.dumps({
-            "rate": RATE, "seconds": args.seconds, "cpus": os.cpu_count(),
+            "rate": RATE, "seconds": args.seconds, "cpus": os.cpu_count(), "gains": args.gains,
             "results": results, "targets": targets,
         }))  # fmt: skip
     else:
         header = (
             f"eciton bench runtime: {RATE:g} Hz, real time, {args.seconds:g} s of sim per run, "
-            f"{os.cpu_count()} CPUs"
+            f"{os.cpu_count()} CPUs, gains {args.gains}"
+            + (" (K_p, K_d = 10, 5 times 4/N)" if args.gains == "scaled" else " (K_p=10, K_d=5)")
         )
         print(format_table(results, targets, header))
     return 1 if failed else 0

@@ -15,6 +15,7 @@ import pytest
 
 from deploy.bench_runtime import (
     bare_loop,
+    bench_gains,
     evaluate_targets,
     floor_from_lateness,
     format_table,
@@ -53,6 +54,14 @@ def test_bare_loop_runs_to_its_deadlines_and_stops_on_request():
     assert len(bare_loop(100.0, stop, max_seconds=5.0)[1]) == 0
     floor = measure_floor(0.2)
     assert floor.ticks >= 1 and 0.0 <= floor.share <= 1.0
+
+
+def test_scaled_gains_keep_the_n4_loop_and_paper_gains_are_table_1():
+    assert bench_gains(4, "scaled") == (10.0, 5.0)
+    assert bench_gains(32, "scaled") == (1.25, 0.625)
+    assert bench_gains(64, "paper") == (10.0, 5.0)
+    with pytest.raises(ValueError):
+        bench_gains(4, "other")
 
 
 def test_table_and_targets_with_missing_and_failed_runs():
