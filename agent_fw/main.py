@@ -2,7 +2,14 @@
 
 `eciton agent ...` (or `python -m agent_fw ...`) runs this. Boot calibrates (refusing to start
 on a degenerate attachment point), then the firmware steps at its own fixed rate on the
-monotonic clock (real time) or once per plant tick (lockstep), and publishes its force. It
+monotonic clock (real time) or once per plant tick (lockstep), and publishes its force.
+
+Real time: the Zenoh callbacks only store the latest state (mailbox) and the main thread's
+fixed-rate loop steps the firmware. Lockstep: the firmware's clock is the plant's sim time, and
+the state callback itself steps it on that tick's data and answers with a force tagged with the
+tick (no hand-off to another thread: it would cost a thread wake-up per tick, the largest cost
+of a lockstep tick); the main thread only does housekeeping. The step takes tens of
+microseconds, short enough for a Zenoh callback. It
 subscribes to the plant's state and events only, never to another agent. SIGTERM / SIGINT, or
 the plant's end-of-run event, shut it down: a last zero force, its liveliness token withdrawn,
 the session closed within a bounded time, and its counters printed.
@@ -50,6 +57,7 @@ logger = logging.getLogger(__name__)
 
 CLOCKS = ("realtime", "lockstep")
 TELEMETRY_PERIOD = 1.0  # [s] of wall time
+ATTACHMENT_WAIT = 5.0  # [s] wall: at most this long for the coordinator to be known
 EXIT_DEGENERATE = 3
 
 
@@ -85,6 +93,13 @@ class AgentProcess:
         self._next_telemetry = 0.0
         self._parent = os.getppid()
         self.exit_with_parent = False
+        # Lockstep: the firmware is stepped on the state callback's thread, under this lock
+        # (shutdown comes from the main thread).
+        self._step_lock = threading.Lock()
+        self._held: Outputs | None = None  # the output of the last firmware step
+        self._next_step = 0.0  # sim time of the next firmware step (its own rate)
+        self._tick_state: PlantState | None = None  # the latest tick's state
+        self._tick_started = 0.0  # monotonic time it arrived
 
     # --- callbacks (Zenoh threads: store and signal only) -------------------------------
     def _on_state(self, _key: str, msg: PlantState) -> None:
@@ -180,31 +195,65 @@ class AgentProcess:
         self.loop_stats = loop.stats
         loop.run(self.tick, self.stop)
 
-    def _run_lockstep(self) -> None:
-        """Step once per plant tick, on that tick's data; the clock is the plant's sim time."""
-        period = self.config.period
-        next_deadline = 0.0
-        held: Outputs | None = None
-        last_done = -1
-        while not self.stop.is_set():
-            if not self.mail.new_state.wait(0.2):
-                self._housekeeping()
-                continue
-            self.mail.new_state.clear()
+    def _on_state_lockstep(self, _key: str, msg: PlantState) -> None:
+        """One lockstep tick, on the Zenoh thread: step on tick msg.seq's data, answer it.
+
+        The firmware's clock is sim time: it steps when its own period has elapsed in sim time
+        (every tick when its rate is the plant's) and otherwise answers with its held output;
+        its watchdog sees state as fresh as the tick it came with. In centralized mode tick
+        k's data includes the coordinator's command tagged k: the tick runs when both are in,
+        on whichever callback brings the second.
+        """
+        started = time.monotonic()
+        with self._step_lock:
+            if self.stop.is_set() or msg.seq <= self.last_seq:
+                return  # shutting down, or a tick already answered
+            self._tick_state, self._tick_started = msg, started
+            self._lockstep_tick()
+
+    def _on_command_lockstep(self, _key: str, msg: ForceCommand) -> None:
+        with self._step_lock:
             with self.mail.lock:
-                state = self.mail.state
-            if state is None or state.seq <= last_done:
-                continue
-            started = time.monotonic()
-            now = state.t
-            if held is None or now >= next_deadline - 1e-9:
-                inputs, _ = self._inputs(now, lockstep=True)
-                held = self.firmware.step(now, inputs)
-                next_deadline = now + period
-            t_state = started
-            self._publish(Outputs(held.f, state.seq, held.phase, held.saturated), t_state)
-            last_done = state.seq
-            self.loop_stats.record(started, started, time.monotonic())
+                self.mail.command, self.mail.command_received = msg, time.monotonic()
+            if not self.stop.is_set():
+                self._lockstep_tick()
+
+    def _lockstep_tick(self) -> None:
+        """Answer the pending tick if its data is complete (called with _step_lock held)."""
+        msg = self._tick_state
+        if msg is None or msg.seq <= self.last_seq:
+            return
+        now = msg.t
+        held = self._held
+        if held is None or now >= self._next_step - 1e-9:
+            command = None
+            if self.config.controller == "centralized":
+                cmd = self.mail.command
+                if cmd is None or cmd.seq != msg.seq:
+                    return  # the coordinator's command for this tick is not in yet
+                command = Command(cmd.seq, np.array(cmd.f), now)
+            sample = PlantSample(msg.seq, np.array(msg.e), np.array(msg.e_dot), now)
+            held = self._held = self.firmware.step(now, Inputs(sample, command))
+            self._next_step = now + self.config.period
+        self.last_seq = msg.seq
+        f = held.f
+        started, sent = self._tick_started, time.monotonic()
+        self.force_pub.put(
+            AgentForce(
+                agent_id=self.config.agent_id,
+                seq=msg.seq,
+                f=(float(f[0]), float(f[1])),
+                r=self.config.r_i,
+                t_agent=sent,
+                dwell=sent - started,
+            )
+        )
+        self.published += 1
+        self.loop_stats.record(started, started, time.monotonic())
+
+    def _run_lockstep(self) -> None:
+        """The state callback does the ticks; this thread only does housekeeping."""
+        while not self.stop.wait(TELEMETRY_PERIOD / 2):
             self._housekeeping()
 
     def run(self) -> int:
@@ -218,26 +267,31 @@ class AgentProcess:
         with Bus(self.bus_config) as bus:
             self.force_pub = bus.publisher(self.keys.force(self.config.agent_id))
             self.telemetry_pub = bus.publisher(self.keys.telemetry(self.config.agent_id))
-            bus.subscribe(self.keys.state, PlantState, self._on_state)
+            on_state = self._on_state_lockstep if self.clock == "lockstep" else self._on_state
+            bus.subscribe(self.keys.state, PlantState, on_state)
             bus.subscribe(self.keys.events, PlantEvent, self._on_event)
             if self.config.controller == "centralized":
-                bus.subscribe(
-                    self.keys.command(self.config.agent_id), ForceCommand, self._on_command
+                on_command = (
+                    self._on_command_lockstep if self.clock == "lockstep" else self._on_command
                 )
-                bus.declare_token(self.keys.alive(self.config.agent_id))
-                bus.put(
-                    self.keys.attachment(self.config.agent_id),
-                    AgentAttachment(self.config.agent_id, (float(r_hat[0]), float(r_hat[1]))),
+                bus.subscribe(self.keys.command(self.config.agent_id), ForceCommand, on_command)
+                # The attachment goes out before the token, on the same link: the coordinator
+                # knows r_hat by the time the plant counts this agent in (and sends tick 0).
+                attachment = bus.publisher(self.keys.attachment(self.config.agent_id))
+                attachment.wait_for_subscribers(ATTACHMENT_WAIT)
+                attachment.put(
+                    AgentAttachment(self.config.agent_id, (float(r_hat[0]), float(r_hat[1])))
                 )
-            else:
-                bus.declare_token(self.keys.alive(self.config.agent_id))
+            bus.declare_token(self.keys.alive(self.config.agent_id))
             try:
                 if self.clock == "realtime":
                     self._run_realtime()
                 else:
                     self._run_lockstep()
             finally:
-                out = self.firmware.shutdown(time.monotonic())
+                with self._step_lock:  # no lockstep tick in progress, none after this
+                    self.stop.set()
+                    out = self.firmware.shutdown(time.monotonic())
                 try:
                     self._publish(out, time.monotonic())
                     self.publish_telemetry()

@@ -61,6 +61,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--no-end-on-settle", action="store_true", help="run the whole duration even after settling"
     )
     p.add_argument(
+        "--physics-dt",
+        type=scenario_args.positive_float,
+        default=None,
+        metavar="S",
+        help="the plant's fixed integration step [s] (default: one tick in lockstep, where "
+        "forces are held for the whole tick; 1 ms in real time)",
+    )
+    p.add_argument(
         "--rate-limit",
         type=scenario_args.positive_float,
         default=None,
@@ -134,6 +142,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
                 t, AgentSpec(f"j{k}", (R * float(np.cos(a)), R * float(np.sin(a))), len(agents) + k)
             )
         )
+    physics_args = () if args.physics_dt is None else ("--physics-dt", repr(args.physics_dt))
     return RunSpec(
         run=args.run_name or time.strftime("run-%Y%m%d-%H%M%S"),
         agents=agents,
@@ -154,6 +163,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         end_on_settle=not args.no_end_on_settle,
         faults=tuple(faults),
         joins=tuple(joins),
+        extra_plant_args=physics_args,
     )
 
 

@@ -4,6 +4,17 @@ PlantCore owns the object's state and each agent's latest force. A force acts at
 contact point r_i (which the agent reports: it is its physical mounting) and is held until it is
 replaced, until the agent leaves, or until it is older than the staleness timeout. The object is
 integrated at a fixed physics step with the same model functions as the reference simulator.
+
+The forces are summed in agent-id order, whatever order they arrived in, so the same forces give
+the same resultant to the last bit (a lockstep run is reproducible bit for bit). The resultant
+and the error of the current state are cached until the forces or the state change: the plant's
+loop asks for them several times per tick.
+
+Physics step. In real time the plant integrates at physics_dt (1 ms by default) on the wall
+clock, and a force acts from the step after it arrives. In lockstep every force is held for the
+whole tick (zero-order hold, as in the reference simulator's sampled control), so the step only
+sets the integration accuracy; one classical RK4 step per 10 ms tick is accurate to about 1e-8
+for these dynamics, and the plant process defaults physics_dt to the tick period there.
 """
 
 from __future__ import annotations
@@ -54,10 +65,10 @@ class PlantConfig:
         return round(self.tick_period / self.physics_dt)
 
 
-@dataclass
+@dataclass(frozen=True)
 class ForceSlot:
-    f: np.ndarray  # (2,) object frame [N]
-    r: np.ndarray  # (2,) true contact point [m]
+    f: tuple[float, float]  # object frame [N]
+    r: tuple[float, float]  # true contact point [m]
     seq: int  # state seq it was computed from
     received_at: float  # plant clock when it arrived
 
@@ -97,6 +108,8 @@ class PlantCore:
         self.seq = 0  # current tick
         self.forces: dict[str, ForceSlot] = {}
         self.settle = SettleTracker()
+        self._resultant: tuple[int | None, np.ndarray] | None = None  # (only_seq, F) cache
+        self._observed: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
     # --- forces -------------------------------------------------------------------------
     def receive_force(self, agent_id: str, f, r, seq: int, now: float) -> bool:
@@ -105,12 +118,19 @@ class PlantCore:
         if slot is not None and seq < slot.seq:
             return False
         self.forces[agent_id] = ForceSlot(
-            np.asarray(f, dtype=float), np.asarray(r, dtype=float), int(seq), now
+            (float(f[0]), float(f[1])), (float(r[0]), float(r[1])), int(seq), now
         )
+        self._resultant = None
         return True
 
     def drop(self, agent_id: str) -> bool:
+        self._resultant = None
         return self.forces.pop(agent_id, None) is not None
+
+    def clear_forces(self) -> None:
+        """Drop every force; the old dict is left as it was (a record may still hold it)."""
+        self.forces = {}
+        self._resultant = None
 
     def expire(self, now: float) -> list[str]:
         """Remove forces older than the staleness timeout; returns who was dropped."""
@@ -118,14 +138,25 @@ class PlantCore:
         stale = [a for a, s in self.forces.items() if now - s.received_at > limit]
         for a in stale:
             del self.forces[a]
+        if stale:
+            self._resultant = None
         return stale
 
     def resultant(self, only_seq: int | None = None) -> np.ndarray:
-        """(F_x, F_y, M_z) of the held forces (only those computed from only_seq, if given)."""
-        slots = [s for s in self.forces.values() if only_seq is None or s.seq == only_seq]
+        """(F_x, F_y, M_z) of the held forces (only those computed from only_seq, if given).
+
+        Summed in agent-id order, so the value does not depend on the order of arrival.
+        """
+        cached = self._resultant
+        if cached is not None and cached[0] == only_seq:
+            return cached[1]
+        slots = [s for _, s in sorted(self.forces.items()) if only_seq is None or s.seq == only_seq]
         if not slots:
-            return np.zeros(3)
-        return resultant(np.stack([s.f for s in slots]), np.stack([s.r for s in slots]))
+            F = np.zeros(3)
+        else:
+            F = resultant(np.array([s.f for s in slots]), np.array([s.r for s in slots]))
+        self._resultant = (only_seq, F)
+        return F
 
     # --- physics ------------------------------------------------------------------------
     def physics_step(self, F: np.ndarray) -> None:
@@ -134,18 +165,30 @@ class PlantCore:
 
     def advance_tick(self, F: np.ndarray) -> None:
         """Integrate one tick period with F held (lockstep), then start the next tick."""
+        y, dt, params = self.y, self.config.physics_dt, self.config.params
         for _ in range(self.config.substeps):
-            self.physics_step(F)
+            y = rk4_step(y, F, dt, params)
+        self.y = y
         self.seq += 1
         self.t = self.seq * self.config.tick_period  # no accumulated rounding over long runs
 
     # --- observation --------------------------------------------------------------------
+    def _observe_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(y, e, e_dot, ||e||) of the current state, computed once per state."""
+        obs = self._observed
+        y = self.y
+        if obs is None or obs[0] is not y:
+            e = object_error(y, self.config.params.target)
+            obs = (y, e, object_error_rate(y), float(np.sqrt(e @ e)))
+            self._observed = obs
+        return obs
+
     def error(self) -> tuple[np.ndarray, np.ndarray]:
-        return object_error(self.y, self.config.params.target), object_error_rate(self.y)
+        _, e, e_dot, _ = self._observe_state()
+        return e, e_dot
 
     def error_norm(self) -> float:
-        e, _ = self.error()
-        return float(np.sqrt(e @ e))
+        return self._observe_state()[3]
 
     def observe(self) -> None:
         """Feed the settle tracker at the current time."""

@@ -6,9 +6,13 @@ every tick period the state is published. A force older than the staleness timeo
 presence comes from the agents' liveliness tokens.
 
 Lockstep: the plant publishes tick k and waits until every live agent has answered with a force
-tagged k, or until the per-tick wall-clock deadline; only answers tagged k act on tick k. An
-agent that dies or stalls is released by its liveliness withdrawal or by the deadline, recorded
-as an event, so the run never hangs.
+tagged k, or until the per-tick wall-clock deadline; only answers tagged k, received while tick k
+is open, act on tick k. An agent that dies or stalls is released by its liveliness withdrawal
+(`leave`) or by the deadline (`barrier_timeout`), so the run never hangs. A timed-out agent is
+not waited for again until one of its answers makes it in time (`barrier_rejoin`); its late
+answers are counted and dropped (`late_answer`). The callbacks keep the barrier's bookkeeping:
+the answer that empties the set of awaited agents wakes the loop, once. Forces are applied in
+agent-id order (plant.core), so a lockstep run is reproducible bit for bit.
 
 The run ends on settling (||e|| in the band for settle_hold) or at the duration; the plant then
 publishes an `end` event, on which agents shut down, and writes the summary into the record.
@@ -32,7 +36,7 @@ import numpy as np
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentTelemetry, PlantEvent, PlantState
 from bus.session import Bus, BusConfig
-from plant.core import PlantConfig, PlantCore
+from plant.core import ForceSlot, PlantConfig, PlantCore
 from plant.model import ObjectParams
 from plant.record import RunRecorder
 
@@ -41,6 +45,9 @@ logger = logging.getLogger(__name__)
 CLOCKS = ("realtime", "lockstep")
 FRESH_TICKS = 2  # a force is fresh if computed from state at most this many ticks old
 MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its clock
+RECORD_BATCH = 25  # lockstep ticks recorded together
+BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a lockstep barrier waiting longer flushes the record
+REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
 
 
 @dataclass(frozen=True)
@@ -58,6 +65,21 @@ class PlantRunConfig:
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+
+
+@dataclass(frozen=True)
+class _TickRecord:
+    """One tick as the record keeps it (lockstep writes it while the next tick is out)."""
+
+    seq: int
+    t: float
+    y: np.ndarray
+    e: np.ndarray
+    e_dot: np.ndarray
+    error_norm: float
+    forces: dict[str, ForceSlot]  # the forces that acted on this tick (a copy)
+    live: set[str]
+    wall: float  # monotonic time when the tick's forces were complete
 
 
 def _percentiles_ms(values: list[float]) -> tuple[float | None, float | None]:
@@ -85,7 +107,16 @@ class PlantProcess:
         self.sent_at: dict[int, float] = {}
         self.latency: list[float] = []  # plant -> agent -> plant, less the agent's dwell [s]
         self.control_delay: list[float] = []  # state publication -> its force acting [s]
-        self.lockstep_seq = -1
+        # Lockstep barrier, also guarded by self.cond:
+        self.open_tick = -1  # the tick whose answers count, -1 while none is open
+        self.answers: dict[str, tuple[AgentForce, float]] = {}  # answers tagged open_tick
+        self.waiting: set[str] = set()  # agents the open tick still waits for
+        self.late_answers = 0  # answers that came after their tick closed (dropped)
+        self.late_from: set[str] = set()  # who sent them, since the loop last looked
+        self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
+        self.lockstep_result: str | None = None  # why the run ended (set by whoever ended it)
+        self.lockstep_done = False  # the loop is over: no callback may advance the plant
+        self._unrecorded: list[_TickRecord] = []  # lockstep ticks waiting to be recorded
         # Main-loop only:
         self.seen: dict[str, float] = {}  # agent -> sim time first seen
         self.dropped: dict[str, str] = {}  # agent -> why, while it is gone
@@ -93,19 +124,31 @@ class PlantProcess:
         self.counted_ticks = 0
         self.all_in_wall: float | None = None  # monotonic time of the first tick with all N
         self.barrier_timeouts = 0
+        self.released: set[str] = set()  # timed out: not waited for until answering in time
+        self.late_reported: set[str] = set()
         self.stalls = 0
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
     def _on_force(self, _key: str, msg: AgentForce) -> None:
         now = time.monotonic()
+        agent_id = msg.agent_id
         with self.cond:
-            self.inbox[msg.agent_id] = (msg, now)
             sent = self.sent_at.get(msg.seq)
             if sent is not None and msg.dwell > 0:
                 self.control_delay.append(now - sent)
                 self.latency.append(max(0.0, now - sent - msg.dwell))
-            if msg.seq == self.lockstep_seq:
-                self.cond.notify_all()
+            if not self.lockstep:
+                self.inbox[agent_id] = (msg, now)
+            elif msg.seq == self.open_tick:
+                self.answers[agent_id] = (msg, now)
+                waiting = self.waiting
+                if agent_id in waiting:
+                    waiting.discard(agent_id)
+                    if not waiting:
+                        self._lockstep_advance()
+            else:  # tagged with a tick that is closed: never applied to another one
+                self.late_answers += 1
+                self.late_from.add(agent_id)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -115,10 +158,16 @@ class PlantProcess:
         with self.cond:
             if alive:
                 self.live.add(agent_id)
+                self.presence.append((agent_id, alive, time.monotonic()))
             else:
                 self.live.discard(agent_id)
                 self.inbox.pop(agent_id, None)
-            self.presence.append((agent_id, alive, time.monotonic()))
+                self.answers.pop(agent_id, None)
+                self.presence.append((agent_id, alive, time.monotonic()))
+                if agent_id in self.waiting:
+                    self.waiting.discard(agent_id)
+                    if not self.waiting and self.open_tick >= 0:
+                        self._lockstep_advance()  # it was the last one awaited
             self.cond.notify_all()
 
     def _on_telemetry(self, _key: str, msg: AgentTelemetry) -> None:
@@ -154,6 +203,7 @@ class PlantProcess:
             else:
                 self.core.drop(agent_id)
                 self.dropped[agent_id] = "left"
+                self.released.discard(agent_id)
                 self._event("leave", agent_id, "liveliness token withdrawn")
 
     def _drain_forces(self, only_seq: int | None = None) -> None:
@@ -168,70 +218,91 @@ class PlantProcess:
             self.core.receive_force(agent_id, msg.f, msg.r, msg.seq, received)
 
     # --- one control tick's bookkeeping -----------------------------------------------------
+    @property
+    def lockstep(self) -> bool:
+        return self.config.clock == "lockstep"
+
     def _publish_state(self, lockstep: bool) -> None:
         core = self.core
         e, e_dot = core.error()
+        y = core.y.tolist()
         now = time.monotonic()
         with self.cond:
             self.sent_at[core.seq] = now
             self.sent_at.pop(core.seq - 1000, None)
-            if lockstep:
-                self.lockstep_seq = core.seq
-        y = core.y
         self.state_pub.put(
             PlantState(
                 seq=core.seq,
                 t=core.t,
-                e=(float(e[0]), float(e[1]), float(e[2])),
-                e_dot=(float(e_dot[0]), float(e_dot[1]), float(e_dot[2])),
-                pose=(float(y[0]), float(y[1]), float(y[2])),
-                velocity=(float(y[3]), float(y[4]), float(y[5])),
+                e=tuple(e.tolist()),
+                e_dot=tuple(e_dot.tolist()),
+                pose=tuple(y[:3]),
+                velocity=tuple(y[3:]),
                 lockstep=lockstep,
             )
         )
 
-    def _record_tick(self) -> None:
+    def _tick_snapshot(self, live: set[str]) -> _TickRecord:
+        """What the record keeps of the current tick, taken before the state moves on."""
         core = self.core
         e, e_dot = core.error()
+        return _TickRecord(
+            core.seq, core.t, core.y, e, e_dot, core.error_norm(), dict(core.forces), live,
+            time.monotonic(),
+        )  # fmt: skip
+
+    def _record_tick(self) -> None:
         with self.cond:
             live = set(self.live)
+        self._write_tick(self._tick_snapshot(live))
+
+    def _write_unrecorded(self) -> None:
+        """Record the lockstep ticks not recorded yet (in batches: warm caches, ~4x cheaper)."""
+        ticks = self._unrecorded
+        for tick in ticks:
+            self._write_tick(tick)
+        ticks.clear()
+
+    def _write_tick(self, tick: _TickRecord) -> None:
+        """Record one tick (its state and the forces that acted on it); count fresh ticks."""
+        seq, t, forces, live = tick.seq, tick.t, tick.forces, tick.live
+        y = tick.y.tolist()  # plain floats: json writes them without a numpy fallback
         self.recorder.state(
             {
-                "seq": core.seq,
-                "t": core.t,
-                "pose": core.y[:3],
-                "velocity": core.y[3:],
-                "e": e,
-                "e_dot": e_dot,
-                "error_norm": float(np.sqrt(e @ e)),
+                "seq": seq,
+                "t": t,
+                "pose": y[:3],
+                "velocity": y[3:],
+                "e": tick.e.tolist(),
+                "e_dot": tick.e_dot.tolist(),
+                "error_norm": tick.error_norm,
                 "agents_alive": len(live),
             }
         )
         period = self.config.plant.tick_period
-        for agent_id, slot in core.forces.items():
-            self.recorder.force(
+        write_force = self.recorder.force
+        for agent_id, slot in forces.items():
+            write_force(
                 {
-                    "t": core.t,
-                    "seq": core.seq,
+                    "t": t,
+                    "seq": seq,
                     "agent_id": agent_id,
                     "f": slot.f,
                     "r": slot.r,
                     "state_seq": slot.seq,
-                    "age": (core.seq - slot.seq) * period,
+                    "age": (seq - slot.seq) * period,
                 }
             )
         # Fresh-tick share: every live agent's force from state at most FRESH_TICKS old.
         expected = self.config.expected_agents
         if self.all_in_wall is None:
-            if len(core.forces) >= max(expected, 1):
-                self.all_in_wall = time.monotonic()
+            if len(forces) >= max(expected, 1):
+                self.all_in_wall = tick.wall
             else:
                 return
         if live:
             self.counted_ticks += 1
-            fresh = all(
-                a in core.forces and core.seq - core.forces[a].seq <= FRESH_TICKS for a in live
-            )
+            fresh = all(a in forces and seq - forces[a].seq <= FRESH_TICKS for a in live)
             self.fresh_ticks += int(fresh)
 
     def _expire(self) -> None:
@@ -286,39 +357,113 @@ class PlantProcess:
         return self.stop_reason or "stopped"
 
     def _run_lockstep(self) -> str:
+        """Open tick 0, then let the answers drive the ticks; this thread only keeps time.
+
+        The callback whose answer completes tick k (or the liveliness change that does)
+        integrates it and publishes k+1 on its own thread: no thread hand-off per tick. This
+        thread wakes at the open tick's deadline to close it without the missing answers, and
+        on a long wait records what is pending and flushes the record.
+        """
+        timeout = self.config.barrier_timeout
+        with self.cond:
+            self.core.observe()
+            self._lockstep_open()
+            self._lockstep_run_free()
+            flushed_tick = -1
+            while self.lockstep_result is None and not self.stop.is_set():
+                tick, remaining = self.open_tick, self.tick_deadline - time.monotonic()
+                if remaining <= 0:
+                    self._lockstep_step()  # the deadline passed: close the tick as it is
+                    continue
+                if self.cond.wait(min(remaining, BARRIER_FLUSH_AFTER, timeout)):
+                    continue
+                if self.open_tick == tick and tick != flushed_tick and self.lockstep_result is None:
+                    # The same tick open for a while: put everything on disk before waiting on.
+                    flushed_tick = tick
+                    self._write_unrecorded()
+                    self.recorder.flush()
+            self.lockstep_done = True  # from now on no callback advances the plant
+            self._write_unrecorded()
+        return self.lockstep_result or self.stop_reason or "stopped"
+
+    def _lockstep_open(self) -> None:
+        """Open the current tick: whom to wait for, its deadline; publish its state."""
+        if self.presence:
+            self._process_presence()
+        self.open_tick = self.core.seq
+        self.answers = {}
+        self.waiting = self.live - self.released
+        self.tick_deadline = time.monotonic() + self.config.barrier_timeout
+        self._publish_state(lockstep=True)
+
+    def _lockstep_run_free(self) -> None:
+        """With nobody to wait for, the ticks follow one another at once."""
+        while not self.waiting and self.lockstep_result is None and not self.stop.is_set():
+            self._lockstep_step()
+
+    def _lockstep_advance(self) -> None:
+        """The open tick's last awaited answer is in (or its agent left): run the tick."""
+        if self.lockstep_done or self.lockstep_result is not None or self.stop.is_set():
+            return
+        self._lockstep_step()
+        self._lockstep_run_free()
+
+    def _lockstep_step(self) -> None:
+        """Close the open tick k, apply its answers, integrate to k+1 and open it (or end).
+
+        Called with self.cond held, on whichever thread closed the tick.
+        """
         core = self.core
+        k = self.open_tick
+        answers, missing = self.answers, sorted(self.waiting)
+        late, self.late_from = self.late_from, set()
+        live = set(self.live)
+        self.open_tick = -1
+        self.answers = {}
+        self.waiting = set()
+        if missing or late or self.presence:
+            self._process_presence()
+            self._release(k, missing)
+            self._report_late(late)
+        core.clear_forces()  # only answers tagged k act on tick k
+        for agent_id in sorted(answers):
+            msg, received = answers[agent_id]
+            core.receive_force(agent_id, msg.f, msg.r, msg.seq, received)
+            if agent_id in self.released:
+                self.released.discard(agent_id)
+                self._event("barrier_rejoin", agent_id, f"answered tick {k} in time")
+        self._unrecorded.append(self._tick_snapshot(live))
+        core.advance_tick(core.resultant(only_seq=k))
         core.observe()
-        while not self.stop.is_set():
-            self._process_presence()
-            k = core.seq
-            self._publish_state(lockstep=True)
-            deadline = time.monotonic() + self.config.barrier_timeout
-            with self.cond:
+        reason = core.finished()
+        if reason:
+            self.lockstep_result = reason
+            self.cond.notify_all()
+            return
+        self._lockstep_open()
+        # The record of the ticks so far is written while the agents compute k+1.
+        if len(self._unrecorded) >= RECORD_BATCH:
+            self._write_unrecorded()
 
-                def answered(k: int = k) -> bool:
-                    return self.stop.is_set() or all(
-                        a in self.inbox and self.inbox[a][0].seq == k for a in self.live
-                    )
+    def _release(self, k: int, missing: list[str]) -> None:
+        """Stop waiting for agents that missed tick k's deadline, until they answer in time."""
+        timeout = self.config.barrier_timeout
+        for agent_id in missing:
+            self.barrier_timeouts += 1
+            self.released.add(agent_id)
+            self.late_reported.discard(agent_id)
+            self._event(
+                "barrier_timeout",
+                agent_id,
+                f"no answer to tick {k} within {timeout:g} s; not waited for until it answers "
+                "in time again",
+                tick=k,
+            )
 
-                done = self.cond.wait_for(answered, max(0.0, deadline - time.monotonic()))
-                missing = sorted(
-                    a for a in self.live if a not in self.inbox or self.inbox[a][0].seq != k
-                )
-            if self.stop.is_set():
-                break
-            if not done:
-                self.barrier_timeouts += 1
-                self._event("barrier_timeout", detail="no answer from " + ",".join(missing))
-            self._process_presence()
-            core.forces.clear()  # only answers tagged k act on tick k
-            self._drain_forces(only_seq=k)
-            self._record_tick()
-            core.advance_tick(core.resultant(only_seq=k))
-            core.observe()
-            reason = core.finished()
-            if reason:
-                return reason
-        return self.stop_reason or "stopped"
+    def _report_late(self, late: set[str]) -> None:
+        for agent_id in sorted(late - self.late_reported):
+            self.late_reported.add(agent_id)
+            self._event("late_answer", agent_id, "answer to a closed tick, dropped")
 
     def run(self) -> dict[str, Any]:
         cfg = self.config
@@ -385,6 +530,8 @@ class PlantProcess:
             else self.all_in_wall - wall_start,
             "all_forces_monotonic": self.all_in_wall,
             "barrier_timeouts": self.barrier_timeouts,
+            "late_answers": self.late_answers,
+            "physics_dt": self.config.plant.physics_dt,
             "plant_stalls": self.stalls,
             "agent_overruns": int(sum(t.overruns for t in telemetry.values())),
             "agent_ticks": int(sum(t.ticks for t in telemetry.values())),
@@ -405,7 +552,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start-timeout", type=float, default=30.0)
     p.add_argument("--barrier-timeout", type=float, default=1.0)
     p.add_argument("--rate", type=float, default=100.0, help="tick (state) rate [Hz]")
-    p.add_argument("--physics-dt", type=float, default=1e-3)
+    p.add_argument(
+        "--physics-dt",
+        type=float,
+        default=None,
+        help="fixed integration step [s] (default: one tick period in lockstep, where forces "
+        f"are held for the whole tick; {REALTIME_PHYSICS_DT:g} s in real time)",
+    )
     p.add_argument("--stale-timeout", type=float, default=None)
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--settle-hold", type=float, default=1.0)
@@ -422,10 +575,15 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
     target = tuple(float(v) for v in args.target.split(","))
     params = ObjectParams(m=args.mass, I=args.inertia, R=args.radius, target=target)
     stale = args.stale_timeout if args.stale_timeout is not None else 5.0 / args.rate
+    physics_dt = args.physics_dt
+    if physics_dt is None:
+        physics_dt = 1.0 / args.rate if args.clock == "lockstep" else REALTIME_PHYSICS_DT
+    scenario = json.loads(args.scenario_json)
+    scenario["physics_dt"] = physics_dt  # what the reference simulator needs to reproduce it
     plant = PlantConfig(
         params=params,
         tick_rate=args.rate,
-        physics_dt=args.physics_dt,
+        physics_dt=physics_dt,
         stale_timeout=stale,
         settle_hold=args.settle_hold,
         duration=args.duration,
@@ -440,7 +598,7 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
         expected_agents=args.agents,
         start_timeout=args.start_timeout,
         barrier_timeout=args.barrier_timeout,
-        scenario=json.loads(args.scenario_json),
+        scenario=scenario,
     )
 
 

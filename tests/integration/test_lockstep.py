@@ -1,0 +1,235 @@
+"""Lockstep over the bus: determinism, equality with the reference simulator, faults.
+
+`eciton run --clock lockstep`: the plant publishes tick k, every live agent's firmware steps once
+on tick k's data and answers with a force tagged k, and the plant integrates when all have
+answered. So a run is a pure function of its scenario and seed: two runs give the same /state
+record bit for bit, and the record equals the in-process reference simulator (sampled control at
+the control rate, the plant's RK4 step) to rounding, measurement noise and saturation included.
+An agent that dies is released by its liveliness token, one that freezes by the per-tick
+deadline; neither hangs the run, and a late answer never acts on another tick.
+
+Real processes through deploy.launcher (the `launch` fixture reaps them and checks that none is
+left); every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agent_fw.control_law import Gains
+from bus.keys import RunKeys
+from bus.messages import PlantEvent, PlantState
+from bus.session import Bus, BusConfig
+from deploy.launcher import Fault, Launcher
+from plant.model import ObjectParams
+from plant.record import RunRecord, read_record
+from plant.reference import Scenario, simulate
+
+pytestmark = pytest.mark.timeout(240)
+
+FIG3 = (0.0, 90.0, 100.0, 220.0)
+NOISE, SEED, F_MAX = 0.01, 3, 3.0  # the Fig. 3 start saturates at 3 N for ~0.3 s
+WAIT = 120.0  # [s] wall: bound on any single run
+
+
+def lockstep_spec(make_spec, prefix: str, **kw):
+    return make_spec(FIG3, prefix=prefix, clock="lockstep", **kw)
+
+
+def events_of(record: RunRecord, kind: str, agent_id: str | None = None) -> list[dict]:
+    return [
+        e
+        for e in record.events
+        if e["kind"] == kind and (agent_id is None or e["agent_id"] == agent_id)
+    ]
+
+
+def reference_of(record: RunRecord, t_end: float):
+    """The in-process reference run of a lockstep record's scenario (rk4, same physics_dt)."""
+    sc = record.scenario
+    agents = sorted(sc["agents"], key=lambda a: a["index"])
+    assert [a["index"] for a in agents] == list(range(len(agents)))
+    obj = sc["object"]
+    scenario = Scenario(
+        r=np.array([a["r"] for a in agents]),
+        controller=sc["controller"],
+        params=ObjectParams(m=obj["m"], I=obj["I"], R=obj["R"], target=tuple(sc["target"])),
+        gains=Gains(K_p=sc["gains"]["K_p"], K_d=sc["gains"]["K_d"]),
+        f_max=sc["f_max"],
+        noise=sc["noise"],
+        seed=sc["seed"],
+        rate=sc["rate"],
+    )
+    return simulate(scenario, t_end=t_end, method="rk4", physics_dt=sc["physics_dt"])
+
+
+def at_ticks(record: RunRecord, ref) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reference's (t, y, forces) at the record's ticks (it has one row per physics step)."""
+    steps = round(1.0 / (record.scenario["rate"] * record.scenario["physics_dt"]))
+    rows = np.arange(len(record.states)) * steps
+    return ref.t[rows], ref.y[rows], ref.forces[rows]
+
+
+def state_matrix(record: RunRecord) -> np.ndarray:
+    return np.array([s["pose"] + s["velocity"] for s in record.states])
+
+
+class Watch:
+    """The test's own bus client: Events for 'sim time reached' and 'event seen'."""
+
+    def __init__(self, launcher: Launcher) -> None:
+        keys = RunKeys(launcher.spec.run)
+        self.lock = threading.Lock()
+        self._time_waits: list[tuple[float, threading.Event]] = []
+        self._event_waits: list[tuple[str, str, threading.Event]] = []
+        self.bus = Bus(BusConfig(mode="client", connect=(launcher.endpoint,)))
+        self.bus.subscribe(keys.state, PlantState, self._on_state)
+        self.bus.subscribe(keys.events, PlantEvent, self._on_event)
+
+    def _on_state(self, _key: str, msg: PlantState) -> None:
+        with self.lock:
+            for t, ev in self._time_waits:
+                if msg.t >= t:
+                    ev.set()
+
+    def _on_event(self, _key: str, msg: PlantEvent) -> None:
+        with self.lock:
+            for kind, agent_id, ev in self._event_waits:
+                if msg.kind == kind and msg.agent_id == agent_id:
+                    ev.set()
+
+    def sim_time(self, t: float) -> threading.Event:
+        ev = threading.Event()
+        with self.lock:
+            self._time_waits.append((t, ev))
+        return ev
+
+    def event(self, kind: str, agent_id: str) -> threading.Event:
+        ev = threading.Event()
+        with self.lock:
+            self._event_waits.append((kind, agent_id, ev))
+        return ev
+
+    def close(self) -> None:
+        self.bus.close(timeout=2.0)
+
+
+@contextmanager
+def watching(launcher: Launcher):
+    watch = Watch(launcher)
+    try:
+        yield watch
+    finally:
+        watch.close()
+
+
+def run_once(launch: Callable[..., Launcher], spec) -> tuple[dict[str, Any], RunRecord]:
+    summary = launch(spec).wait(timeout=WAIT)
+    record = read_record(summary["record"])
+    assert record.complete and record.summary is not None
+    return summary, record
+
+
+def test_two_lockstep_runs_give_identical_records(make_spec, launch):
+    spec = lockstep_spec(make_spec, "det-a", noise=NOISE, seed=SEED, f_max=F_MAX)
+    first, rec_a = run_once(launch, spec)
+    second, rec_b = run_once(launch, replace(spec, run=spec.run.replace("det-a", "det-b")))
+    for s in (first, second):
+        assert s["converged"] and s["barrier_timeouts"] == 0 and s["late_answers"] == 0, s
+    assert rec_a.states == rec_b.states  # the /state channel, bit for bit
+    assert len(rec_a.states) == first["ticks"] == second["ticks"]
+    assert [(f["seq"], f["agent_id"], f["f"]) for f in rec_a.forces] == [
+        (f["seq"], f["agent_id"], f["f"]) for f in rec_b.forces
+    ]
+    assert first["settling_time"] == second["settling_time"]
+
+
+def test_lockstep_run_equals_the_reference_simulator(make_spec, launch):
+    spec = lockstep_spec(make_spec, "ref", noise=NOISE, seed=SEED, f_max=F_MAX)
+    summary, record = run_once(launch, spec)
+    assert summary["converged"], summary
+    assert record.scenario["physics_dt"] == pytest.approx(1.0 / spec.rate)  # lockstep default
+    ref = reference_of(record, summary["sim_time"])
+    n = len(record.states)
+    assert n == summary["ticks"] and ref.y.shape[0] == n + 1
+    t_ref, y_ref, f_ref = at_ticks(record, ref)
+    np.testing.assert_allclose([s["t"] for s in record.states], t_ref, rtol=0, atol=1e-12)
+    deviation = np.abs(state_matrix(record) - y_ref).max()
+    assert deviation <= 1e-9, f"max |state - reference| = {deviation:.3g}"
+    # The run really exercised saturation: the first forces sit on |f| = f_max.
+    first = [f for f in record.forces if f["seq"] == 0]
+    assert len(first) == 4
+    assert max(np.hypot(*f["f"]) for f in first) == pytest.approx(F_MAX, rel=1e-12)
+    # The applied forces are the reference's too.
+    by_tick = {(f["seq"], f["agent_id"]): f["f"] for f in record.forces}
+    applied = np.array([[by_tick[(k, f"a{i}")] for i in range(4)] for k in range(n)])
+    assert np.abs(applied - f_ref).max() <= 1e-9
+
+
+def test_sigkilled_agent_is_released_by_liveliness_and_run_converges(make_spec, launch):
+    # A long barrier deadline: a release by the deadline would show as a barrier_timeout.
+    spec = lockstep_spec(
+        make_spec,
+        "ls-kill",
+        barrier_timeout=30.0,
+        settle_hold=2.0,
+        faults=(Fault(0.5, "a1", signal.SIGKILL),),
+    )
+    launcher = launch(spec)
+    summary = launcher.wait(timeout=WAIT)
+    record = read_record(summary["record"])
+    assert launcher.agents["a1"].returncode == -signal.SIGKILL
+    assert summary["converged"], summary
+    assert summary["barrier_timeouts"] == 0 and not events_of(record, "barrier_timeout")
+    assert summary["agents_dropped"] == ["a1"]
+    (leave,) = events_of(record, "leave", "a1")
+    last_a1 = max(f["seq"] for f in record.forces if f["agent_id"] == "a1")
+    after = [s for s in record.states if s["t"] > leave["t"]]
+    assert after, "the run did not go on after the kill"
+    assert all(s["agents_alive"] == 3 for s in after)
+    assert all(f["seq"] <= last_a1 for f in record.forces if f["agent_id"] == "a1")
+    assert all(f["state_seq"] == f["seq"] for f in record.forces)
+
+
+def test_sigstopped_agent_is_released_by_the_deadline_and_its_late_answer_dropped(
+    make_spec, launch
+):
+    spec = lockstep_spec(
+        make_spec, "ls-stop", barrier_timeout=0.3, end_on_settle=False, duration=6.0
+    )
+    launcher = launch(spec)
+    stopped = False
+    try:
+        with watching(launcher) as watch:
+            timed_out = watch.event("barrier_timeout", "a2")
+            late = watch.event("late_answer", "a2")
+            assert watch.sim_time(0.5).wait(30), "the run did not get to t = 0.5 s"
+            launcher.signal_agent("a2", signal.SIGSTOP)
+            stopped = True
+            assert timed_out.wait(10), "no barrier_timeout for the stopped agent"
+            launcher.signal_agent("a2", signal.SIGCONT)  # well within its 1 s link lease
+            stopped = False
+            assert late.wait(10), "the resumed agent's late answer was not seen"
+        summary = launcher.wait(timeout=WAIT)
+    finally:
+        if stopped:
+            launcher.signal_agent("a2", signal.SIGCONT)
+    record = read_record(summary["record"])
+    assert summary["end_reason"] == "duration" and summary["sim_time"] == pytest.approx(6.0)
+    assert summary["barrier_timeouts"] >= 1 and summary["late_answers"] >= 1, summary
+    timeouts = events_of(record, "barrier_timeout", "a2")
+    assert timeouts
+    tick = timeouts[0]["data"]["tick"]
+    acted = {f["agent_id"] for f in record.forces if f["seq"] == tick}
+    assert acted == {"a0", "a1", "a3"}, acted  # tick k went on without a2
+    # No answer acted on any other tick than the one it was computed for.
+    assert all(f["state_seq"] == f["seq"] for f in record.forces)
+    assert events_of(record, "late_answer", "a2")
