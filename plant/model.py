@@ -16,6 +16,7 @@ a coupling the paper never mentions.) tests/test_model.py checks the claim.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,17 +102,52 @@ def dynamics(y: np.ndarray, F: np.ndarray, params: ObjectParams) -> np.ndarray:
     )
 
 
+def _dynamics_floats(y: tuple, Fx: float, Fy: float, Mz: float, m: float, I: float) -> tuple:
+    """dynamics() for one state in plain floats: same equations, ~10x less overhead."""
+    _, _, theta, vx, vy, omega = y
+    c, s = math.cos(theta), math.sin(theta)
+    return (
+        c * vx - s * vy,
+        s * vx + c * vy,
+        omega,
+        Fx / m + omega * vy,
+        Fy / m - omega * vx,
+        Mz / I,
+    )
+
+
 def rk4_step(y: np.ndarray, F: np.ndarray, dt: float, params: ObjectParams) -> np.ndarray:
     """One classical Runge-Kutta step with the object-frame resultant F held constant.
 
     The plant's fixed physics step: forces are held in the object frame between control updates
-    (agents are attached to the object), so F is constant across the step.
+    (agents are attached to the object), so F is constant across the step. A single state (6,)
+    takes a plain-float path (the plant steps one object 1000 times a second); batches use
+    numpy. tests/test_model.py checks that both paths agree.
     """
+    if np.ndim(y) == 1:
+        return _rk4_step_floats(y, F, dt, params)
     k1 = dynamics(y, F, params)
     k2 = dynamics(y + 0.5 * dt * k1, F, params)
     k3 = dynamics(y + 0.5 * dt * k2, F, params)
     k4 = dynamics(y + dt * k3, F, params)
     return y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def _rk4_step_floats(y: np.ndarray, F: np.ndarray, dt: float, params: ObjectParams) -> np.ndarray:
+    """rk4_step() for one state in plain floats (the same classical RK4 tableau)."""
+    y0 = [float(v) for v in y]
+    Fx, Fy, Mz = (float(v) for v in F)
+    m, I = params.m, params.I
+
+    def shifted(k: tuple, h: float) -> tuple:
+        return tuple(y0[i] + h * k[i] for i in range(6))
+
+    k1 = _dynamics_floats(tuple(y0), Fx, Fy, Mz, m, I)
+    k2 = _dynamics_floats(shifted(k1, 0.5 * dt), Fx, Fy, Mz, m, I)
+    k3 = _dynamics_floats(shifted(k2, 0.5 * dt), Fx, Fy, Mz, m, I)
+    k4 = _dynamics_floats(shifted(k3, dt), Fx, Fy, Mz, m, I)
+    w = dt / 6.0
+    return np.array([y0[i] + w * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(6)])
 
 
 def rim_points(angles_deg: object, R: float) -> np.ndarray:

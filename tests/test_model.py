@@ -222,3 +222,14 @@ def test_rim_points_and_initial_state():
     with pytest.raises(ValueError, match="angles must be finite"):
         rim_points([0.0, float("nan")], 0.2)
     np.testing.assert_array_equal(initial_state(), np.zeros(STATE_SIZE))
+
+
+def test_rk4_single_state_float_path_equals_the_batched_numpy_path():
+    """rk4_step takes a plain-float path for one state; it must agree with the numpy path."""
+    params = ObjectParams(m=1.3, I=0.7)
+    rng = np.random.default_rng(7)
+    y = rng.normal(size=(200, 6))
+    F = rng.normal(size=(200, 3))
+    batched = rk4_step(y, F, 0.01, params)
+    single = np.stack([rk4_step(y[k], F[k], 0.01, params) for k in range(200)])
+    np.testing.assert_allclose(single, batched, rtol=0, atol=1e-14)
