@@ -5,16 +5,27 @@ through the launcher: the plant and N agent processes, N agents evenly spaced on
 control, the whole duration (no end on settling). The figure is the plant's own
 `real_time_factor`: sim seconds integrated per wall second of its tick loop (the start-up of the
 processes is reported apart, as `cold_start_s`). Targets on a 2-core machine: >= 20x at N = 4
-and >= 2x at N = 64. Measures and reports; it asserts nothing.
+and >= 2x at N = 64.
+
+With --floor, each N is also measured without Eciton on top: a bare barrier over the same bus
+(`bus.Bus`, the plant's router session, the same keys and messages) with N echo processes that
+answer each state with a constant force, and no physics, firmware, record or launcher monitor.
+That is the transport's ceiling on this machine; the lockstep figure can only sit below it.
+
+Measures and reports; it asserts nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
+import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,11 +33,17 @@ from typing import Any
 
 import numpy as np
 
+from bus.keys import RunKeys
+from bus.messages import AgentForce, PlantEvent, PlantState
+from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 from deploy.launcher import Launcher, RunSpec, rim_agents
 
 DEFAULT_AGENTS = (1, 4, 16, 64)
 TARGETS = {4: 20.0, 64: 2.0}  # N -> minimum real-time factor on a 2-core machine
 RATE = 100.0  # [Hz] control and tick rate
+FLOOR_START_TIMEOUT = 60.0  # [s] wall for the echo processes to come up
+FLOOR_TICK_TIMEOUT = 1.0  # [s] wall per bare-barrier tick
+STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
 
 
 def _int_list(text: str) -> list[int]:
@@ -74,6 +91,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the plant's physics step [s] (default: the plant's lockstep default, one tick)",
     )
     p.add_argument(
+        "--floor",
+        action="store_true",
+        help="also measure a bare barrier over the same bus with N echo processes",
+    )
+    p.add_argument(
         "--out",
         default=None,
         metavar="DIR",
@@ -92,6 +114,7 @@ class Result:
     barrier_timeouts: int
     cold_start_s: float | None
     target: float | None
+    floor_real_time_factor: float | None = None  # the bare barrier's, with --floor
 
     @property
     def meets_target(self) -> bool | None:
@@ -103,12 +126,16 @@ class Result:
         return {**self.__dict__, "meets_target": self.meets_target}
 
 
+def _run_name(kind: str, n: int) -> str:
+    return f"bench-{kind}-{n}-{os.getpid()}-{time.monotonic_ns() % 1_000_000}"
+
+
 def measure(n: int, seconds: float, out_dir: Path, physics_dt: float | None = None) -> Result:
     """One lockstep run of n agents for `seconds` of sim time; its real-time factor."""
     angles = list(np.arange(n) * 360.0 / n)
     extra = () if physics_dt is None else ("--physics-dt", repr(physics_dt))
     spec = RunSpec(
-        run=f"bench-lockstep-{n}-{os.getpid()}-{time.monotonic_ns() % 1_000_000}",
+        run=_run_name("lockstep", n),
         agents=rim_agents(angles, 0.2),
         out_dir=out_dir,
         rate=RATE,
@@ -134,24 +161,138 @@ def measure(n: int, seconds: float, out_dir: Path, physics_dt: float | None = No
     )
 
 
+# --- the transport's floor: a bare barrier over the same bus -------------------------------
+
+
+def echo_main(run: str, endpoint: str, agent_id: str) -> int:
+    """An echo 'agent': answers every state with a constant force tagged with its seq."""
+    keys = RunKeys(run)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    config = BusConfig(mode="client", connect=(endpoint,), lease_ms=1000, connect_timeout_ms=20000)
+    with Bus(config) as bus:
+        pub = bus.publisher(keys.force(agent_id))
+
+        def on_state(_key: str, msg: PlantState) -> None:
+            pub.put(AgentForce(agent_id, msg.seq, (0.0, 0.0), (0.2, 0.0), 0.0, 0.0))
+
+        def on_event(_key: str, msg: PlantEvent) -> None:
+            if msg.kind == "end":
+                stop.set()
+
+        bus.subscribe(keys.state, PlantState, on_state)
+        bus.subscribe(keys.events, PlantEvent, on_event)
+        bus.declare_token(keys.alive(agent_id))
+        stop.wait(3600.0)
+    return 0
+
+
+class _Barrier:
+    """The bare plant side: counts the answers to the open tick, wakes the loop at N."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.cond = threading.Condition()
+        self.live: set[str] = set()
+        self.tick = -1
+        self.answered = 0
+
+    def on_force(self, _key: str, msg: AgentForce) -> None:
+        with self.cond:
+            if msg.seq == self.tick:
+                self.answered += 1
+                if self.answered == self.n:
+                    self.cond.notify()
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        with self.cond:
+            (self.live.add if alive else self.live.discard)(key)
+            self.cond.notify()
+
+
+def measure_floor(n: int, ticks: int) -> float:
+    """Ticks per second of a bare barrier with n echo processes over the same bus."""
+    run = _run_name("floor", n)
+    keys = RunKeys(run)
+    endpoint = loopback_endpoint(free_loopback_port())
+    barrier = _Barrier(n)
+    procs: list[subprocess.Popen] = []
+    with Bus(BusConfig(mode="router", listen=(endpoint,))) as bus:
+        try:
+            bus.subscribe(keys.all_forces, AgentForce, barrier.on_force)
+            bus.watch_liveliness(keys.all_alive, barrier.on_alive)
+            state_pub = bus.publisher(keys.state)
+            events_pub = bus.publisher(keys.events)
+            for i in range(n):
+                procs.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", "deploy.bench_lockstep", "--echo", run, endpoint,
+                         f"e{i}"],
+                        stdin=subprocess.DEVNULL,
+                        stdout=subprocess.DEVNULL,
+                    )
+                )  # fmt: skip
+            with barrier.cond:
+                if not barrier.cond.wait_for(lambda: len(barrier.live) >= n, FLOOR_START_TIMEOUT):
+                    raise RuntimeError(f"only {len(barrier.live)} of {n} echo processes came up")
+            zeros = (0.0, 0.0, 0.0)
+            started = time.monotonic()
+            for k in range(ticks):
+                with barrier.cond:
+                    barrier.tick, barrier.answered = k, 0
+                state_pub.put(PlantState(k, k / RATE, zeros, zeros, zeros, zeros, True))
+                with barrier.cond:
+                    if not barrier.cond.wait_for(lambda: barrier.answered >= n, FLOOR_TICK_TIMEOUT):
+                        raise RuntimeError(f"bare barrier: tick {k} timed out")
+            elapsed = time.monotonic() - started
+            events_pub.put(PlantEvent("end", ticks / RATE))
+        finally:
+            _stop_all(procs)
+    return ticks / elapsed
+
+
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + STOP_GRACE
+    for p in procs:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(2.0)
+
+
+# --- reporting ------------------------------------------------------------------------------
+
+
 def _fmt(v: float | None, spec: str) -> str:
     return "n/a" if v is None else format(v, spec)
 
 
 def print_table(results: list[Result], seconds: float) -> None:
+    floor = any(r.floor_real_time_factor is not None for r in results)
     print(f"lockstep real-time factor, {RATE:g} Hz control, {seconds:g} sim s per run, "
           f"{os.cpu_count()} CPUs")  # fmt: skip
     print(f"{'N':>4} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
-          f"{'cold start s':>13} {'target':>8}")  # fmt: skip
+          f"{'cold start s':>13}" + (f" {'bare bus RTF':>13}" if floor else "")
+          + f" {'target':>12}")  # fmt: skip
     for r in results:
         verdict = "" if r.target is None else (
             f">={r.target:g}x " + ("ok" if r.meets_target else "MISSED")
         )  # fmt: skip
         print(
             f"{r.agents:>4} {_fmt(r.real_time_factor, '8.2f')} {_fmt(r.ticks_per_s, '9.0f')} "
-            f"{r.wall_time:8.2f} {r.barrier_timeouts:9d} {_fmt(r.cold_start_s, '13.2f')} "
-            f"{verdict:>8}"
+            f"{r.wall_time:8.2f} {r.barrier_timeouts:9d} {_fmt(r.cold_start_s, '13.2f')}"
+            + (f" {_fmt(r.floor_real_time_factor, '13.2f')}" if floor else "")
+            + f" {verdict:>12}"
         )
+    if floor:
+        print("bare bus RTF: the same barrier over bus.Bus with echo processes and no physics, "
+              "firmware, record or launcher monitor (the transport's ceiling here)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -159,16 +300,21 @@ def run(args: argparse.Namespace) -> int:
         print("eciton bench lockstep: error: --seconds must be > 0", file=sys.stderr)
         return 2
     results: list[Result] = []
+    ticks = max(1, round(args.seconds * RATE))
     with tempfile.TemporaryDirectory(prefix="eciton-bench-lockstep-") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
         for n in args.agents:
             if not args.json:
                 print(f"N = {n} ...", file=sys.stderr, flush=True)
             try:
-                results.append(measure(n, args.seconds, out, args.physics_dt))
+                result = measure(n, args.seconds, out, args.physics_dt)
+                if args.floor:
+                    floor = measure_floor(n, ticks) / RATE
+                    result = Result(**{**result.__dict__, "floor_real_time_factor": floor})
             except (RuntimeError, TimeoutError) as exc:
                 print(f"eciton bench lockstep: N = {n} failed: {exc}", file=sys.stderr)
                 return 1
+            results.append(result)
     if args.json:
         print(json.dumps({"seconds": args.seconds, "rate": RATE,
                           "results": [r.as_dict() for r in results]}))  # fmt: skip
@@ -178,6 +324,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["--echo"] and len(argv) == 4:
+        return echo_main(*argv[1:])
     parser = argparse.ArgumentParser(prog="python -m deploy.bench_lockstep", description=__doc__)
     add_arguments(parser)
     return run(parser.parse_args(argv))

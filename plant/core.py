@@ -20,6 +20,7 @@ for these dynamics, and the plant process defaults physics_dt to the tick period
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -65,8 +66,9 @@ class PlantConfig:
         return round(self.tick_period / self.physics_dt)
 
 
-@dataclass(frozen=True)
-class ForceSlot:
+class ForceSlot(NamedTuple):
+    """One agent's force as held by the plant (a NamedTuple: built N times per tick)."""
+
     f: tuple[float, float]  # object frame [N]
     r: tuple[float, float]  # true contact point [m]
     seq: int  # state seq it was computed from
@@ -122,6 +124,11 @@ class PlantCore:
         )
         self._resultant = None
         return True
+
+    def set_forces(self, slots: dict[str, ForceSlot]) -> None:
+        """Replace every force at once (lockstep: exactly the answers of one tick)."""
+        self.forces = slots
+        self._resultant = None
 
     def drop(self, agent_id: str) -> bool:
         self._resultant = None

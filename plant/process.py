@@ -302,7 +302,7 @@ class PlantProcess:
                 return
         if live:
             self.counted_ticks += 1
-            fresh = all(a in forces and seq - forces[a].seq <= FRESH_TICKS for a in live)
+            fresh = forces.keys() >= live and all(seq - forces[a].seq <= FRESH_TICKS for a in live)
             self.fresh_ticks += int(fresh)
 
     def _expire(self) -> None:
@@ -425,11 +425,15 @@ class PlantProcess:
             self._process_presence()
             self._release(k, missing)
             self._report_late(late)
-        core.clear_forces()  # only answers tagged k act on tick k
-        for agent_id in sorted(answers):
-            msg, received = answers[agent_id]
-            core.receive_force(agent_id, msg.f, msg.r, msg.seq, received)
-            if agent_id in self.released:
+        # Only answers tagged k act on tick k (answers holds nothing else), in agent-id order.
+        core.set_forces(
+            {
+                agent_id: ForceSlot(msg.f, msg.r, k, received)
+                for agent_id, (msg, received) in sorted(answers.items())
+            }
+        )
+        if self.released and not self.released.isdisjoint(answers):
+            for agent_id in sorted(self.released.intersection(answers)):
                 self.released.discard(agent_id)
                 self._event("barrier_rejoin", agent_id, f"answered tick {k} in time")
         self._unrecorded.append(self._tick_snapshot(live))
