@@ -14,6 +14,7 @@ Lifecycle (cf. ros2_control's on_configure / on_activate):
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -117,8 +118,8 @@ class Actuator:
         self._last_time: float | None = None
 
     def apply(self, now: float, f_cmd: np.ndarray) -> tuple[np.ndarray, bool]:
+        saturated = self.f_max is not None and math.hypot(f_cmd[0], f_cmd[1]) > self.f_max
         f = saturate(f_cmd, self.f_max)
-        saturated = bool(np.any(f != f_cmd))
         if self.rate_limit is not None and self._last_time is not None:
             max_step = self.rate_limit * max(0.0, now - self._last_time)
             delta = f - self.f

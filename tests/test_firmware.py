@@ -1,0 +1,108 @@
+"""Agent firmware without any process, bus or wall clock: step(now, inputs) driven directly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent_fw.control_law import DegenerateFormationError, Gains, local_gain, phi
+from agent_fw.firmware import (
+    AgentConfig,
+    Command,
+    Firmware,
+    Inputs,
+    Phase,
+    PlantSample,
+)
+
+E = np.array([0.5, -0.3, 0.2])
+E_DOT = np.array([0.1, 0.0, -0.05])
+
+
+def booted(**kw) -> Firmware:
+    fw = Firmware(AgentConfig("a0", kw.pop("r_i", (0.2, 0.0)), **kw))
+    fw.calibrate()
+    return fw
+
+
+def sample(seq: int, at: float) -> Inputs:
+    return Inputs(PlantSample(seq, E, E_DOT, at))
+
+
+def test_lifecycle_boot_wait_run_failsafe_recover_shutdown():
+    fw = Firmware(AgentConfig("a0", (0.2, 0.0), watchdog_timeout=0.05))
+    assert fw.phase is Phase.BOOT
+    with pytest.raises(RuntimeError):
+        fw.step(0.0, Inputs())
+    fw.calibrate()
+    assert fw.phase is Phase.WAITING
+    out = fw.step(0.0, Inputs())
+    assert out.phase is Phase.WAITING and np.all(out.f == 0) and out.seq == -1
+    out = fw.step(0.01, sample(1, 0.01))
+    assert out.phase is Phase.RUNNING and out.seq == 1 and np.any(out.f != 0)
+    # No fresh state for longer than the watchdog: zero force.
+    out = fw.step(0.07, sample(1, 0.01))
+    assert out.phase is Phase.FAILSAFE and np.all(out.f == 0)
+    assert fw.counters.failsafe_entries == 1
+    # Fresh data again: recover.
+    out = fw.step(0.08, sample(8, 0.08))
+    assert out.phase is Phase.RUNNING and out.seq == 8
+    out = fw.shutdown(0.09)
+    assert out.phase is Phase.SHUTDOWN and np.all(out.f == 0)
+    assert np.all(fw.step(0.10, sample(9, 0.10)).f == 0)
+
+
+def test_running_force_is_the_decentralized_law_on_the_measured_point():
+    gains = Gains(K_p=7.0, K_d=3.0)
+    fw = booted(r_i=(0.1, 0.15), gains=gains, noise=0.01, seed=4, index=2)
+    assert not np.allclose(fw.r_hat, (0.1, 0.15))  # it measured with noise
+    out = fw.step(0.0, sample(3, 0.0))
+    np.testing.assert_allclose(out.f, local_gain(fw.r_hat) @ phi(E, E_DOT, gains))
+
+
+def test_saturation_clips_the_norm_and_keeps_the_direction():
+    fw = booted(f_max=0.05)
+    out = fw.step(0.0, sample(0, 0.0))
+    raw = local_gain(fw.r_hat) @ phi(E, E_DOT, Gains())
+    assert np.linalg.norm(raw) > 0.05
+    assert np.linalg.norm(out.f) == pytest.approx(0.05)
+    np.testing.assert_allclose(out.f / np.linalg.norm(out.f), raw / np.linalg.norm(raw))
+    assert out.saturated and fw.counters.saturated_ticks == 1
+
+
+def test_rate_limit_bounds_the_change_per_tick():
+    fw = booted(rate_limit=10.0)  # N/s
+    fw.step(0.0, Inputs(PlantSample(0, np.zeros(3), np.zeros(3), 0.0)))
+    out = fw.step(0.01, sample(1, 0.01))
+    assert np.linalg.norm(out.f) == pytest.approx(0.1)  # 10 N/s * 10 ms
+    assert out.saturated
+
+
+def test_calibration_refuses_an_attachment_at_the_centre_of_mass():
+    fw = Firmware(AgentConfig("a0", (0.0, 0.0)))
+    with pytest.raises(DegenerateFormationError, match="centre of mass"):
+        fw.calibrate()
+    assert fw.phase is Phase.BOOT
+
+
+def test_centralized_mode_applies_the_command_with_saturation_and_watchdog():
+    fw = booted(controller="centralized", f_max=1.0, watchdog_timeout=0.05)
+    cmd = Inputs(command=Command(5, np.array([3.0, 4.0]), 0.0))
+    out = fw.step(0.01, cmd)
+    np.testing.assert_allclose(out.f, [0.6, 0.8])
+    assert out.seq == 5
+    assert fw.step(0.1, cmd).phase is Phase.FAILSAFE
+
+
+@pytest.mark.parametrize(
+    "kw", [{"rate": 0.0}, {"f_max": -1.0}, {"watchdog_timeout": 0.0}, {"controller": "x"}]
+)
+def test_bad_configuration_is_refused(kw):
+    with pytest.raises(ValueError):
+        AgentConfig("a0", (0.2, 0.0), **kw)
+
+
+def test_instances_share_nothing():
+    a, b = booted(r_i=(0.2, 0.0)), booted(r_i=(0.0, 0.2))
+    a.step(0.0, sample(0, 0.0))
+    assert b.counters.ticks == 0 and not np.allclose(a.K_i, b.K_i)
