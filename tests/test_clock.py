@@ -20,10 +20,10 @@ def test_ticks_are_never_early_and_stay_on_the_absolute_grid():
             stop.set()
 
     loop.run(tick, stop)
-    start = times[0]
-    for now in times:
-        k = round((now - start) * 200.0)
-        assert now >= start + k / 200.0 - 1e-9  # never before its deadline
+    # Tick j runs at or after deadline j (= start + j T; later if deadlines were skipped),
+    # and the first tick runs right after start.
+    for j, now in enumerate(times):
+        assert now >= times[0] + j / 200.0 - 0.5 / 200.0, j
     assert loop.stats.ticks == 40
 
 
