@@ -21,6 +21,8 @@ def _command_modules() -> list:
         "deploy.paper_cmd",
         "deploy.run_cmd",
         "deploy.agent_cmd",
+        "deploy.plant_cmd",
+        "deploy.router",
         "deploy.compare_cmd",
         "plant.record_cli",
         "deploy.bench_cmd",

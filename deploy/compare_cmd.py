@@ -129,7 +129,7 @@ def compare_one(n: int, args: argparse.Namespace, stamp: str) -> dict:
         spec = replace(
             base, run=base.run.replace("-dec", f"-{controller[:3]}"), controller=controller
         )
-        with Launcher(spec) as launcher:
+        with Launcher(spec, count_traffic=True) as launcher:
             launcher.start()
             summary = launcher.wait(timeout=args.duration * 60 + 120)
         records[controller] = read_record(summary["record"])

@@ -133,7 +133,7 @@ def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:
 class Monitor:
     """The launcher's own bus client: live progress from the plant's state and events."""
 
-    def __init__(self, keys: RunKeys, endpoint: str) -> None:
+    def __init__(self, keys: RunKeys, endpoint: str, count_traffic: bool = False) -> None:
         self.keys = keys
         self.lock = threading.Lock()
         self.t = 0.0
@@ -154,7 +154,9 @@ class Monitor:
         self.bus.subscribe(keys.events, PlantEvent, self._on_event)
         self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
         self.bus.watch_liveliness(keys.coordinator_alive, self._on_coordinator)
-        self.traffic = self.bus.count_traffic(keys.all)  # every message of the run
+        # Counting every message of the run costs the monitor a wake-up per message (5-15% of
+        # a lockstep run's speed), so it is only done when asked (eciton compare).
+        self.traffic = self.bus.count_traffic(keys.all) if count_traffic else None
         self.bus.watch_liveliness(keys.all_alive, self._on_agent)
 
     def _on_state(self, _key: str, msg: PlantState) -> None:
@@ -195,7 +197,10 @@ class Monitor:
 class Launcher:
     """Owns every process of one run. Use as a context manager."""
 
-    def __init__(self, spec: RunSpec, python: str = sys.executable) -> None:
+    def __init__(
+        self, spec: RunSpec, python: str = sys.executable, count_traffic: bool = False
+    ) -> None:
+        self.count_traffic = count_traffic
         self.spec = spec
         self.python = python
         self.keys = RunKeys(spec.run)
@@ -231,7 +236,7 @@ class Launcher:
         self.launched_at = time.monotonic()
         self.start_plant()
         try:
-            self.monitor = Monitor(self.keys, self.endpoint)
+            self.monitor = Monitor(self.keys, self.endpoint, self.count_traffic)
             up = self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT)
         except BusError:
             up = False
@@ -418,10 +423,11 @@ class Launcher:
         summary["cold_start_s"] = None if mono is None else mono - self.launched_at
         summary["record"] = str(spec.record_path)
         summary["agents_failed"] = dict(self.failed)
-        messages, size = self.monitor.traffic.snapshot()
-        ticks = max(1, summary.get("ticks") or 1)
-        summary["bus_messages_per_tick"] = messages / ticks
-        summary["bus_bytes_per_tick"] = size / ticks
+        if self.monitor.traffic is not None:
+            messages, size = self.monitor.traffic.snapshot()
+            ticks = max(1, summary.get("ticks") or 1)
+            summary["bus_messages_per_tick"] = messages / ticks
+            summary["bus_bytes_per_tick"] = size / ticks
         return summary
 
     def _check_agents(self, killed: set[str]) -> None:

@@ -547,14 +547,45 @@ class PlantProcess:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", required=True)
-    p.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
-    p.add_argument("--mode", choices=("router", "peer"), default="router")
-    p.add_argument("--record", required=True, type=Path)
-    p.add_argument("--clock", choices=CLOCKS, default="realtime")
-    p.add_argument("--agents", type=int, default=0, help="wait for this many agents")
-    p.add_argument("--start-timeout", type=float, default=30.0)
-    p.add_argument("--barrier-timeout", type=float, default=1.0)
+    p.add_argument("--run", required=True, help="run name: the Zenoh namespace eciton/<run>/")
+    p.add_argument(
+        "--listen",
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help="where agents connect, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("router", "peer"),
+        default="router",
+        help="Zenoh mode of the plant's session (router: routes for its clients)",
+    )
+    p.add_argument("--record", required=True, type=Path, help="MCAP file to write")
+    p.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="realtime",
+        help="realtime (physics on the wall clock) or lockstep (tick barrier)",
+    )
+    p.add_argument(
+        "--agents",
+        type=int,
+        default=0,
+        help="start the clock once this many agents are present (0: at once)",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=30.0,
+        help="start anyway after this long without all agents [s] (30)",
+    )
+    p.add_argument(
+        "--barrier-timeout",
+        type=float,
+        default=1.0,
+        help="lockstep: per-tick wall-clock deadline for the answers [s] (1)",
+    )
     p.add_argument("--rate", type=float, default=100.0, help="tick (state) rate [Hz]")
     p.add_argument(
         "--physics-dt",
@@ -563,16 +594,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="fixed integration step [s] (default: one tick period in lockstep, where forces "
         f"are held for the whole tick; {REALTIME_PHYSICS_DT:g} s in real time)",
     )
-    p.add_argument("--stale-timeout", type=float, default=None)
-    p.add_argument("--duration", type=float, default=60.0)
-    p.add_argument("--settle-hold", type=float, default=1.0)
-    p.add_argument("--no-end-on-settle", action="store_true")
-    p.add_argument("--target", default="1,1,1")
-    p.add_argument("--mass", type=float, default=1.0)
-    p.add_argument("--inertia", type=float, default=1.0)
-    p.add_argument("--radius", type=float, default=0.2)
-    p.add_argument("--scenario-json", default="{}")
-    p.add_argument("--summary-out", type=Path, default=None)
+    p.add_argument(
+        "--stale-timeout",
+        type=float,
+        default=None,
+        help="a force older than this stops acting [s] (5 tick periods)",
+    )
+    p.add_argument("--duration", type=float, default=60.0, help="end at this sim time [s]")
+    p.add_argument(
+        "--settle-hold",
+        type=float,
+        default=1.0,
+        help="end once ||e|| <= 0.01 held this long [s sim] (1)",
+    )
+    p.add_argument("--no-end-on-settle", action="store_true", help="run the whole duration")
+    p.add_argument("--target", default="1,1,1", help="X,Y,THETA; write --target=-1,0,0")
+    p.add_argument("--mass", type=float, default=1.0, help="m [kg]")
+    p.add_argument("--inertia", type=float, default=1.0, help="I [kg m^2]")
+    p.add_argument("--radius", type=float, default=0.2, help="R [m] (recorded only)")
+    p.add_argument("--scenario-json", default="{}", help="scenario to record (JSON)")
+    p.add_argument("--summary-out", type=Path, default=None, help="also write the summary here")
 
 
 def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
@@ -611,6 +652,11 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    return run_from_args(args)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the plant from parsed options (`python -m plant` and `eciton plant`)."""
     try:
         config = config_from_args(args)
     except ValueError as exc:
