@@ -27,6 +27,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,8 @@ logger = logging.getLogger(__name__)
 CLOCKS = ("realtime", "lockstep")
 FRESH_TICKS = 2  # a force is fresh if computed from state at most this many ticks old
 MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its clock
+DIVERGED = 1e6  # ||e|| beyond which a run is ended as diverged
+LATENCY_SAMPLES = 200_000  # latency / control-delay samples kept for the percentiles
 RECORD_BATCH = 25  # lockstep ticks recorded together
 BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a lockstep barrier waiting longer flushes the record
 REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
@@ -101,12 +104,15 @@ class PlantProcess:
         self.cond = threading.Condition()
         # Shared with the Zenoh callbacks, guarded by self.cond:
         self.live: set[str] = set()
-        self.inbox: dict[str, tuple[AgentForce, float]] = {}
+        # Real time: every force that arrived since the loop last looked, in arrival order, so
+        # each can act from the physics step at which it arrived (the loop wakes once a tick).
+        self.arrivals: list[tuple[float, AgentForce]] = []
         self.presence: list[tuple[str, bool, float]] = []
         self.telemetry: dict[str, AgentTelemetry] = {}
         self.sent_at: dict[int, float] = {}
-        self.latency: list[float] = []  # plant -> agent -> plant, less the agent's dwell [s]
-        self.control_delay: list[float] = []  # state publication -> its force acting [s]
+        # The most recent LATENCY_SAMPLES of each (bounded: a long run must not grow memory).
+        self.latency: deque[float] = deque(maxlen=LATENCY_SAMPLES)  # less the agent's dwell [s]
+        self.control_delay: deque[float] = deque(maxlen=LATENCY_SAMPLES)  # publish -> acting
         # Lockstep barrier, also guarded by self.cond:
         self.open_tick = -1  # the tick whose answers count, -1 while none is open
         self.answers: dict[str, tuple[AgentForce, float]] = {}  # answers tagged open_tick
@@ -138,7 +144,7 @@ class PlantProcess:
                 self.control_delay.append(now - sent)
                 self.latency.append(max(0.0, now - sent - msg.dwell))
             if not self.lockstep:
-                self.inbox[agent_id] = (msg, now)
+                self.arrivals.append((now, msg))
             elif msg.seq == self.open_tick:
                 self.answers[agent_id] = (msg, now)
                 waiting = self.waiting
@@ -161,7 +167,6 @@ class PlantProcess:
                 self.presence.append((agent_id, alive, time.monotonic()))
             else:
                 self.live.discard(agent_id)
-                self.inbox.pop(agent_id, None)
                 self.answers.pop(agent_id, None)
                 self.presence.append((agent_id, alive, time.monotonic()))
                 if agent_id in self.waiting:
@@ -206,16 +211,18 @@ class PlantProcess:
                 self.released.discard(agent_id)
                 self._event("leave", agent_id, "liveliness token withdrawn")
 
-    def _drain_forces(self, only_seq: int | None = None) -> None:
+    def _take_arrivals(self) -> tuple[list[tuple[float, AgentForce]], set[str]]:
         with self.cond:
-            items = list(self.inbox.items())
-            live = set(self.live)
-        for agent_id, (msg, received) in items:
-            if agent_id not in live:
-                continue
-            if only_seq is not None and msg.seq != only_seq:
-                continue
-            self.core.receive_force(agent_id, msg.f, msg.r, msg.seq, received)
+            arrivals, self.arrivals = self.arrivals, []
+            return arrivals, set(self.live)
+
+    def _apply(self, received: float, msg: AgentForce) -> None:
+        agent_id = msg.agent_id
+        if self.core.receive_force(agent_id, msg.f, msg.r, msg.seq, received) and (
+            self.dropped.get(agent_id) == "stale"
+        ):
+            del self.dropped[agent_id]
+            self._event("recovered", agent_id, "forces arrive again")
 
     # --- one control tick's bookkeeping -----------------------------------------------------
     @property
@@ -305,8 +312,8 @@ class PlantProcess:
             fresh = forces.keys() >= live and all(seq - forces[a].seq <= FRESH_TICKS for a in live)
             self.fresh_ticks += int(fresh)
 
-    def _expire(self) -> None:
-        for agent_id in self.core.expire(time.monotonic()):
+    def _expire(self, now: float) -> None:
+        for agent_id in self.core.expire(now):
             self.dropped[agent_id] = "stale"
             self._event("stale", agent_id, f"no force for {self.config.plant.stale_timeout:g} s")
 
@@ -324,36 +331,51 @@ class PlantProcess:
             self._event("start_timeout", detail=f"{present} of {n} agents present")
 
     def _run_realtime(self) -> str:
+        """Physics on the wall clock, waking once per tick.
+
+        Sim time t corresponds to wall time t0 + t. At each tick boundary the loop integrates
+        the tick just past in physics steps, and a force that arrived during it acts from the
+        first step that starts after its arrival: the same as waking every physics step, at a
+        tenth of the wake-ups. Staleness is judged at each tick's nominal wall time, so a late
+        wake-up of the plant itself does not make every agent look stale.
+        """
         core, cfg = self.core, self.config.plant
-        dt, substeps = cfg.physics_dt, cfg.substeps
+        dt, substeps, period = cfg.physics_dt, cfg.substeps, cfg.tick_period
         self._publish_state(lockstep=False)
         t0 = time.monotonic()
-        k = 0  # physics steps done
+        pending: list[tuple[float, AgentForce]] = []
         while not self.stop.is_set():
-            behind = int((time.monotonic() - t0) / dt) - k
-            if behind * dt > MAX_CATCH_UP:
-                self.stalls += 1
-                self._event("stall", detail=f"plant {behind * dt:.2f} s behind wall time")
-                t0 = time.monotonic() - k * dt
-                behind = 0
-            if behind <= 0:
-                if self.stop.wait(max(0.0, t0 + (k + 1) * dt - time.monotonic())):
+            tick_start = t0 + core.seq * period  # wall time of the current tick's start
+            wait = tick_start + period - time.monotonic()
+            if wait > 0:
+                if self.stop.wait(wait):
                     break
                 continue
+            if -wait > MAX_CATCH_UP:
+                self.stalls += 1
+                self._event("stall", detail=f"plant {-wait:.2f} s behind wall time")
+                t0 = time.monotonic() - (core.seq + 1) * period
+                tick_start = t0 + core.seq * period
             self._process_presence()
-            self._drain_forces()
-            for _ in range(behind):
+            arrivals, live = self._take_arrivals()
+            pending.extend(a for a in arrivals if a[1].agent_id in live)
+            pending.sort(key=lambda arrival: arrival[0])
+            for j in range(substeps):
+                step_start = tick_start + j * dt
+                while pending and pending[0][0] <= step_start:
+                    self._apply(*pending.pop(0))
                 core.physics_step(core.resultant())
-                k += 1
-                core.observe()
-                if k % substeps == 0:
-                    core.seq += 1
-                    self._expire()
-                    self._record_tick()
-                    self._publish_state(lockstep=False)
-                    reason = core.finished()
-                    if reason:
-                        return reason
+            core.seq += 1
+            core.t = core.seq * period
+            if not np.all(np.isfinite(core.y)) or core.error_norm() > DIVERGED:
+                return "diverged"
+            core.observe()
+            self._expire(now=tick_start + period)
+            self._record_tick()
+            self._publish_state(lockstep=False)
+            reason = core.finished()
+            if reason:
+                return reason
         return self.stop_reason or "stopped"
 
     def _run_lockstep(self) -> str:
