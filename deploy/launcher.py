@@ -2,9 +2,18 @@
 
 Children are separate OS processes started with subprocess (a fresh interpreter each: nothing is
 forked from a process that holds a Zenoh session). The plant leads a new process group and every
-agent joins it, so each child is tracked by PID and the whole run by its group. Whatever happens
-(success, an exception, Ctrl-C), `Launcher.close()` asks each child to stop (SIGTERM), waits a
-bounded time, SIGKILLs what is left and reaps everything.
+other child joins it, so each child is tracked by PID and the whole run by its group. Whatever
+happens (success, an exception, Ctrl-C), `Launcher.close()` asks each child to stop (SIGTERM),
+waits a bounded time, SIGKILLs what is left and reaps everything.
+
+Agents are started one of two ways (`RunSpec.agent_host`, or ECITON_AGENT_HOST=0 to force the
+second): by default through the agent host (deploy/agent_host.py), one spawned interpreter that
+has imported the firmware but opened no session and forks one agent per request (a few ms each
+instead of ~0.15 s of CPU for a fresh interpreter's imports); or one `python -m agent_fw`
+subprocess per agent. Either way `Launcher.agents[id]` is a Popen-like handle (pid, poll(),
+returncode, wait(timeout), send_signal, terminate, kill). A hosted agent is the host's child:
+the host reaps it and reports its exit code over its stdout, which a thread here turns into
+the handle's returncode; signals go to the agent's PID directly.
 """
 
 from __future__ import annotations
@@ -20,7 +29,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -32,6 +41,10 @@ logger = logging.getLogger(__name__)
 
 PLANT_READY_TIMEOUT = 20.0  # [s] for the plant's session to come up
 STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
+HOST_READY_TIMEOUT = 20.0  # [s] for the agent host's imports
+HOST_REPLY_TIMEOUT = 10.0  # [s] for the agent host to answer a start request
+LOST_EXIT_CODE = 255  # returncode of a hosted agent whose host died before reporting its exit
+AGENT_HOST_ENV = "ECITON_AGENT_HOST"  # "0": one subprocess per agent, whatever the RunSpec says
 
 
 @dataclass(frozen=True)
@@ -88,6 +101,7 @@ class RunSpec:
     faults: tuple[Fault, ...] = ()
     joins: tuple[Join, ...] = ()
     extra_plant_args: tuple[str, ...] = field(default=())
+    agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
 
     @property
     def run_dir(self) -> Path:
@@ -128,6 +142,172 @@ def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:
             AgentSpec(f"a{i}", (radius * float(np.cos(rad)), radius * float(np.sin(rad))), i)
         )
     return tuple(out)
+
+
+def _pid_alive(pid: int) -> bool:
+    """True if pid exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+class HostedAgent:
+    """A Popen-like handle on one agent forked by the agent host (the host reaps it)."""
+
+    def __init__(self, pid: int, args: list[str], host: AgentHost) -> None:
+        self.pid = pid
+        self.args = args
+        self.returncode: int | None = None
+        self._host = host
+        self._exited = threading.Event()
+
+    def _set_exit(self, code: int) -> None:
+        self.returncode = code
+        self._exited.set()
+
+    def poll(self) -> int | None:
+        if self.returncode is None and self._host.lost and not _pid_alive(self.pid):
+            self._set_exit(LOST_EXIT_CODE)  # orphaned when the host died; init reaped it
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            left = 0.05 if deadline is None else min(0.05, deadline - time.monotonic())
+            if left <= 0:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+            self._exited.wait(left)
+        assert self.returncode is not None
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+class AgentHost:
+    """The launcher's side of deploy/agent_host.py: start it, ask it to fork agents, stop it.
+
+    A reader thread turns the host's answers into HostedAgent handles and their exit codes.
+    Requests are pipelined: start_many() writes them all, then collects the PIDs.
+    """
+
+    def __init__(
+        self, python: str, log: IO[bytes], process_group: int, env: dict[str, str] | None = None
+    ) -> None:
+        self.proc = subprocess.Popen(
+            [python, "-m", "deploy.agent_host"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=log,
+            process_group=process_group,
+            env=env,
+        )
+        self.lost = False  # the host's stdout ended: it exited (or closed it)
+        self.ready = threading.Event()
+        self.info: dict[str, Any] = {}
+        self._cond = threading.Condition()
+        self._replies: dict[int, dict[str, Any]] = {}
+        self._handles: dict[int, HostedAgent] = {}
+        self._args: dict[int, list[str]] = {}
+        self._next_tag = 0
+        self._write_lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, name="agent-host-reader", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                logger.warning("agent host: bad line %r", line[:80])
+                continue
+            event = msg.get("event")
+            with self._cond:
+                if event == "ready":
+                    self.info = msg
+                    self.ready.set()
+                elif event == "started":
+                    tag = msg["tag"]
+                    handle = HostedAgent(int(msg["pid"]), self._args.pop(tag, []), self)
+                    self._handles[handle.pid] = handle
+                    self._replies[tag] = {"handle": handle}
+                elif event == "exited":
+                    handle = self._handles.get(int(msg["pid"]))
+                    if handle is not None:
+                        handle._set_exit(int(msg["returncode"]))
+                elif event == "error":
+                    logger.warning("agent host: %s", msg.get("error"))
+                    if msg.get("tag") is not None:
+                        self._replies[msg["tag"]] = {"error": msg.get("error")}
+                self._cond.notify_all()
+        with self._cond:
+            self.lost = True
+            self.ready.set()
+            self._cond.notify_all()
+        for handle in list(self._handles.values()):
+            handle._exited.set()  # wake waiters: poll() now checks the PID itself
+
+    def await_ready(self, timeout: float = HOST_READY_TIMEOUT) -> bool:
+        return self.ready.wait(timeout) and not self.lost
+
+    def start_many(self, requests: list[tuple[list[str], Path]]) -> list[HostedAgent | str]:
+        """Fork one agent per (argv for agent_fw.main, log path); a handle or an error each."""
+        if not self.await_ready():
+            return ["the agent host did not come up"] * len(requests)
+        tags = []
+        lines = []
+        with self._cond:
+            for argv, log in requests:
+                tag, self._next_tag = self._next_tag, self._next_tag + 1
+                self._args[tag] = argv
+                tags.append(tag)
+                lines.append(json.dumps({"op": "start", "tag": tag, "argv": argv, "log": str(log)}))
+        try:
+            with self._write_lock:
+                assert self.proc.stdin is not None
+                self.proc.stdin.write(("\n".join(lines) + "\n").encode())
+                self.proc.stdin.flush()
+        except (OSError, ValueError) as exc:
+            return [f"cannot write to the agent host: {exc}"] * len(requests)
+        out: list[HostedAgent | str] = []
+        deadline = time.monotonic() + HOST_REPLY_TIMEOUT
+        with self._cond:
+            for tag in tags:
+                while tag not in self._replies and not self.lost:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+                reply = self._replies.pop(tag, None)
+                if reply is None:
+                    out.append("the agent host did not answer")
+                else:
+                    out.append(reply.get("handle") or str(reply.get("error")))
+        return out
+
+    def close(self, timeout: float) -> None:
+        """Close the host's stdin (it stops and reaps any agent left) and wait for it, bounded."""
+        with self._write_lock, contextlib.suppress(OSError):
+            assert self.proc.stdin is not None
+            self.proc.stdin.close()
+        if not _wait(self.proc, timeout):
+            logger.warning("agent host pid %d did not exit; killing it", self.proc.pid)
+            self.proc.kill()
+            _wait(self.proc, 2.0)
+        self._reader.join(timeout=2.0)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
 
 
 class Monitor:
@@ -208,7 +388,8 @@ class Launcher:
         self.endpoint = loopback_endpoint(self.port)
         self.plant: subprocess.Popen | None = None
         self.coordinator: subprocess.Popen | None = None
-        self.agents: dict[str, subprocess.Popen] = {}
+        self.agents: dict[str, subprocess.Popen | HostedAgent] = {}
+        self.host: AgentHost | None = None
         self.helpers: dict[str, subprocess.Popen] = {}  # side processes, e.g. a bench's probe
         self.monitor: Monitor | None = None
         self.launched_at = 0.0
@@ -235,6 +416,8 @@ class Launcher:
         )
         self.launched_at = time.monotonic()
         self.start_plant()
+        if self.uses_agent_host:
+            self.start_agent_host()  # its imports overlap the plant's start
         try:
             self.monitor = Monitor(self.keys, self.endpoint, self.count_traffic)
             up = self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT)
@@ -248,8 +431,11 @@ class Launcher:
                 raise RuntimeError(
                     f"the coordinator did not come up; see {spec.run_dir / 'coordinator.log'}"
                 )
-        for agent in spec.agents:
-            self.start_agent(agent)
+        self.start_agents(spec.agents)
+
+    @property
+    def uses_agent_host(self) -> bool:
+        return self.spec.agent_host and os.environ.get(AGENT_HOST_ENV, "1") != "0"
 
     def _plant_log_tail(self) -> str:
         assert self.plant is not None
@@ -341,9 +527,44 @@ class Launcher:
             process_group=self.plant.pid,
         )  # fmt: skip
 
-    def start_agent(self, agent: AgentSpec) -> subprocess.Popen:
-        if agent.agent_id in self.agents and self.agents[agent.agent_id].poll() is None:
-            raise ValueError(f"agent {agent.agent_id} is already running")
+    def start_agent_host(self) -> None:
+        assert self.plant is not None
+        self.host = AgentHost(self.python, self._log_file("agent-host"), self.plant.pid)
+
+    def start_agent(self, agent: AgentSpec) -> subprocess.Popen | HostedAgent:
+        return self.start_agents([agent])[0]
+
+    def start_agents(
+        self, agents: tuple[AgentSpec, ...] | list[AgentSpec]
+    ) -> list[subprocess.Popen | HostedAgent]:
+        """Start agents: forked by the agent host if there is one, else (or if it fails) spawned."""
+        for agent in agents:
+            if agent.agent_id in self.agents and self.agents[agent.agent_id].poll() is None:
+                raise ValueError(f"agent {agent.agent_id} is already running")
+        hosted: list[HostedAgent | str] = []
+        if self.host is not None and agents:
+            hosted = self.host.start_many(
+                [
+                    (self.agent_command(a)[3:], self.spec.run_dir / f"agent-{a.agent_id}.log")
+                    for a in agents
+                ]
+            )
+        out: list[subprocess.Popen | HostedAgent] = []
+        for i, agent in enumerate(agents):
+            handle = hosted[i] if i < len(hosted) else None
+            if isinstance(handle, HostedAgent):
+                handle.args = self.agent_command(agent)
+                self.agents[agent.agent_id] = handle
+                out.append(handle)
+                continue
+            if handle is not None:
+                logger.warning(
+                    "agent host: %s; starting %s as a subprocess", handle, agent.agent_id
+                )
+            out.append(self._spawn_agent(agent))
+        return out
+
+    def _spawn_agent(self, agent: AgentSpec) -> subprocess.Popen:
         assert self.plant is not None
         proc = subprocess.Popen(
             self.agent_command(agent),
@@ -445,8 +666,11 @@ class Launcher:
                 )
 
     # --- stopping -------------------------------------------------------------------------
-    def children(self) -> list[subprocess.Popen]:
-        procs = list(self.agents.values()) + list(self.helpers.values())
+    def children(self) -> list[subprocess.Popen | HostedAgent]:
+        procs: list[subprocess.Popen | HostedAgent] = list(self.agents.values())
+        procs += list(self.helpers.values())
+        if self.host is not None:
+            procs.append(self.host.proc)
         if self.coordinator is not None:
             procs.append(self.coordinator)
         if self.plant is not None:
@@ -462,15 +686,20 @@ class Launcher:
         deadline = time.monotonic() + STOP_GRACE
         for proc in self.agents.values():
             _wait(proc, max(0.0, deadline - time.monotonic()))
-        for proc in self.children():
+        # The agent host is stopped last: it is its agents' reaper (it also stops any it has).
+        host = self.host.proc if self.host is not None else None
+        procs = [p for p in self.children() if p is not host]
+        for proc in procs:
             if proc.poll() is None:
                 proc.terminate()
         deadline = time.monotonic() + STOP_GRACE
-        for proc in self.children():
+        for proc in procs:
             if not _wait(proc, max(0.0, deadline - time.monotonic())):
                 logger.warning("pid %d ignored SIGTERM; killing it", proc.pid)
                 proc.kill()
                 _wait(proc, 2.0)
+        if self.host is not None:
+            self.host.close(STOP_GRACE)
         if self.plant is not None and any(p.returncode is None for p in self.children()):
             # a child that survived SIGKILL's reaping: take the whole group down
             with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -484,7 +713,7 @@ class Launcher:
         return codes
 
 
-def _wait(proc: subprocess.Popen, timeout: float) -> bool:
+def _wait(proc: subprocess.Popen | HostedAgent, timeout: float) -> bool:
     try:
         proc.wait(timeout=timeout)
         return True
