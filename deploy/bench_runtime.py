@@ -65,6 +65,8 @@ from typing import Any
 
 import numpy as np
 
+from deploy import scenario_args
+
 RATE = 100.0  # [Hz] control rate of the agents and tick rate of the plant
 DEFAULT_NS = (4, 16, 32, 64)
 DEFAULT_SECONDS = 12.0  # [s] of sim time per run
@@ -681,16 +683,6 @@ def _agent_counts(text: str) -> tuple[int, ...]:
     return ns
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (np.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "runtime",
@@ -712,7 +704,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--seconds",
-        type=_positive,
+        type=scenario_args.positive_float,
         default=DEFAULT_SECONDS,
         metavar="S",
         help=f"sim seconds per run, run in full (no end on settle) ({DEFAULT_SECONDS:g})",

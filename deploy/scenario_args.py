@@ -108,3 +108,18 @@ def gains(args: argparse.Namespace) -> Gains:
 
 def points_from_angles(angles: list[float], R: float) -> np.ndarray:
     return rim_points(angles, R)
+
+
+def run_spec_fields(args: argparse.Namespace) -> dict:
+    """The RunSpec fields that the object and actuator options set (see add_*_args)."""
+    return {
+        "f_max": args.fmax,
+        "noise": args.noise,
+        "seed": args.seed,
+        "kp": args.kp,
+        "kd": args.kd,
+        "target": args.target,
+        "mass": args.mass,
+        "inertia": args.inertia,
+        "radius": args.radius,
+    }
