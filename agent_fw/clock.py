@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 STATS_WINDOW = 6000  # ticks kept for percentiles (a minute at 100 Hz)
+MAX_SLEEP = 0.1  # [s] longest single sleep: how long a slow loop may take to see `stop`
 
 
 @dataclass(frozen=True)
@@ -48,14 +49,17 @@ class LoopStats:
 
     def record(self, deadline: float, started: float, finished: float) -> None:
         self.ticks += 1
-        if started - deadline > 0.1 * self.period:
+        period = self.period
+        if started - deadline > 0.1 * period:
             self.late_ticks += 1
-        if self._last_start is not None:
-            self.jitters.append(abs((started - self._last_start) - self.period))
+        last = self._last_start
+        if last is not None:
+            self.jitters.append(abs(started - last - period))
         self._last_start = started
         busy = finished - started
         self.loop_times.append(busy)
-        self.loop_time_max = max(self.loop_time_max, busy)
+        if busy > self.loop_time_max:
+            self.loop_time_max = busy
 
     def report(self) -> LoopReport:
         lt = np.fromiter(self.loop_times, float) if self.loop_times else np.zeros(1)
@@ -73,28 +77,45 @@ class LoopStats:
 class FixedRateLoop:
     """Calls tick(now) at `rate` Hz on a monotonic clock until `stop` is set."""
 
-    def __init__(self, rate: float, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        rate: float,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         if not (math.isfinite(rate) and rate > 0):
             raise ValueError(f"rate must be a positive number of Hz, got {rate!r}")
         self.period = 1.0 / rate
         self.clock = clock
+        self.sleep = sleep
         self.stats = LoopStats(self.period)
 
     def run(self, tick: Callable[[float], None], stop: threading.Event) -> None:
-        start = self.clock()
+        """Run until `stop` is set; it is checked before every tick and every MAX_SLEEP.
+
+        The wait is a plain sleep to the deadline (one clock_nanosleep), not stop.wait(): an
+        Event wait with a timeout is a lock-and-condition dance that costs measurably more CPU
+        per tick, and the loop sees `stop` within one period (or MAX_SLEEP) anyway.
+        """
+        clock, sleep, period, stats = self.clock, self.sleep, self.period, self.stats
+        is_set = stop.is_set
+        start = clock()
         k = 0
-        while not stop.is_set():
-            deadline = start + k * self.period
-            now = self.clock()
+        while not is_set():
+            deadline = start + k * period
+            now = clock()
             if now < deadline:
-                if stop.wait(deadline - now):
+                sleep(min(deadline - now, MAX_SLEEP))
+                now = clock()
+                if now < deadline:
+                    continue  # a long period: woke early to look at stop
+                if is_set():
                     break
-                now = self.clock()
-            missed = int((now - deadline) / self.period)
+            missed = int((now - deadline) / period)
             if missed >= 1:  # woke a whole period late or more: skip, never burst
-                self.stats.overruns += missed
+                stats.overruns += missed
                 k += missed
-                deadline = start + k * self.period
+                deadline = start + k * period
             tick(now)
-            self.stats.record(deadline, now, self.clock())
+            stats.record(deadline, now, clock())
             k += 1

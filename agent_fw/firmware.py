@@ -29,6 +29,9 @@ from agent_fw.control_law import (
     saturate,
 )
 
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+
 CONTROLLERS = ("decentralized", "centralized")
 
 
@@ -80,8 +83,8 @@ class PlantSample:
     """The latest plant state the agent has, stamped on the agent's own clock on arrival."""
 
     seq: int
-    e: np.ndarray  # (3,) object-frame error
-    e_dot: np.ndarray  # (3,)
+    e: np.ndarray | Vec3  # (3,) object-frame error (an array or the message's tuple)
+    e_dot: np.ndarray | Vec3  # (3,)
     received_at: float  # driving clock [s]
 
 
@@ -90,7 +93,7 @@ class Command:
     """Centralized mode: the coordinator's force command for this agent."""
 
     seq: int
-    f: np.ndarray  # (2,)
+    f: np.ndarray | Vec2  # (2,)
     received_at: float
 
 

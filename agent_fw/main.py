@@ -4,8 +4,12 @@
 on a degenerate attachment point), then the firmware steps at its own fixed rate on the
 monotonic clock (real time) or once per plant tick (lockstep), and publishes its force.
 
-Real time: the Zenoh callbacks only store the latest state (mailbox) and the main thread's
-fixed-rate loop steps the firmware. Lockstep: the firmware's clock is the plant's sim time, and
+Real time: the main thread's fixed-rate loop polls the newest state at each tick (Bus.latest:
+no Python callback runs and no thread is woken per message; that and the loop's plain sleep
+are most of what an agent costs per tick) and steps the firmware. A state counts as received
+when the loop takes it: its wait in Zenoh's one-sample ring (up to one agent period) is not
+seen, neither by the watchdog nor in the dwell the agent reports, so the plant's "latency"
+(round trip less dwell) includes it. Lockstep: the firmware's clock is the plant's sim time, and
 the state callback itself steps it on that tick's data and answers with a force tagged with the
 tick (no hand-off to another thread: it would cost a thread wake-up per tick, the largest cost
 of a lockstep tick); the main thread only does housekeeping. The step takes tens of
@@ -51,7 +55,7 @@ from bus.messages import (
     PlantEvent,
     PlantState,
 )
-from bus.session import Bus, BusConfig
+from bus.session import Bus, BusConfig, Latest
 
 logger = logging.getLogger(__name__)
 
@@ -63,10 +67,9 @@ EXIT_DEGENERATE = 3
 
 @dataclass
 class _Mailbox:
-    """What the Zenoh callbacks hand to the control loop (latest values only)."""
+    """The latest state and command the firmware steps on, and when each was received."""
 
     lock: threading.Lock
-    new_state: threading.Event
     state: PlantState | None = None
     state_received: float = 0.0
     command: ForceCommand | None = None
@@ -86,7 +89,7 @@ class AgentProcess:
         self.firmware = Firmware(config)
         self.stop = threading.Event()
         self.stop_reason = ""
-        self.mail = _Mailbox(threading.Lock(), threading.Event())
+        self.mail = _Mailbox(threading.Lock())
         self.loop_stats = LoopStats(config.period)
         self.last_seq = -1
         self.published = 0
@@ -100,19 +103,11 @@ class AgentProcess:
         self._next_step = 0.0  # sim time of the next firmware step (its own rate)
         self._tick_state: PlantState | None = None  # the latest tick's state
         self._tick_started = 0.0  # monotonic time it arrived
+        # Real time: the newest state / command, polled by the loop (Bus.latest).
+        self._state_in: Latest[PlantState] | None = None
+        self._command_in: Latest[ForceCommand] | None = None
 
-    # --- callbacks (Zenoh threads: store and signal only) -------------------------------
-    def _on_state(self, _key: str, msg: PlantState) -> None:
-        now = time.monotonic()
-        with self.mail.lock:
-            self.mail.state, self.mail.state_received = msg, now
-        self.mail.new_state.set()
-
-    def _on_command(self, _key: str, msg: ForceCommand) -> None:
-        now = time.monotonic()
-        with self.mail.lock:
-            self.mail.command, self.mail.command_received = msg, now
-
+    # --- callbacks (Zenoh threads) ------------------------------------------------------
     def _on_event(self, _key: str, msg: PlantEvent) -> None:
         if msg.kind == "end":
             self.request_stop(f"plant ended the run ({msg.detail or 'end'})")
@@ -131,11 +126,12 @@ class AgentProcess:
         if state is not None:
             # In lockstep the firmware's clock is sim time: the sample is as fresh as its tick.
             received = state.t if lockstep else t_state
-            sample = PlantSample(state.seq, np.array(state.e), np.array(state.e_dot), received)
+            # The message's tuples as they are: phi() makes the arrays it needs.
+            sample = PlantSample(state.seq, state.e, state.e_dot, received)
         command = None
         if cmd is not None:
             received = state.t if (lockstep and state is not None) else t_cmd
-            command = Command(cmd.seq, np.array(cmd.f), received)
+            command = Command(cmd.seq, cmd.f, received)
         return Inputs(sample, command), t_state
 
     def _publish(self, out: Outputs, t_state: float) -> None:
@@ -156,7 +152,21 @@ class AgentProcess:
         )
         self.published += 1
 
+    def _poll(self, now: float) -> None:
+        """Real time: take the newest state (and command) that arrived since the last tick."""
+        assert self._state_in is not None
+        msg = self._state_in.take()
+        if msg is not None:
+            with self.mail.lock:
+                self.mail.state, self.mail.state_received = msg, now
+        if self._command_in is not None:
+            cmd = self._command_in.take()
+            if cmd is not None:
+                with self.mail.lock:
+                    self.mail.command, self.mail.command_received = cmd, now
+
     def tick(self, now: float) -> None:
+        self._poll(now)
         inputs, t_state = self._inputs(now, lockstep=False)
         out = self.firmware.step(now, inputs)
         if out.phase is not Phase.WAITING:
@@ -231,8 +241,8 @@ class AgentProcess:
                 cmd = self.mail.command
                 if cmd is None or cmd.seq != msg.seq:
                     return  # the coordinator's command for this tick is not in yet
-                command = Command(cmd.seq, np.array(cmd.f), now)
-            sample = PlantSample(msg.seq, np.array(msg.e), np.array(msg.e_dot), now)
+                command = Command(cmd.seq, cmd.f, now)
+            sample = PlantSample(msg.seq, msg.e, msg.e_dot, now)
             held = self._held = self.firmware.step(now, Inputs(sample, command))
             self._next_step = now + self.config.period
         self.last_seq = msg.seq
@@ -267,14 +277,20 @@ class AgentProcess:
         with Bus(self.bus_config) as bus:
             self.force_pub = bus.publisher(self.keys.force(self.config.agent_id))
             self.telemetry_pub = bus.publisher(self.keys.telemetry(self.config.agent_id))
-            on_state = self._on_state_lockstep if self.clock == "lockstep" else self._on_state
-            bus.subscribe(self.keys.state, PlantState, on_state)
+            lockstep = self.clock == "lockstep"
+            centralized = self.config.controller == "centralized"
+            command_key = self.keys.command(self.config.agent_id)
+            if lockstep:
+                bus.subscribe(self.keys.state, PlantState, self._on_state_lockstep)
+                if centralized:
+                    bus.subscribe(command_key, ForceCommand, self._on_command_lockstep)
+            else:
+                # Polled at each tick: no Python callback, no thread woken per message.
+                self._state_in = bus.latest(self.keys.state, PlantState)
+                if centralized:
+                    self._command_in = bus.latest(command_key, ForceCommand)
             bus.subscribe(self.keys.events, PlantEvent, self._on_event)
-            if self.config.controller == "centralized":
-                on_command = (
-                    self._on_command_lockstep if self.clock == "lockstep" else self._on_command
-                )
-                bus.subscribe(self.keys.command(self.config.agent_id), ForceCommand, on_command)
+            if centralized:
                 # The attachment goes out before the token, on the same link: the coordinator
                 # knows r_hat by the time the plant counts this agent in (and sends tick 0).
                 attachment = bus.publisher(self.keys.attachment(self.config.agent_id))

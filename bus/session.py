@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import zenoh
 
@@ -333,6 +333,51 @@ class Publisher:
                 logger.debug("matching listener undeclare failed", exc_info=True)
 
 
+class Latest(Generic[M]):
+    """The newest ``msg_type`` message on a key expression, polled with ``take()``.
+
+    Backed by a Zenoh ring channel of one sample: the Zenoh thread only stores the newest
+    sample (no Python code runs for it, no Python thread is woken) and the polling thread
+    decodes it on ``take()``. Rejections are counted in the Bus's ``rejections`` as for
+    ``Bus.subscribe``. Made by ``Bus.latest``; not thread-safe (poll it from one thread).
+    """
+
+    def __init__(self, bus: Bus, msg_type: type[M], zsub: zenoh.Subscriber[Any]) -> None:
+        self._bus = bus
+        self._msg_type = msg_type
+        self._zsub = zsub
+        self._check_id = "agent_id" in msg_type.__dataclass_fields__
+
+    def take(self) -> M | None:
+        """The newest valid message that arrived since the last ``take()``, or None.
+
+        A bad newest sample is counted and logged like ``Bus.subscribe`` does, and gives None;
+        so does a closed bus.
+        """
+        try:
+            sample = self._zsub.try_recv()
+        except zenoh.ZError:
+            if self._bus._closing:
+                return None
+            raise
+        if sample is None or sample.kind != zenoh.SampleKind.PUT:
+            return None
+        try:
+            msg = decode(sample.payload.to_bytes(), self._msg_type)
+        except DecodeError as exc:
+            self._bus._reject(exc.reason, str(sample.key_expr), exc.detail)
+            return None
+        if self._check_id:
+            key = str(sample.key_expr)
+            key_id = agent_id_in_key(key)
+            if key_id is not None and key_id != msg.agent_id:
+                self._bus._reject(
+                    KEY_MISMATCH, key, f"agent_id {msg.agent_id!r} on {key_id!r}'s key"
+                )
+                return None
+        return msg
+
+
 class Bus:
     """One Zenoh session and everything declared on it. Use as a context manager.
 
@@ -475,6 +520,25 @@ class Bus:
         except zenoh.ZError as exc:
             raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
         self._track(sub)
+
+    def latest(self, key_expr: str, msg_type: type[M]) -> Latest[M]:
+        """The newest valid ``msg_type`` published on ``key_expr``, polled with ``.take()``.
+
+        For a fixed-rate loop that only wants the latest value at each tick: unlike
+        ``subscribe``, no Python callback runs on Zenoh's side, so a message costs no thread
+        wake-up and no GIL hand-off until the loop takes it. Decoding is as strict as
+        ``subscribe``'s, and rejections are counted the same way (at ``take()`` time, and
+        only for the newest sample: older ones are overwritten unread).
+        """
+        if msg_type not in MESSAGE_TYPES:
+            raise TypeError(f"not an Eciton message type: {msg_type!r}")
+        self._check_open()
+        try:
+            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+        return Latest(self, msg_type, sub)
 
     def count_traffic(self, key_expr: str) -> TrafficCounter:
         """Count messages and payload bytes published on ``key_expr`` (no decoding).

@@ -33,6 +33,7 @@ from bus.session import (
     BusClosedError,
     BusConfig,
     BusError,
+    Latest,
     free_loopback_port,
     loopback_endpoint,
 )
@@ -42,6 +43,7 @@ pytestmark = pytest.mark.timeout(60)
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+M = TypeVar("M", PlantState, AgentForce)
 WAIT = 10.0  # generous: a VM stall is not a failure; a lost message is
 K = RunKeys("itest")
 
@@ -162,6 +164,37 @@ def test_bus_put_and_publisher_put_both_deliver(pair: tuple[Bus, Bus]) -> None:
     assert events.wait_for(lambda xs: len(xs) == 3)
     assert [e.kind for e in events.items] == ["start", "join", "end"]
     assert events.items[1].data == {"n": 1}
+
+
+def _take_within(latest: Latest[M], timeout: float = WAIT) -> M | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = latest.take()
+        if msg is not None:
+            return msg
+        time.sleep(0.005)
+    return None
+
+
+def test_latest_keeps_only_the_newest_and_counts_a_bad_one(pair: tuple[Bus, Bus]) -> None:
+    plant, agent = pair
+    latest = agent.latest(K.state, PlantState)
+    assert latest.take() is None
+    pub = plant.publisher(K.state)
+    assert pub.wait_for_subscribers(WAIT)
+    pub.put(state(0))
+    assert _take_within(latest) == state(0)
+    for seq in range(1, 6):
+        pub.put(state(seq))
+    time.sleep(0.2)
+    assert latest.take() == state(5)  # the older ones were overwritten unread
+    assert latest.take() is None  # nothing new since
+    pub.put_raw(b"not msgpack \xc1")
+    time.sleep(0.2)
+    assert latest.take() is None
+    assert agent.rejections.total == 1
+    with pytest.raises(TypeError):
+        agent.latest(K.state, dict)  # type: ignore[type-var]
 
 
 def test_subscribe_to_a_non_message_type_is_a_type_error(pair: tuple[Bus, Bus]) -> None:
