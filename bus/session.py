@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import socket
 import threading
 import time
@@ -44,6 +45,9 @@ logger = logging.getLogger(__name__)
 M = TypeVar("M", PlantState, AgentForce, AgentTelemetry, PlantEvent, AgentAttachment, ForceCommand)
 
 MODES: tuple[str, ...] = ("peer", "client", "router")
+
+RUNTIME_ENV = "ZENOH_RUNTIME"
+RUNTIME_POOLS: tuple[str, ...] = ("rx", "tx", "app", "net", "acc")
 
 HANDLER_ERROR = "handler_error"
 """Rejection reason: the user's callback raised."""
@@ -94,6 +98,13 @@ class BusConfig:
 
     ``lease_ms`` sets ``transport/link/tx/lease``: how long the other side waits for silence on
     this link before it drops it (and withdraws this session's liveliness tokens).
+
+    ``runtime_threads`` sets the worker threads of each of Zenoh's runtime pools (rx, tx, app,
+    net, acc) through the ``ZENOH_RUNTIME`` environment variable, which Zenoh reads once per
+    process, when its first session opens: it takes effect only for the first Bus of a process
+    and never overrides a ``ZENOH_RUNTIME`` the user set. None keeps Zenoh's defaults (two rx and
+    two app workers here). One worker per pool suits a process with one link and one message
+    each way per tick (an agent): fewer threads woken per message.
     """
 
     mode: str = "peer"
@@ -102,6 +113,7 @@ class BusConfig:
     multicast_scouting: bool = False
     lease_ms: int | None = None
     connect_timeout_ms: int | None = None  # keep retrying `connect` this long on open
+    runtime_threads: int | None = None  # workers per Zenoh runtime pool (first Bus of a process)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -115,6 +127,22 @@ class BusConfig:
             isinstance(lease, bool) or not isinstance(lease, int) or lease <= 0
         ):
             raise ValueError(f"lease_ms must be a positive int or None, got {self.lease_ms!r}")
+        threads = self.runtime_threads
+        if threads is not None and (
+            isinstance(threads, bool) or not isinstance(threads, int) or threads <= 0
+        ):
+            raise ValueError(f"runtime_threads must be a positive int or None, got {threads!r}")
+
+    def apply_runtime(self) -> None:
+        """Set ``ZENOH_RUNTIME`` for ``runtime_threads`` unless it is None or already set.
+
+        Zenoh reads it once per process, when its runtime starts (the first session).
+        """
+        n = self.runtime_threads
+        if n is None or RUNTIME_ENV in os.environ:
+            return
+        pools = ", ".join(f"{pool}: (worker_threads: {n})" for pool in RUNTIME_POOLS)
+        os.environ[RUNTIME_ENV] = f"({pools})"
 
     def to_zenoh(self) -> zenoh.Config:
         """The Zenoh configuration; the one place where Zenoh config keys are written."""
@@ -146,6 +174,7 @@ class BusConfig:
             "multicast_scouting": self.multicast_scouting,
             "lease_ms": self.lease_ms,
             "connect_timeout_ms": self.connect_timeout_ms,
+            "runtime_threads": self.runtime_threads,
         }
 
     @classmethod
@@ -158,6 +187,7 @@ class BusConfig:
             "multicast_scouting",
             "lease_ms",
             "connect_timeout_ms",
+            "runtime_threads",
         }
         unknown = set(d) - known
         if unknown:
@@ -393,6 +423,7 @@ class Bus:
         self._tokens: dict[str, Any] = {}
         self._closing = False
         self._close_thread: threading.Thread | None = None
+        config.apply_runtime()
         try:
             self._session = zenoh.open(config.to_zenoh())
         except zenoh.ZError as exc:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 import threading
 
@@ -129,3 +130,22 @@ def test_rejection_counter_is_thread_safe() -> None:
     snap = counter.snapshot()
     snap["x"] = 1
     assert "x" not in counter.snapshot()
+
+
+def test_runtime_threads_sets_zenoh_runtime_once_and_never_overrides(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    BusConfig().apply_runtime()
+    assert "ZENOH_RUNTIME" not in os.environ
+    BusConfig(runtime_threads=1).apply_runtime()
+    assert os.environ["ZENOH_RUNTIME"] == (
+        "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1), "
+        "net: (worker_threads: 1), acc: (worker_threads: 1))"
+    )
+    monkeypatch.setenv("ZENOH_RUNTIME", "(rx: (worker_threads: 3))")
+    BusConfig(runtime_threads=1).apply_runtime()
+    assert os.environ["ZENOH_RUNTIME"] == "(rx: (worker_threads: 3))"
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(ValueError):
+            BusConfig(runtime_threads=bad)  # type: ignore[arg-type]
