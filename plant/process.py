@@ -535,7 +535,8 @@ class PlantProcess:
             "clock": self.config.clock,
             "end_reason": reason,
             "settling_time": settled,
-            "converged": reason == "settled",
+            # settled: ended by settling, or ran its full duration and ended inside the band
+            "converged": reason == "settled" or (reason == "duration" and settled is not None),
             "final_error": core.error_norm(),
             "final_pose": core.y[:3].tolist(),
             "sim_time": core.t,
