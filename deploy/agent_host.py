@@ -39,10 +39,9 @@ import traceback
 # (the agents' 2x3 products never use BLAS threads anyway).
 os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
-import numpy  # noqa: E402, F401
-import zenoh  # noqa: E402, F401
-
-import agent_fw.main  # noqa: E402 - imported once, here, so that every fork has it
+# Imported once, here, so that every fork has them (numpy through agent_fw, zenoh through bus:
+# only bus/ imports zenoh).
+import agent_fw.main  # noqa: E402
 import bus.session  # noqa: E402, F401
 
 logger = logging.getLogger(__name__)
