@@ -36,6 +36,7 @@ import numpy as np
 from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
+from deploy import scenario_args
 from deploy.launcher import Launcher, RunSpec, rim_agents
 
 DEFAULT_AGENTS = (1, 4, 16, 64)
@@ -44,16 +45,6 @@ RATE = 100.0  # [Hz] control and tick rate
 FLOOR_START_TIMEOUT = 60.0  # [s] wall for the echo processes to come up
 FLOOR_TICK_TIMEOUT = 1.0  # [s] wall per bare-barrier tick
 STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected N,N,... (ints), got {text!r}") from None
-    if not values or any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"every N must be >= 1, got {text!r}")
-    return values
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--agents",
-        type=_int_list,
+        type=scenario_args.count_list,
         default=list(DEFAULT_AGENTS),
         metavar="N,N,...",
         help="swarm sizes to measure (1,4,16,64)",

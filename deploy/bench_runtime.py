@@ -673,16 +673,6 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
 # --- the command -----------------------------------------------------------------------------
 
 
-def _agent_counts(text: str) -> tuple[int, ...]:
-    try:
-        ns = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected N,N,... (integers), got {text!r}") from None
-    if not ns or any(n < 1 for n in ns):
-        raise argparse.ArgumentTypeError(f"agent counts must be >= 1, got {text!r}")
-    return ns
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "runtime",
@@ -697,7 +687,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--agents",
-        type=_agent_counts,
+        type=scenario_args.count_list,
         default=DEFAULT_NS,
         metavar="N,N,...",
         help="agent counts, one run each (4,16,32,64)",

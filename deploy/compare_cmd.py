@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--agents",
-        default="4,8,16,32,64",
+        type=scenario_args.count_list,
+        default=(4, 8, 16, 32, 64),
         metavar="N,N,...",
         help="the swarm sizes to compare (4,8,16,32,64)",
     )
@@ -175,12 +176,13 @@ def print_table(rows: list[dict]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        sizes = [int(v) for v in args.agents.split(",")]
-        if any(n < 2 for n in sizes):
-            raise ValueError("every N must be at least 2 (the centralized law needs two agents)")
-    except ValueError as exc:
-        print(f"eciton compare: error: {exc}", file=sys.stderr)
+    sizes = list(args.agents)
+    if any(n < 2 for n in sizes):
+        print(
+            "eciton compare: error: every N must be at least 2 (the centralized law needs "
+            "two agents)",
+            file=sys.stderr,
+        )
         return 2
     stamp = time.strftime("%Y%m%d-%H%M%S")
     rows = []

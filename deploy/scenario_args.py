@@ -29,6 +29,17 @@ def float_list(text: str) -> list[float]:
     return out
 
 
+def count_list(text: str) -> tuple[int, ...]:
+    """Parse agent counts '4,16,32' (each >= 1), with an argparse error naming the problem."""
+    try:
+        counts = tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N,N,... (integers), got {text!r}") from None
+    if not counts or any(n < 1 for n in counts):
+        raise argparse.ArgumentTypeError(f"agent counts must be >= 1, got {text!r}")
+    return counts
+
+
 def target3(text: str) -> tuple[float, float, float]:
     values = float_list(text)
     if len(values) != 3:
