@@ -4,16 +4,16 @@
 on a degenerate attachment point), then the firmware steps at its own fixed rate on the
 monotonic clock (real time) or once per plant tick (lockstep), and publishes its force.
 
-Real time: the main thread's fixed-rate loop polls the newest state at each tick (Bus.latest:
-no Python callback runs and no thread is woken per message; that and the loop's plain sleep
-are most of what an agent costs per tick) and steps the firmware. A state counts as received
-when the loop takes it: its wait in Zenoh's one-sample ring (up to one agent period) is not
-seen, neither by the watchdog nor in the dwell the agent reports, so the plant's "latency"
-(round trip less dwell) includes it. Lockstep: the firmware's clock is the plant's sim time, and
-the state callback itself steps it on that tick's data and answers with a force tagged with the
-tick (no hand-off to another thread: it would cost a thread wake-up per tick, the largest cost
-of a lockstep tick); the main thread only does housekeeping. The step takes tens of
-microseconds, short enough for a Zenoh callback. It
+Real time: the main thread's fixed-rate loop takes the newest state at each tick (Bus.latest
+with arrival stamps: a two-line callback on Zenoh's thread keeps the newest sample and the
+monotonic time it arrived, nothing else runs there and no thread is woken) and steps the
+firmware. The watchdog ages the state from its arrival, and the dwell the agent reports (from
+arrival to its force going out, so including the wait for this loop's next tick) lets the plant
+separate the transport latency from the agent's own hold. Lockstep: the firmware's clock is
+the plant's sim time, and the state callback itself steps it on that tick's data and answers
+with a force tagged with the tick (no hand-off to another thread: it would cost a thread
+wake-up per tick, the largest cost of a lockstep tick); the main thread only does
+housekeeping. The step takes tens of microseconds, short enough for a Zenoh callback. It
 subscribes to the plant's state and events only, never to another agent. SIGTERM / SIGINT, or
 the plant's end-of-run event, shut it down: a last zero force, its liveliness token withdrawn,
 the session closed within a bounded time, and its counters printed.
@@ -158,8 +158,10 @@ class AgentProcess:
         assert self._state_in is not None
         msg = self._state_in.take()
         if msg is not None:
+            arrived = self._state_in.last_arrival
             with self.mail.lock:
-                self.mail.state, self.mail.state_received = msg, now
+                self.mail.state = msg
+                self.mail.state_received = now if arrived is None else arrived
         if self._command_in is not None:
             cmd = self._command_in.take()
             if cmd is not None:
@@ -287,7 +289,9 @@ class AgentProcess:
                     bus.subscribe(command_key, ForceCommand, self._on_command_lockstep)
             else:
                 # Polled at each tick: no Python callback, no thread woken per message.
-                self._state_in = bus.latest(self.keys.state, PlantState)
+                # Stamped on arrival: the watchdog ages the state from when it came, and the
+                # dwell reported to the plant includes its wait for this loop's tick.
+                self._state_in = bus.latest(self.keys.state, PlantState, stamp_arrival=True)
                 if centralized:
                     self._command_in = bus.latest(command_key, ForceCommand)
             bus.subscribe(self.keys.events, PlantEvent, self._on_event)

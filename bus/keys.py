@@ -7,6 +7,7 @@ parses strings: it does not import zenoh.
 Layout (see ``bus/PROTOCOL.md``)::
 
     eciton/<run>/plant/state               PlantState      plant -> agents
+    eciton/<run>/plant/progress            PlantState      plant -> monitors (sub-sampled)
     eciton/<run>/plant/events              PlantEvent      plant -> anyone
     eciton/<run>/plant/alive               liveliness token of the plant
     eciton/<run>/agent/<id>/force          AgentForce      agent -> plant
@@ -99,6 +100,15 @@ class RunKeys:
     def state(self) -> str:
         """Key of PlantState, published by the plant every tick."""
         return f"{self.root}/plant/state"
+
+    @property
+    def progress(self) -> str:
+        """Key of PlantState sub-sampled to a few per wall second, for monitors and launchers.
+
+        A monitor that only shows progress has no use for every tick, and each message it
+        receives costs it a wake-up (a third of a core at 800 lockstep ticks per second).
+        """
+        return f"{self.root}/plant/progress"
 
     @property
     def events(self) -> str:

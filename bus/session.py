@@ -105,6 +105,16 @@ class BusConfig:
     and never overrides a ``ZENOH_RUNTIME`` the user set. None keeps Zenoh's defaults (two rx and
     two app workers here). One worker per pool suits a process with one link and one message
     each way per tick (an agent): fewer threads woken per message.
+
+    ``low_latency`` turns on Zenoh's low-latency unicast transport
+    (``transport/unicast/lowlatency``, which needs ``transport/unicast/qos/enabled = false``):
+    no batching and no priority queues, each message is written to the link as it is put. Our
+    messages are small (under 2 kB) and one per key per tick, so batching buys nothing and the
+    hop through the batching queue costs a thread wake-up. A lockstep barrier with no physics
+    ran 2500-2700 ticks/s with 4 agents against 1900-2200 without it, 260 against 150 ticks/s with
+    64 agents (``eciton bench lockstep --floor``). Measured on zenoh 1.10.2: a session with it
+    and one without still connect and exchange messages, so a stock Zenoh tool can join a run.
+    Zenoh's low-latency transport does not fragment: one message must fit in one batch (64 kB).
     """
 
     mode: str = "peer"
@@ -114,12 +124,15 @@ class BusConfig:
     lease_ms: int | None = None
     connect_timeout_ms: int | None = None  # keep retrying `connect` this long on open
     runtime_threads: int | None = None  # workers per Zenoh runtime pool (first Bus of a process)
+    low_latency: bool = True  # Zenoh's low-latency unicast transport (no batching, no QoS)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         object.__setattr__(self, "listen", _endpoints(self.listen, "listen"))
         object.__setattr__(self, "connect", _endpoints(self.connect, "connect"))
+        if not isinstance(self.low_latency, bool):
+            raise ValueError(f"low_latency must be a bool, got {self.low_latency!r}")
         if not isinstance(self.multicast_scouting, bool):
             raise ValueError(f"multicast_scouting must be a bool, got {self.multicast_scouting!r}")
         lease = self.lease_ms
@@ -151,6 +164,9 @@ class BusConfig:
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if self.low_latency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
         if self.lease_ms is not None:
             conf.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
         if self.connect_timeout_ms is not None:
@@ -175,6 +191,7 @@ class BusConfig:
             "lease_ms": self.lease_ms,
             "connect_timeout_ms": self.connect_timeout_ms,
             "runtime_threads": self.runtime_threads,
+            "low_latency": self.low_latency,
         }
 
     @classmethod
@@ -188,6 +205,7 @@ class BusConfig:
             "lease_ms",
             "connect_timeout_ms",
             "runtime_threads",
+            "low_latency",
         }
         unknown = set(d) - known
         if unknown:
@@ -366,17 +384,40 @@ class Publisher:
 class Latest(Generic[M]):
     """The newest ``msg_type`` message on a key expression, polled with ``take()``.
 
-    Backed by a Zenoh ring channel of one sample: the Zenoh thread only stores the newest
-    sample (no Python code runs for it, no Python thread is woken) and the polling thread
-    decodes it on ``take()``. Rejections are counted in the Bus's ``rejections`` as for
-    ``Bus.subscribe``. Made by ``Bus.latest``; not thread-safe (poll it from one thread).
+    Backed by a Zenoh ring channel of one sample (the Zenoh thread only stores the newest
+    sample: no Python code runs for it), or with ``stamp_arrival`` by a one-slot callback that
+    also notes the sample's arrival on the monotonic clock (``last_arrival``). Either way no
+    Python thread is woken and the polling thread decodes on ``take()``. Rejections are counted
+    in the Bus's ``rejections`` as for ``Bus.subscribe``. Made by ``Bus.latest``; poll it from
+    one thread.
     """
 
-    def __init__(self, bus: Bus, msg_type: type[M], zsub: zenoh.Subscriber[Any]) -> None:
+    def __init__(self, bus: Bus, msg_type: type[M], stamp_arrival: bool) -> None:
         self._bus = bus
         self._msg_type = msg_type
-        self._zsub = zsub
+        self._zsub: zenoh.Subscriber[Any] | None = None
         self._check_id = "agent_id" in msg_type.__dataclass_fields__
+        self.stamp_arrival = stamp_arrival
+        self.last_arrival: float | None = None
+        self._slot_lock = threading.Lock()
+        self._slot: tuple[float, zenoh.Sample] | None = None
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """stamp_arrival: keep the newest sample and its arrival time (Zenoh's thread)."""
+        arrived = time.monotonic()
+        with self._slot_lock:
+            self._slot = (arrived, sample)
+
+    def _newest(self) -> zenoh.Sample | None:
+        if not self.stamp_arrival:
+            assert self._zsub is not None
+            return self._zsub.try_recv()
+        with self._slot_lock:
+            slot, self._slot = self._slot, None
+        if slot is None:
+            return None
+        self.last_arrival = slot[0]
+        return slot[1]
 
     def take(self) -> M | None:
         """The newest valid message that arrived since the last ``take()``, or None.
@@ -385,7 +426,7 @@ class Latest(Generic[M]):
         so does a closed bus.
         """
         try:
-            sample = self._zsub.try_recv()
+            sample = self._newest()
         except zenoh.ZError:
             if self._bus._closing:
                 return None
@@ -552,24 +593,30 @@ class Bus:
             raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
         self._track(sub)
 
-    def latest(self, key_expr: str, msg_type: type[M]) -> Latest[M]:
+    def latest(self, key_expr: str, msg_type: type[M], *, stamp_arrival: bool = False) -> Latest[M]:
         """The newest valid ``msg_type`` published on ``key_expr``, polled with ``.take()``.
 
-        For a fixed-rate loop that only wants the latest value at each tick: unlike
-        ``subscribe``, no Python callback runs on Zenoh's side, so a message costs no thread
-        wake-up and no GIL hand-off until the loop takes it. Decoding is as strict as
-        ``subscribe``'s, and rejections are counted the same way (at ``take()`` time, and
-        only for the newest sample: older ones are overwritten unread).
+        For a fixed-rate loop that only wants the latest value at each tick. Decoding is as
+        strict as ``subscribe``'s, and rejections are counted the same way (at ``take()`` time,
+        and only for the newest sample: older ones are overwritten unread).
+
+        With ``stamp_arrival`` False, no Python code runs on Zenoh's side (a ring channel of one
+        sample): a message costs no GIL hand-off until the loop takes it, but its arrival time
+        is unknown. With ``stamp_arrival`` True a two-line callback keeps the newest sample and
+        its arrival on the monotonic clock, which ``Latest.last_arrival`` gives after ``take()``.
         """
         if msg_type not in MESSAGE_TYPES:
             raise TypeError(f"not an Eciton message type: {msg_type!r}")
         self._check_open()
+        latest = Latest(self, msg_type, stamp_arrival)
+        handler = latest._on_sample if stamp_arrival else zenoh.handlers.RingChannel(1)
         try:
-            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+            sub = self._session.declare_subscriber(key_expr, handler)
         except zenoh.ZError as exc:
             raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
         self._track(sub)
-        return Latest(self, msg_type, sub)
+        latest._zsub = sub
+        return latest
 
     def count_traffic(self, key_expr: str) -> TrafficCounter:
         """Count messages and payload bytes published on ``key_expr`` (no decoding).

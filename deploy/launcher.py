@@ -311,7 +311,11 @@ class AgentHost:
 
 
 class Monitor:
-    """The launcher's own bus client: live progress from the plant's state and events."""
+    """The launcher's own bus client: live progress from the plant's progress and events.
+
+    It follows ``plant/progress`` (the state, a few times per wall second), not every tick's
+    ``plant/state``: a monitor woken 800 times a second took a third of a core from a lockstep run.
+    """
 
     def __init__(self, keys: RunKeys, endpoint: str, count_traffic: bool = False) -> None:
         self.keys = keys
@@ -330,7 +334,7 @@ class Monitor:
                 connect_timeout_ms=int(PLANT_READY_TIMEOUT * 1000),
             )
         )
-        self.bus.subscribe(keys.state, PlantState, self._on_state)
+        self.bus.subscribe(keys.progress, PlantState, self._on_state)
         self.bus.subscribe(keys.events, PlantEvent, self._on_event)
         self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
         self.bus.watch_liveliness(keys.coordinator_alive, self._on_coordinator)

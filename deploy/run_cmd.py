@@ -179,8 +179,8 @@ def print_summary(s: dict) -> None:
     )
     print(
         f"  latency p50/p99 : {_fmt(s['latency_p50_ms'], ' ms', '.2f')} / "
-        f"{_fmt(s['latency_p99_ms'], ' ms', '.2f')} (round trip less agent compute,"
-        " includes its wait for its own tick)"
+        f"{_fmt(s['latency_p99_ms'], ' ms', '.2f')} (plant -> agent -> plant, less"
+        " the agent's hold from arrival to answer)"
     )
     print(
         f"  control delay   : {_fmt(s['control_delay_p50_ms'], ' ms', '.2f')} / "

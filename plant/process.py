@@ -49,6 +49,7 @@ MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its
 DIVERGED = 1e6  # ||e|| beyond which a run is ended as diverged
 LATENCY_SAMPLES = 200_000  # latency / control-delay samples kept for the percentiles
 RECORD_BATCH = 25  # lockstep ticks recorded together
+PROGRESS_PERIOD = 0.05  # [s] wall: the state goes to plant/progress at most this often
 BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a lockstep barrier waiting longer flushes the record
 REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
 
@@ -123,6 +124,7 @@ class PlantProcess:
         self.lockstep_result: str | None = None  # why the run ended (set by whoever ended it)
         self.lockstep_done = False  # the loop is over: no callback may advance the plant
         self._unrecorded: list[_TickRecord] = []  # lockstep ticks waiting to be recorded
+        self._next_progress = 0.0  # monotonic time of the next state on plant/progress
         # Main-loop only:
         self.seen: dict[str, float] = {}  # agent -> sim time first seen
         self.dropped: dict[str, str] = {}  # agent -> why, while it is gone
@@ -237,17 +239,19 @@ class PlantProcess:
         with self.cond:
             self.sent_at[core.seq] = now
             self.sent_at.pop(core.seq - 1000, None)
-        self.state_pub.put(
-            PlantState(
-                seq=core.seq,
-                t=core.t,
-                e=tuple(e.tolist()),
-                e_dot=tuple(e_dot.tolist()),
-                pose=tuple(y[:3]),
-                velocity=tuple(y[3:]),
-                lockstep=lockstep,
-            )
+        state = PlantState(
+            seq=core.seq,
+            t=core.t,
+            e=tuple(e.tolist()),
+            e_dot=tuple(e_dot.tolist()),
+            pose=tuple(y[:3]),
+            velocity=tuple(y[3:]),
+            lockstep=lockstep,
         )
+        self.state_pub.put(state)
+        if now >= self._next_progress:
+            self.progress_pub.put(state)
+            self._next_progress = now + PROGRESS_PERIOD
 
     def _tick_snapshot(self, live: set[str]) -> _TickRecord:
         """What the record keeps of the current tick, taken before the state moves on."""
@@ -498,6 +502,7 @@ class PlantProcess:
         with Bus(cfg.bus) as bus, RunRecorder(cfg.record_path, cfg.scenario) as recorder:
             self.recorder = recorder
             self.state_pub = bus.publisher(self.keys.state)
+            self.progress_pub = bus.publisher(self.keys.progress)
             self.events_pub = bus.publisher(self.keys.events)
             bus.subscribe(self.keys.all_forces, AgentForce, self._on_force)
             bus.subscribe(self.keys.all_telemetry, AgentTelemetry, self._on_telemetry)

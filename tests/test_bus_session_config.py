@@ -38,6 +38,15 @@ def test_to_zenoh_writes_every_setting() -> None:
     assert json.loads(z.get_json("transport/link/tx/lease")) == 1000
 
 
+def test_low_latency_transport_is_on_by_default_and_can_be_turned_off() -> None:
+    z = BusConfig().to_zenoh()
+    assert json.loads(z.get_json("transport/unicast/lowlatency")) is True
+    assert json.loads(z.get_json("transport/unicast/qos/enabled")) is False
+    z = BusConfig(low_latency=False).to_zenoh()
+    assert json.loads(z.get_json("transport/unicast/lowlatency")) is False
+    assert json.loads(z.get_json("transport/unicast/qos/enabled")) is True
+
+
 def test_empty_listen_is_written_as_listen_nowhere() -> None:
     z = BusConfig().to_zenoh()
     assert json.loads(z.get_json("listen/endpoints")) == []
@@ -55,6 +64,7 @@ def test_scouting_can_be_turned_on() -> None:
         BusConfig(),
         BusConfig(mode="router", listen=("tcp/127.0.0.1:7447",)),
         BusConfig(connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"), lease_ms=500),
+        BusConfig(low_latency=False),
     ],
 )
 def test_dict_round_trip_through_json(config: BusConfig) -> None:

@@ -176,14 +176,23 @@ def _take_within(latest: Latest[M], timeout: float = WAIT) -> M | None:
     return None
 
 
-def test_latest_keeps_only_the_newest_and_counts_a_bad_one(pair: tuple[Bus, Bus]) -> None:
+@pytest.mark.parametrize("stamp_arrival", [False, True])
+def test_latest_keeps_only_the_newest_and_counts_a_bad_one(
+    pair: tuple[Bus, Bus], stamp_arrival: bool
+) -> None:
     plant, agent = pair
-    latest = agent.latest(K.state, PlantState)
+    latest = agent.latest(K.state, PlantState, stamp_arrival=stamp_arrival)
     assert latest.take() is None
     pub = plant.publisher(K.state)
     assert pub.wait_for_subscribers(WAIT)
+    sent = time.monotonic()
     pub.put(state(0))
     assert _take_within(latest) == state(0)
+    if stamp_arrival:
+        assert latest.last_arrival is not None
+        assert sent <= latest.last_arrival <= time.monotonic()
+    else:
+        assert latest.last_arrival is None
     for seq in range(1, 6):
         pub.put(state(seq))
     time.sleep(0.2)
