@@ -288,9 +288,9 @@ class AgentProcess:
                 if centralized:
                     bus.subscribe(command_key, ForceCommand, self._on_command_lockstep)
             else:
-                # Polled at each tick: no Python callback, no thread woken per message.
-                # Stamped on arrival: the watchdog ages the state from when it came, and the
-                # dwell reported to the plant includes its wait for this loop's tick.
+                # Taken at each tick, no thread woken per message. Stamped on arrival: the
+                # watchdog ages the state from when it came, and the dwell reported to the
+                # plant includes its wait for this loop's tick.
                 self._state_in = bus.latest(self.keys.state, PlantState, stamp_arrival=True)
                 if centralized:
                     self._command_in = bus.latest(command_key, ForceCommand)
