@@ -111,7 +111,7 @@ class BusConfig:
     no batching and no priority queues, each message is written to the link as it is put. Our
     messages are small (under 2 kB) and one per key per tick, so batching buys nothing and the
     hop through the batching queue costs a thread wake-up. A bare barrier over raw Zenoh (the
-    plant puts a tick, 4 echo processes answer, no Eciton code) ran 2300-2700 ticks/s with it
+    plant puts a tick, 4 echo processes answer, no Eciton code) ran 2200-2700 ticks/s with it
     against 1900-2200 without it on a 2-core VM. Measured on zenoh 1.10.2: a session with it
     and one without still connect and exchange messages, so a stock Zenoh tool can join a run.
     Zenoh's low-latency transport does not fragment: one message must fit in one batch (64 kB).
