@@ -201,8 +201,7 @@ def _check_int(name: str, v: Any) -> int:
 
 
 def _check_count(name: str, v: Any) -> int:
-    if type(v) is not int:
-        raise DecodeError("bad_field_type", f"{name}: expected int, got {type(v).__name__}")
+    v = _check_int(name, v)
     if v < 0:
         raise DecodeError("bad_value", f"{name} = {v} is negative")
     return v
