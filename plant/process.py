@@ -290,18 +290,21 @@ class PlantProcess:
                 "agents_alive": len(live),
             }
         )
-        period = self.config.plant.tick_period
-        write_force = self.recorder.force
-        for agent_id, slot in forces.items():
-            write_force(
+        if forces:
+            period = self.config.plant.tick_period
+            self.recorder.forces(
                 {
                     "t": t,
                     "seq": seq,
-                    "agent_id": agent_id,
-                    "f": slot.f,
-                    "r": slot.r,
-                    "state_seq": slot.seq,
-                    "age": (seq - slot.seq) * period,
+                    "forces": {
+                        agent_id: {
+                            "f": slot.f,
+                            "r": slot.r,
+                            "state_seq": slot.seq,
+                            "age": (seq - slot.seq) * period,
+                        }
+                        for agent_id, slot in forces.items()
+                    },
                 }
             )
         # Fresh-tick share: every live agent's force from state at most FRESH_TICKS old.

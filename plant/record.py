@@ -9,8 +9,12 @@ Channels (one schema each, see ``_channel_schemas``):
 - ``/scenario``  one object at the start: the run's configuration.
 - ``/state``     one per plant tick: seq, t, pose, velocity (body frame), e, e_dot, error_norm,
   agents_alive.
-- ``/force``     one per agent per tick it acted: t, seq (plant tick), agent_id, f (object frame,
-  N), r (true contact point, m), state_seq (the state it was computed from), age (s).
+- ``/forces``    one per plant tick: t, seq (plant tick) and ``forces``, keyed by agent_id, for
+  each agent whose force acted on that tick: f (object frame, N), r (true contact point, m),
+  state_seq (the state it was computed from), age (s). One message per tick, not one per agent: the
+  MCAP writer's work per message is pure Python (9.5 us a force message on this 2-core VM), and
+  64 agents' forces cost 131 us as one message against 608 us as 64. Foxglove and PlotJuggler
+  show them as ``/forces`` ``forces.<id>.f[0]``.
 - ``/events``    t, kind (join / leave / stale / end / ...), agent_id, detail, data.
 - ``/telemetry`` agent_id plus an arbitrary flat dict of numbers and strings.
 - ``/summary``   one object at the end (settling_time, converged, final_error, ...).
@@ -60,14 +64,15 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 TOPIC_SCENARIO = "/scenario"
 TOPIC_STATE = "/state"
-TOPIC_FORCE = "/force"
+TOPIC_FORCES = "/forces"
+TOPIC_FORCE_V1 = "/force"  # read only: records written before /forces had one message per agent
 TOPIC_EVENTS = "/events"
 TOPIC_TELEMETRY = "/telemetry"
 TOPIC_SUMMARY = "/summary"
 TOPICS = (
     TOPIC_SCENARIO,
     TOPIC_STATE,
-    TOPIC_FORCE,
+    TOPIC_FORCES,
     TOPIC_EVENTS,
     TOPIC_TELEMETRY,
     TOPIC_SUMMARY,
@@ -117,21 +122,33 @@ def _channel_schemas() -> dict[str, tuple[str, dict[str, Any]]]:
                 "required": ["seq", "t", "pose", "velocity", "e", "e_dot", "error_norm"],
             },
         ),
-        TOPIC_FORCE: (
-            "eciton.Force",
+        TOPIC_FORCES: (
+            "eciton.Forces",
             {
                 "type": "object",
-                "description": "One agent's force as applied at one plant tick.",
+                "description": "The agents' forces as applied at one plant tick.",
                 "properties": {
                     "t": _num("sim time [s]"),
                     "seq": {"type": "integer", "description": "plant tick applied at"},
-                    "agent_id": {"type": "string"},
-                    "f": _vec(2, "force f_i in the object frame [N]"),
-                    "r": _vec(2, "true contact point r_i in the object frame [m]"),
-                    "state_seq": {"type": "integer", "description": "state it was computed from"},
-                    "age": _num("sim-time age of that state [s]"),
+                    "forces": {
+                        "type": "object",
+                        "description": "agent_id -> that agent's force on this tick",
+                        "additionalProperties": {
+                            "type": "object",
+                            "properties": {
+                                "f": _vec(2, "force f_i in the object frame [N]"),
+                                "r": _vec(2, "true contact point r_i in the object frame [m]"),
+                                "state_seq": {
+                                    "type": "integer",
+                                    "description": "state it was computed from",
+                                },
+                                "age": _num("sim-time age of that state [s]"),
+                            },
+                            "required": ["f", "r"],
+                        },
+                    },
                 },
-                "required": ["t", "seq", "agent_id", "f", "r"],
+                "required": ["t", "seq", "forces"],
             },
         ),
         TOPIC_EVENTS: (
@@ -244,9 +261,9 @@ class RunRecorder:
         """One plant tick (see the module docstring for the fields)."""
         self._write(TOPIC_STATE, msg, _sim_ns(msg["t"]))
 
-    def force(self, msg: dict) -> None:
-        """One agent's force as applied at one plant tick."""
-        self._write(TOPIC_FORCE, msg, _sim_ns(msg["t"]))
+    def forces(self, msg: dict) -> None:
+        """The forces applied at one plant tick: {"t", "seq", "forces": {agent_id: {...}}}."""
+        self._write(TOPIC_FORCES, msg, _sim_ns(msg["t"]))
 
     def event(self, msg: dict) -> None:
         """An event: {"t", "kind", "agent_id", "detail", "data"}."""
@@ -341,7 +358,12 @@ class RunRecorder:
 
 @dataclass(frozen=True)
 class RunRecord:
-    """One run as read back. Messages are the dicts that were written, in file order."""
+    """One run as read back. Messages are the dicts that were written, in file order.
+
+    ``forces`` has one dict per agent per tick it acted, {"t", "seq", "agent_id", "f", "r",
+    "state_seq", "age"}: each ``/forces`` message unrolled in its agents' order (records from
+    before ``/forces``, with one ``/force`` message per agent, read back the same).
+    """
 
     scenario: dict
     states: list[dict]
@@ -402,23 +424,37 @@ def read_record(path: str | Path) -> RunRecord:
     return _assemble(p, raw, complete)
 
 
+def _unroll_forces(p: Path, msg: dict) -> list[dict]:
+    """One /forces message as one dict per agent (the shape RunRecord.forces holds)."""
+    try:
+        t, seq, per_agent = msg["t"], msg["seq"], msg["forces"]
+        return [{"t": t, "seq": seq, "agent_id": a, **entry} for a, entry in per_agent.items()]
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{p}: malformed {TOPIC_FORCES} message: {exc!r}") from exc
+
+
 def _assemble(p: Path, raw: list[tuple[str, bytes]], complete: bool) -> RunRecord:
     by_topic: dict[str, list[dict]] = {topic: [] for topic in TOPICS}
+    forces: list[dict] = []
     for topic, data in raw:
-        bucket = by_topic.get(topic)
+        bucket = forces if topic == TOPIC_FORCE_V1 else by_topic.get(topic)
         if bucket is None:
             log.debug("%s: skipping message on unknown topic %r", p, topic)
             continue
         try:
-            bucket.append(json.loads(data))
+            msg = json.loads(data)
         except ValueError as exc:
             raise ValueError(f"{p}: bad JSON on {topic}: {exc}") from exc
+        if topic == TOPIC_FORCES:
+            forces.extend(_unroll_forces(p, msg))
+        else:
+            bucket.append(msg)
     scenarios = by_topic[TOPIC_SCENARIO]
     summaries = by_topic[TOPIC_SUMMARY]
     return RunRecord(
         scenario=scenarios[-1] if scenarios else {},
         states=by_topic[TOPIC_STATE],
-        forces=by_topic[TOPIC_FORCE],
+        forces=forces,
         events=by_topic[TOPIC_EVENTS],
         telemetry=by_topic[TOPIC_TELEMETRY],
         summary=summaries[-1] if summaries else None,

@@ -19,6 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
+from mcap.writer import Writer as McapWriter
 
 from plant.record import (
     TOPICS,
@@ -71,6 +72,15 @@ def _force(k: int, agent: str) -> dict:
     }
 
 
+def _forces(k: int, agents: list[str]) -> dict:
+    """The /forces message of tick k: _force(k, a) for each agent, keyed by agent_id."""
+    per_agent = {}
+    for a in agents:
+        f = _force(k, a)
+        per_agent[a] = {name: f[name] for name in ("f", "r", "state_seq", "age")}
+    return {"t": k * DT, "seq": k, "forces": per_agent}
+
+
 def _write_run(path: Path, ticks: int = 200, summary: bool = True) -> dict[str, list[dict]]:
     """A run: 4 agents join, a2 goes stale at tick 120, an end event; returns what was written."""
     written: dict[str, list[dict]] = {"states": [], "forces": [], "events": [], "telemetry": []}
@@ -94,12 +104,9 @@ def _write_run(path: Path, ticks: int = 200, summary: bool = True) -> dict[str, 
             state = _state(k, alive)
             rec.state(state)
             written["states"].append(state)
-            for agent in AGENTS:
-                if agent == "a2" and k >= 120:
-                    continue
-                f = _force(k, agent)
-                rec.force(f)
-                written["forces"].append(f)
+            acting = [a for a in AGENTS if not (a == "a2" and k >= 120)]
+            rec.forces(_forces(k, acting))
+            written["forces"].extend(_force(k, a) for a in acting)
             if k % 50 == 0:
                 for agent in AGENTS:
                     tm = {
@@ -169,7 +176,7 @@ def test_file_is_an_indexed_mcap_with_json_channels_and_sim_time_log_times(tmp_p
         last: dict[str, int] = {}
         for _, channel, message in reader.iter_messages(log_time_order=False):
             payload = json.loads(message.data)
-            if channel.topic in ("/state", "/force", "/events"):
+            if channel.topic in ("/state", "/forces", "/events"):
                 assert message.log_time == round(payload["t"] * 1e9)
             assert message.publish_time == message.log_time
             assert message.log_time >= last.get(channel.topic, 0)
@@ -233,7 +240,7 @@ def test_periodic_flush_puts_everything_on_disk_without_close(tmp_path: Path) ->
             rec.state(_state(k))
         rec.event({"t": 0.2, "kind": "join", "agent_id": "a0", "detail": "", "data": {}})
         clock.now += 0.49
-        rec.force(_force(49, "a0"))
+        rec.forces(_forces(49, ["a0"]))
         # Not yet due: only the scenario (flushed at the start) is on disk.
         before = tmp_path / "before.mcap"
         shutil.copyfile(path, before)
@@ -323,7 +330,7 @@ def chunked_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[bytes, RunRec
     with RunRecorder(path, SCENARIO, flush_interval_s=0.5, clock=clock) as rec:
         for k in range(60):
             rec.state(_state(k))
-            rec.force(_force(k, "a1"))
+            rec.forces(_forces(k, ["a1"]))
             if k % 10 == 9:
                 clock.now += 0.5
         rec.summary({"converged": True})
@@ -444,6 +451,38 @@ def test_register_adds_show_and_plot(tmp_path: Path, capsys: pytest.CaptureFixtu
     with pytest.raises(SystemExit):
         parser.parse_args(["plot", "--help"])
     assert "--out PNG" in capsys.readouterr().out
+
+
+def _write_raw_mcap(path: Path, messages: list[tuple[str, dict]]) -> None:
+    """An MCAP file with the given (topic, JSON payload) messages and nothing else."""
+    with path.open("wb") as f:
+        writer = McapWriter(f)
+        writer.start()
+        channels: dict[str, int] = {}
+        for topic, msg in messages:
+            if topic not in channels:
+                schema = writer.register_schema("x", "jsonschema", b'{"type":"object"}')
+                channels[topic] = writer.register_channel(topic, "json", schema)
+            writer.add_message(channels[topic], 0, json.dumps(msg).encode(), 0)
+        writer.finish()
+
+
+def test_a_record_with_one_force_message_per_agent_reads_back_the_same(tmp_path: Path) -> None:
+    """Records written before /forces (one /force message per agent per tick) still read."""
+    per_agent = [_force(k, a) for k in range(3) for a in AGENTS]
+    old = tmp_path / "old.mcap"
+    _write_raw_mcap(old, [("/force", f) for f in per_agent])
+    new = tmp_path / "new.mcap"
+    _write_raw_mcap(new, [("/forces", _forces(k, list(AGENTS))) for k in range(3)])
+    assert read_record(old).forces == per_agent
+    assert read_record(new).forces == per_agent
+
+
+def test_a_malformed_forces_message_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "bad.mcap"
+    _write_raw_mcap(path, [("/forces", {"t": 0.0, "seq": 0, "forces": [1, 2]})])
+    with pytest.raises(ValueError, match=r"bad\.mcap: malformed /forces message"):
+        read_record(path)
 
 
 # -- bad paths --------------------------------------------------------------------------------
