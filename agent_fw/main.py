@@ -155,18 +155,22 @@ class AgentProcess:
 
     def _poll(self, now: float) -> None:
         """Real time: take the newest state (and command) that arrived since the last tick."""
-        assert self._state_in is not None
-        msg = self._state_in.take()
-        if msg is not None:
-            arrived = self._state_in.last_arrival
-            with self.mail.lock:
-                self.mail.state = msg
-                self.mail.state_received = now if arrived is None else arrived
+        if self._state_in is not None:  # else the state is fed in (AgentGroup.feed_state)
+            msg = self._state_in.take()
+            if msg is not None:
+                arrived = self._state_in.last_arrival
+                self.feed_state(msg, now if arrived is None else arrived)
         if self._command_in is not None:
             cmd = self._command_in.take()
             if cmd is not None:
                 with self.mail.lock:
                     self.mail.command, self.mail.command_received = cmd, now
+
+    def feed_state(self, msg: PlantState, arrived: float) -> None:
+        """Real time: the newest plant state, which arrived at monotonic time ``arrived``."""
+        with self.mail.lock:
+            self.mail.state = msg
+            self.mail.state_received = arrived
 
     def tick(self, now: float) -> None:
         self._poll(now)
@@ -269,55 +273,80 @@ class AgentProcess:
         while not self.stop.wait(TELEMETRY_PERIOD / 2):
             self._housekeeping()
 
-    def run(self) -> int:
-        """Boot, run until stopped, shut down. Returns the process exit code."""
-        try:
-            r_hat = self.firmware.calibrate()
-        except DegenerateFormationError as exc:
-            print(f"agent {self.config.agent_id}: refusing to start: {exc}", file=sys.stderr)
-            return EXIT_DEGENERATE
+    def boot(self) -> np.ndarray:
+        """Calibrate (DegenerateFormationError if the attachment is degenerate); r_hat."""
+        r_hat = self.firmware.calibrate()
         logger.info("agent %s calibrated: r_hat = %s", self.config.agent_id, r_hat.tolist())
-        with Bus(self.bus_config) as bus:
-            self.force_pub = bus.publisher(self.keys.force(self.config.agent_id))
-            self.telemetry_pub = bus.publisher(self.keys.telemetry(self.config.agent_id))
-            lockstep = self.clock == "lockstep"
-            centralized = self.config.controller == "centralized"
-            command_key = self.keys.command(self.config.agent_id)
-            if lockstep:
+        return r_hat
+
+    def attach(self, bus: Bus, r_hat: np.ndarray, *, own_state: bool = True) -> None:
+        """Declare this agent's publishers and subscriptions on ``bus`` (then ``go_live``).
+
+        ``own_state=False``: the caller feeds the plant's state and end-of-run event in
+        (``AgentGroup``, which subscribes once for all its agents); the agent's own command
+        subscription (centralized) is declared here either way.
+        """
+        self.force_pub = bus.publisher(self.keys.force(self.config.agent_id))
+        self.telemetry_pub = bus.publisher(self.keys.telemetry(self.config.agent_id))
+        lockstep = self.clock == "lockstep"
+        centralized = self.config.controller == "centralized"
+        command_key = self.keys.command(self.config.agent_id)
+        if lockstep:
+            if own_state:
                 bus.subscribe(self.keys.state, PlantState, self._on_state_lockstep)
-                if centralized:
-                    bus.subscribe(command_key, ForceCommand, self._on_command_lockstep)
-            else:
+            if centralized:
+                bus.subscribe(command_key, ForceCommand, self._on_command_lockstep)
+        else:
+            if own_state:
                 # Taken at each tick, no thread woken per message. Stamped on arrival: the
                 # watchdog ages the state from when it came, and the dwell reported to the
                 # plant includes its wait for this loop's tick.
                 self._state_in = bus.latest(self.keys.state, PlantState, stamp_arrival=True)
-                if centralized:
-                    self._command_in = bus.latest(command_key, ForceCommand)
-            bus.subscribe(self.keys.events, PlantEvent, self._on_event)
             if centralized:
-                # The attachment goes out before the token, on the same link: the coordinator
-                # knows r_hat by the time the plant counts this agent in (and sends tick 0).
-                attachment = bus.publisher(self.keys.attachment(self.config.agent_id))
-                attachment.wait_for_subscribers(ATTACHMENT_WAIT)
-                attachment.put(
-                    AgentAttachment(self.config.agent_id, (float(r_hat[0]), float(r_hat[1])))
-                )
-            bus.declare_token(self.keys.alive(self.config.agent_id))
+                self._command_in = bus.latest(command_key, ForceCommand)
+        if own_state:
+            bus.subscribe(self.keys.events, PlantEvent, self._on_event)
+        if centralized:
+            # The attachment goes out before the token, on the same link: the coordinator
+            # knows r_hat by the time the plant counts this agent in (and sends tick 0).
+            attachment = bus.publisher(self.keys.attachment(self.config.agent_id))
+            attachment.wait_for_subscribers(ATTACHMENT_WAIT)
+            attachment.put(
+                AgentAttachment(self.config.agent_id, (float(r_hat[0]), float(r_hat[1])))
+            )
+
+    def go_live(self, bus: Bus) -> None:
+        """Declare this agent's liveliness token: from now on the plant counts it in."""
+        bus.declare_token(self.keys.alive(self.config.agent_id))
+
+    def finish(self) -> None:
+        """Shut the firmware down (no tick after this) and publish its last zero force."""
+        with self._step_lock:  # no lockstep tick in progress, none after this
+            self.stop.set()
+            out = self.firmware.shutdown(time.monotonic())
+        try:
+            self._publish(out, time.monotonic())
+            self.publish_telemetry()
+        except Exception:  # the bus may already be gone; shutting down regardless
+            logger.debug("final publish failed", exc_info=True)
+
+    def run(self) -> int:
+        """Boot, run until stopped, shut down. Returns the process exit code."""
+        try:
+            r_hat = self.boot()
+        except DegenerateFormationError as exc:
+            print(f"agent {self.config.agent_id}: refusing to start: {exc}", file=sys.stderr)
+            return EXIT_DEGENERATE
+        with Bus(self.bus_config) as bus:
+            self.attach(bus, r_hat)
+            self.go_live(bus)
             try:
                 if self.clock == "realtime":
                     self._run_realtime()
                 else:
                     self._run_lockstep()
             finally:
-                with self._step_lock:  # no lockstep tick in progress, none after this
-                    self.stop.set()
-                    out = self.firmware.shutdown(time.monotonic())
-                try:
-                    self._publish(out, time.monotonic())
-                    self.publish_telemetry()
-                except Exception:  # the bus may already be gone; shutting down regardless
-                    logger.debug("final publish failed", exc_info=True)
+                self.finish()
             closed = bus.close(timeout=2.0)
         self.print_status(closed)
         return 0
@@ -350,6 +379,35 @@ def _pair(text: str) -> tuple[float, float]:
     return (x, y)
 
 
+def _members(text: str) -> list[tuple[str, tuple[float, float], int]]:
+    """--members JSON -> [(agent_id, r_i, noise index)], with a clear error for bad input."""
+    try:
+        items = json.loads(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(items, list) or not items:
+        raise argparse.ArgumentTypeError("expected a non-empty JSON list of agents")
+    out = []
+    for i, item in enumerate(items):
+        try:
+            agent_id = validate_agent_id(item["id"])
+            x, y = (float(v) for v in item["r"])
+            index = item.get("index", i)
+            if isinstance(index, bool) or not isinstance(index, int):
+                raise ValueError(f"index must be an int, got {index!r}")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(
+                f'agent {i}: expected {{"id": ID, "r": [X, Y], "index": I}}: {exc}'
+            ) from None
+        if not (np.isfinite(x) and np.isfinite(y)):
+            raise argparse.ArgumentTypeError(f"agent {i}: r must be finite, got {item['r']!r}")
+        out.append((agent_id, (x, y), index))
+    ids = [m[0] for m in out]
+    if len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"agent ids must be unique, got {ids}")
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The agent's options (shared by `eciton agent` and `python -m agent_fw`)."""
     where = p.add_mutually_exclusive_group(required=True)
@@ -361,6 +419,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     where.add_argument(
         "--r", type=_pair, metavar="X,Y", help="mounting point in the object frame [m]"
+    )
+    where.add_argument(
+        "--members",
+        type=_members,
+        metavar="JSON",
+        help="several agents in this one process, sharing its session and clock: a JSON list "
+        'of {"id": ID, "r": [X, Y], "index": I} (index: noise stream, default its position); '
+        "--id and --index are then ignored. See agent_fw/group.py for what they share",
     )
     p.add_argument("--run", required=True, help="name of the run to join")
     p.add_argument(
@@ -438,11 +504,24 @@ def connect_endpoints(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(info["connect"])
 
 
-def config_from_args(args: argparse.Namespace) -> AgentConfig:
-    agent_id = validate_agent_id(args.agent_id or f"agent-{os.getpid()}")
-    if args.r is not None:
+def configs_from_args(args: argparse.Namespace) -> list[AgentConfig]:
+    """One AgentConfig per agent this process runs (several with --members)."""
+    if args.members is None:
+        return [config_from_args(args)]
+    return [config_from_args(args, agent_id, r_i, index) for agent_id, r_i, index in args.members]
+
+
+def config_from_args(
+    args: argparse.Namespace,
+    agent_id: str | None = None,
+    r_i: tuple[float, float] | None = None,
+    index: int | None = None,
+) -> AgentConfig:
+    """The AgentConfig of --id/--r/--angle/--index, or of the one member given."""
+    agent_id = validate_agent_id(agent_id or args.agent_id or f"agent-{os.getpid()}")
+    if r_i is None and args.r is not None:
         r_i = args.r
-    else:
+    elif r_i is None:
         a = np.deg2rad(args.angle)
         r_i = (args.radius * float(np.cos(a)), args.radius * float(np.sin(a)))
     watchdog = args.watchdog if args.watchdog is not None else 5.0 / args.rate
@@ -455,7 +534,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         rate_limit=args.rate_limit,
         noise=args.noise,
         seed=args.seed,
-        index=args.index,
+        index=args.index if index is None else index,
         watchdog_timeout=watchdog,
         controller=args.controller,
     )
@@ -463,7 +542,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
 
 def run_from_args(args: argparse.Namespace) -> int:
     try:
-        config = config_from_args(args)
+        configs = configs_from_args(args)
         bus_config = BusConfig(
             mode=args.mode,
             connect=connect_endpoints(args),
@@ -474,7 +553,13 @@ def run_from_args(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"eciton agent: error: {exc}", file=sys.stderr)
         return 2
-    agent = AgentProcess(config, args.run, bus_config, args.clock)
+    from agent_fw.group import AgentGroup  # here: agent_fw.group builds on this module
+
+    agent: AgentProcess | AgentGroup
+    if args.members is None:
+        agent = AgentProcess(configs[0], args.run, bus_config, args.clock)
+    else:
+        agent = AgentGroup(configs, args.run, bus_config, args.clock)
     agent.exit_with_parent = args.exit_with_parent
 
     def on_signal(signum: int, _frame: object) -> None:

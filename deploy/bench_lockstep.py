@@ -92,6 +92,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="keep the runs' records and logs here (default: a temporary directory)",
     )
+    p.add_argument(
+        "--agents-per-process",
+        type=scenario_args.count_list,
+        default=[1],
+        metavar="K,K,...",
+        help="also measure with the agents K to a process (agent_fw/group.py); the targets are "
+        "for one process per agent (1)",
+    )
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
 
@@ -104,8 +112,9 @@ class Result:
     wall_time: float
     barrier_timeouts: int
     cold_start_s: float | None
-    target: float | None
+    target: float | None  # None: no target for this N, or several agents per process
     floor_real_time_factor: float | None = None  # the bare barrier's, with --floor
+    agents_per_process: int = 1
 
     @property
     def meets_target(self) -> bool | None:
@@ -121,8 +130,10 @@ def _run_name(kind: str, n: int) -> str:
     return f"bench-{kind}-{n}-{os.getpid()}-{time.monotonic_ns() % 1_000_000}"
 
 
-def measure(n: int, seconds: float, out_dir: Path, physics_dt: float | None = None) -> Result:
-    """One lockstep run of n agents for `seconds` of sim time; its real-time factor."""
+def measure(
+    n: int, seconds: float, out_dir: Path, physics_dt: float | None = None, per_process: int = 1
+) -> Result:
+    """One lockstep run of n agents (per_process to a process) for `seconds` of sim time."""
     angles = list(np.arange(n) * 360.0 / n)
     extra = () if physics_dt is None else ("--physics-dt", repr(physics_dt))
     spec = RunSpec(
@@ -134,6 +145,7 @@ def measure(n: int, seconds: float, out_dir: Path, physics_dt: float | None = No
         duration=seconds,
         end_on_settle=False,
         extra_plant_args=extra,
+        agents_per_process=per_process,
     )
     with Launcher(spec) as launcher:
         launcher.start()
@@ -148,7 +160,8 @@ def measure(n: int, seconds: float, out_dir: Path, physics_dt: float | None = No
         wall_time=wall,
         barrier_timeouts=int(s["barrier_timeouts"]),
         cold_start_s=s.get("cold_start_s"),
-        target=TARGETS.get(n),
+        target=TARGETS.get(n) if per_process == 1 else None,
+        agents_per_process=per_process,
     )
 
 
@@ -268,7 +281,7 @@ def print_table(results: list[Result], seconds: float) -> None:
     floor = any(r.floor_real_time_factor is not None for r in results)
     print(f"lockstep real-time factor, {RATE:g} Hz control, {seconds:g} sim s per run, "
           f"{os.cpu_count()} CPUs")  # fmt: skip
-    print(f"{'N':>4} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
+    print(f"{'N':>4} {'K':>3} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
           f"{'cold start s':>13}" + (f" {'bare bus RTF':>13}" if floor else "")
           + f" {'target':>12}")  # fmt: skip
     for r in results:
@@ -276,11 +289,13 @@ def print_table(results: list[Result], seconds: float) -> None:
             f">={r.target:g}x " + ("ok" if r.meets_target else "MISSED")
         )  # fmt: skip
         print(
-            f"{r.agents:>4} {_fmt(r.real_time_factor, '8.2f')} {_fmt(r.ticks_per_s, '9.0f')} "
+            f"{r.agents:>4} {r.agents_per_process:>3} {_fmt(r.real_time_factor, '8.2f')} "
+            f"{_fmt(r.ticks_per_s, '9.0f')} "
             f"{r.wall_time:8.2f} {r.barrier_timeouts:9d} {_fmt(r.cold_start_s, '13.2f')}"
             + (f" {_fmt(r.floor_real_time_factor, '13.2f')}" if floor else "")
             + f" {verdict:>12}"
         )
+    print("K: agents per process (the targets are for K = 1, one process per agent)")
     if floor:
         print("bare bus RTF: the same barrier over bus.Bus with echo processes and no physics, "
               "firmware, record or launcher monitor (the transport's ceiling here)")  # fmt: skip
@@ -295,17 +310,20 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="eciton-bench-lockstep-") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
         for n in args.agents:
-            if not args.json:
-                print(f"N = {n} ...", file=sys.stderr, flush=True)
-            try:
-                result = measure(n, args.seconds, out, args.physics_dt)
-                if args.floor:
-                    floor = measure_floor(n, ticks) / RATE
-                    result = Result(**{**result.__dict__, "floor_real_time_factor": floor})
-            except (RuntimeError, TimeoutError) as exc:
-                print(f"eciton bench lockstep: N = {n} failed: {exc}", file=sys.stderr)
-                return 1
-            results.append(result)
+            # K > N would be one process of N agents, the same as K = N.
+            sizes = sorted({min(k, n) for k in args.agents_per_process})
+            for i, k in enumerate(sizes):
+                if not args.json:
+                    print(f"N = {n}, K = {k} ...", file=sys.stderr, flush=True)
+                try:
+                    result = measure(n, args.seconds, out, args.physics_dt, per_process=k)
+                    if args.floor and i == 0:
+                        floor = measure_floor(n, ticks) / RATE
+                        result = Result(**{**result.__dict__, "floor_real_time_factor": floor})
+                except (RuntimeError, TimeoutError) as exc:
+                    print(f"eciton bench lockstep: N = {n}, K = {k} failed: {exc}", file=sys.stderr)
+                    return 1
+                results.append(result)
     if args.json:
         print(json.dumps({"seconds": args.seconds, "rate": RATE,
                           "results": [r.as_dict() for r in results]}))  # fmt: skip

@@ -11,9 +11,10 @@ second): by default through the agent host (deploy/agent_host.py), one spawned i
 has imported the firmware but opened no session and forks one agent per request (a few ms each
 instead of ~0.15 s of CPU for a fresh interpreter's imports); or one `python -m agent_fw`
 subprocess per agent. Either way `Launcher.agents[id]` is a Popen-like handle (pid, poll(),
-returncode, wait(timeout), send_signal, terminate, kill). A hosted agent is the host's child:
-the host reaps it and reports its exit code over its stdout, which a thread here turns into
-the handle's returncode; signals go to the agent's PID directly.
+returncode, wait(timeout), send_signal, terminate, kill); with `RunSpec.agents_per_process` K > 1
+the starting agents run K to a process (agent_fw/group.py) and share its handle. A hosted agent
+is the host's child: the host reaps it and reports its exit code over its stdout, which a thread
+here turns into the handle's returncode; signals go to the agent's PID directly.
 """
 
 from __future__ import annotations
@@ -102,6 +103,12 @@ class RunSpec:
     joins: tuple[Join, ...] = ()
     extra_plant_args: tuple[str, ...] = field(default=())
     agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
+    agents_per_process: int = 1  # >1: the starting agents share processes (agent_fw/group.py)
+
+    def __post_init__(self) -> None:
+        k = self.agents_per_process
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
 
     @property
     def run_dir(self) -> Path:
@@ -392,7 +399,8 @@ class Launcher:
         self.endpoint = loopback_endpoint(self.port)
         self.plant: subprocess.Popen | None = None
         self.coordinator: subprocess.Popen | None = None
-        self.agents: dict[str, subprocess.Popen | HostedAgent] = {}
+        self.agents: dict[str, subprocess.Popen | HostedAgent] = {}  # agent id -> its process
+        self.agent_logs: dict[str, Path] = {}  # agent id -> its process's log
         self.host: AgentHost | None = None
         self.helpers: dict[str, subprocess.Popen] = {}  # side processes, e.g. a bench's probe
         self.monitor: Monitor | None = None
@@ -435,7 +443,7 @@ class Launcher:
                 raise RuntimeError(
                     f"the coordinator did not come up; see {spec.run_dir / 'coordinator.log'}"
                 )
-        self.start_agents(spec.agents)
+        self.start_agents(spec.agents, per_process=spec.agents_per_process)
 
     @property
     def uses_agent_host(self) -> bool:
@@ -485,14 +493,21 @@ class Launcher:
             cmd.append("--no-end-on-settle")
         return cmd + list(s.extra_plant_args)
 
-    def agent_command(self, agent: AgentSpec) -> list[str]:
+    def agent_command(self, agents: AgentSpec | list[AgentSpec]) -> list[str]:
+        """The command line of one agent process (of a group of agents with a list of them)."""
         s = self.spec
-        cmd = [
-            self.python, "-m", "agent_fw",
+        cmd = [self.python, "-m", "agent_fw"]
+        if isinstance(agents, AgentSpec):
+            cmd += [
+                "--id", agents.agent_id,
+                f"--r={agents.r_i[0]!r},{agents.r_i[1]!r}",  # '=': a leading minus is no option
+                "--index", str(agents.index),
+            ]  # fmt: skip
+        else:
+            members = [{"id": a.agent_id, "r": list(a.r_i), "index": a.index} for a in agents]
+            cmd += ["--members", json.dumps(members)]
+        cmd += [
             "--run", s.run,
-            "--id", agent.agent_id,
-            f"--r={agent.r_i[0]!r},{agent.r_i[1]!r}",  # '=': a leading minus is no option
-            "--index", str(agent.index),
             "--rate", repr(s.rate),
             "--noise", repr(s.noise), "--seed", str(s.seed),
             "--kp", repr(s.kp), "--kd", repr(s.kd),
@@ -539,46 +554,53 @@ class Launcher:
         return self.start_agents([agent])[0]
 
     def start_agents(
-        self, agents: tuple[AgentSpec, ...] | list[AgentSpec]
+        self, agents: tuple[AgentSpec, ...] | list[AgentSpec], per_process: int = 1
     ) -> list[subprocess.Popen | HostedAgent]:
-        """Start agents: forked by the agent host if there is one, else (or if it fails) spawned."""
+        """Start agents, ``per_process`` to a process (agent_fw/group.py), one handle each.
+
+        Forked by the agent host if there is one, else (or if it fails) spawned. Agents that
+        share a process share its handle in ``self.agents``.
+        """
         for agent in agents:
             if agent.agent_id in self.agents and self.agents[agent.agent_id].poll() is None:
                 raise ValueError(f"agent {agent.agent_id} is already running")
+        groups = [list(agents[i : i + per_process]) for i in range(0, len(agents), per_process)]
+        commands = [self.agent_command(g[0] if len(g) == 1 else g) for g in groups]
+        names = [_log_name(g) for g in groups]
         hosted: list[HostedAgent | str] = []
-        if self.host is not None and agents:
+        if self.host is not None and groups:
+            logs = [self.spec.run_dir / f"{name}.log" for name in names]
             hosted = self.host.start_many(
-                [
-                    (self.agent_command(a)[3:], self.spec.run_dir / f"agent-{a.agent_id}.log")
-                    for a in agents
-                ]
+                [(c[3:], log) for c, log in zip(commands, logs, strict=True)]
             )
         out: list[subprocess.Popen | HostedAgent] = []
-        for i, agent in enumerate(agents):
+        for i, group in enumerate(groups):
             handle = hosted[i] if i < len(hosted) else None
             if isinstance(handle, HostedAgent):
-                handle.args = self.agent_command(agent)
+                handle.args = commands[i]
+            else:
+                if handle is not None:
+                    logger.warning("agent host: %s; starting %s as a subprocess", handle, names[i])
+                handle = self._spawn(commands[i], names[i])
+            for agent in group:
                 self.agents[agent.agent_id] = handle
-                out.append(handle)
-                continue
-            if handle is not None:
-                logger.warning(
-                    "agent host: %s; starting %s as a subprocess", handle, agent.agent_id
-                )
-            out.append(self._spawn_agent(agent))
+                self.agent_logs[agent.agent_id] = self.spec.run_dir / f"{names[i]}.log"
+            out += [handle] * len(group)
         return out
 
-    def _spawn_agent(self, agent: AgentSpec) -> subprocess.Popen:
+    def _spawn(self, command: list[str], name: str) -> subprocess.Popen:
         assert self.plant is not None
-        proc = subprocess.Popen(
-            self.agent_command(agent),
-            stdout=self._log_file(f"agent-{agent.agent_id}"),
+        return subprocess.Popen(
+            command,
+            stdout=self._log_file(name),
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             process_group=self.plant.pid,
         )
-        self.agents[agent.agent_id] = proc
-        return proc
+
+    def agent_processes(self) -> list[subprocess.Popen | HostedAgent]:
+        """Every agent process started, once each (agents of a group share one)."""
+        return list({id(p): p for p in self.agents.values()}.values())
 
     def start_helper(self, name: str, argv: list[str]) -> subprocess.Popen:
         """Start a side process (not an agent) in the run's group; close() stops and reaps it."""
@@ -594,6 +616,7 @@ class Launcher:
         return proc
 
     def signal_agent(self, agent_id: str, sig: int) -> None:
+        """Signal the agent's process (with --agents-per-process: every agent in it)."""
         proc = self.agents[agent_id]
         if proc.poll() is None:
             proc.send_signal(sig)
@@ -657,21 +680,23 @@ class Launcher:
 
     def _check_agents(self, killed: set[str]) -> None:
         """Report (once) every agent that exited on its own with an error."""
+        killed_procs = {id(self.agents[a]) for a in killed if a in self.agents}  # and group-mates
         for agent_id, proc in self.agents.items():
             code = proc.poll()
-            if code not in (None, 0) and agent_id not in killed and agent_id not in self.failed:
-                self.failed[agent_id] = code
-                log = self.spec.run_dir / f"agent-{agent_id}.log"
-                tail = log.read_text(errors="replace").strip().splitlines()[-1:] or [""]
-                logger.warning("agent %s exited with code %s: %s", agent_id, code, tail[0])
-                print(
-                    f"warning: agent {agent_id} exited with code {code}: {tail[0]} (log: {log})",
-                    file=sys.stderr,
-                )
+            if code in (None, 0) or id(proc) in killed_procs or agent_id in self.failed:
+                continue
+            self.failed[agent_id] = code
+            log = self.agent_logs[agent_id]
+            tail = log.read_text(errors="replace").strip().splitlines()[-1:] or [""]
+            logger.warning("agent %s exited with code %s: %s", agent_id, code, tail[0])
+            print(
+                f"warning: agent {agent_id} exited with code {code}: {tail[0]} (log: {log})",
+                file=sys.stderr,
+            )
 
     # --- stopping -------------------------------------------------------------------------
     def children(self) -> list[subprocess.Popen | HostedAgent]:
-        procs: list[subprocess.Popen | HostedAgent] = list(self.agents.values())
+        procs = self.agent_processes()
         procs += list(self.helpers.values())
         if self.host is not None:
             procs.append(self.host.proc)
@@ -688,7 +713,7 @@ class Launcher:
             self.monitor = None
         # Agents usually exit on the plant's end event; give them a moment, then insist.
         deadline = time.monotonic() + STOP_GRACE
-        for proc in self.agents.values():
+        for proc in self.agent_processes():
             _wait(proc, max(0.0, deadline - time.monotonic()))
         # The agent host is stopped last: it is its agents' reaper (it also stops any it has).
         host = self.host.proc if self.host is not None else None
@@ -715,6 +740,13 @@ class Launcher:
         if self.plant is not None:
             codes["plant"] = self.plant.returncode
         return codes
+
+
+def _log_name(agents: list[AgentSpec]) -> str:
+    """The log file stem of one agent process: agent-<id>, or agents-<first>..<last>."""
+    if len(agents) == 1:
+        return f"agent-{agents[0].agent_id}"
+    return f"agents-{agents[0].agent_id}..{agents[-1].agent_id}"
 
 
 def _wait(proc: subprocess.Popen | HostedAgent, timeout: float) -> bool:

@@ -90,6 +90,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="start an extra agent at DEG on the rim at sim time T",
     )
     p.add_argument(
+        "--agents-per-process",
+        type=int,
+        default=1,
+        metavar="K",
+        help="run the agents K to a process, sharing its Zenoh session and clock, for swarms "
+        "too large for one process each (1: every agent its own process). --kill then stops "
+        "the agent's whole process; see agent_fw/group.py",
+    )
+    p.add_argument(
         "--run-name",
         default=None,
         metavar="NAME",
@@ -156,6 +165,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         faults=tuple(faults),
         joins=tuple(joins),
         extra_plant_args=physics_args,
+        agents_per_process=args.agents_per_process,
     )
 
 
@@ -211,8 +221,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"eciton run: error: {exc}", file=sys.stderr)
         return 2
     if not args.json:
+        per = spec.agents_per_process
         print(
-            f"run {spec.run}: {len(spec.agents)} agents at {spec.rate:g} Hz ({spec.clock}); "
+            f"run {spec.run}: {len(spec.agents)} agents"
+            + (f", {per} per process" if per > 1 else "")
+            + f" at {spec.rate:g} Hz ({spec.clock}); "
             f"join it with: eciton agent --run {spec.run} --angle DEG --runs-dir {args.out}",
             file=sys.stderr,
         )

@@ -1,0 +1,98 @@
+"""Agents sharing a process (`--agents-per-process K`, agent_fw/group.py) are still K agents.
+
+The plant, the record and the protocol cannot tell: a lockstep run with the agents grouped is
+bit for bit the run with one process per agent; a real-time run converges with every agent
+seen; a fault that kills a group's process drops every agent in it and only those.
+
+Real processes through deploy.launcher (the `launch` fixture reaps them and checks that none is
+left); every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from deploy.launcher import Fault
+from plant.record import read_record
+
+pytestmark = pytest.mark.timeout(240)
+
+FIG3 = (0.0, 90.0, 100.0, 220.0)
+WAIT = 120.0  # [s] wall: bound on any single run
+
+
+def status_lines(log_text: str) -> list[dict]:
+    """The JSON status lines the agents of one process printed at exit."""
+    return [json.loads(line) for line in log_text.splitlines() if line.startswith('{"agent_id"')]
+
+
+def test_grouped_agents_give_the_same_lockstep_record_as_one_process_each(make_spec, launch):
+    spec = make_spec(FIG3, prefix="grp-ls", clock="lockstep", noise=0.01, seed=3, f_max=3.0)
+    alone_launcher = launch(spec)
+    alone = alone_launcher.wait(timeout=WAIT)
+    # Groups of 3 and 1: a shared process and a single one in the same run.
+    grouped_launcher = launch(
+        replace(spec, run=spec.run.replace("grp-ls", "grp-ls3"), agents_per_process=3)
+    )
+    grouped = grouped_launcher.wait(timeout=WAIT)
+    assert len(alone_launcher.agent_processes()) == 4
+    assert len(grouped_launcher.agent_processes()) == 2
+    for s in (alone, grouped):
+        assert s["converged"] and s["barrier_timeouts"] == 0 and s["late_answers"] == 0, s
+    rec_alone, rec_grouped = read_record(alone["record"]), read_record(grouped["record"])
+    assert rec_alone.states == rec_grouped.states  # bit for bit
+    assert [(f["seq"], f["agent_id"], f["f"]) for f in rec_alone.forces] == [
+        (f["seq"], f["agent_id"], f["f"]) for f in rec_grouped.forces
+    ]
+    assert sorted(grouped["agents_seen"]) == ["a0", "a1", "a2", "a3"]
+
+
+def test_grouped_agents_run_in_real_time_and_each_reports_its_own_counters(make_spec, launch):
+    spec = make_spec(FIG3, prefix="grp-rt", agents_per_process=2)
+    launcher = launch(spec)
+    summary = launcher.wait(timeout=WAIT)
+    assert summary["converged"], summary
+    assert sorted(summary["agents_seen"]) == ["a0", "a1", "a2", "a3"]
+    assert summary["agents_dropped"] == []
+    assert len(launcher.agent_processes()) == 2
+    assert launcher.agents["a0"] is launcher.agents["a1"] is not launcher.agents["a2"]
+    launcher.close()
+    statuses = []
+    for log in sorted(spec.run_dir.glob("agents-*.log")):
+        statuses += status_lines(log.read_text())
+    assert sorted(s["agent_id"] for s in statuses) == ["a0", "a1", "a2", "a3"]
+    for s in statuses:
+        assert s["forces_published"] > 0 and s["session_closed"], s
+        assert s["stop_reason"].startswith("plant ended the run"), s
+    # Each agent's own calibration: the recorded contact points are each agent's own.
+    record = read_record(summary["record"])
+    r_by_agent = {f["agent_id"]: f["r"] for f in record.forces}
+    expected = {a.agent_id: list(a.r_i) for a in spec.agents}
+    assert r_by_agent == expected
+
+
+def test_killing_a_shared_process_drops_its_agents_and_only_those(make_spec, launch):
+    angles = tuple(np.arange(6) * 60.0)
+    spec = make_spec(
+        angles,
+        prefix="grp-kill",
+        agents_per_process=2,
+        stale_timeout=0.2,
+        faults=(Fault(1.0, "a0", signal.SIGKILL),),
+    )
+    launcher = launch(spec)
+    summary = launcher.wait(timeout=WAIT)
+    assert launcher.agents["a1"].returncode == -signal.SIGKILL  # a0's process, so a1's too
+    assert sorted(summary["agents_dropped"]) == ["a0", "a1"], summary
+    assert summary["agents_failed"] == {}, summary  # a1 died with a0: not a failure of its own
+    assert summary["converged"], summary  # the other four carried on and settled
+    record = read_record(summary["record"])
+    # Liveliness is withdrawn only when a process dies (a VM stall can make any agent briefly
+    # stale, never make it leave).
+    left = {e["agent_id"] for e in record.events if e["kind"] == "leave"}
+    assert left == {"a0", "a1"}, record.events
