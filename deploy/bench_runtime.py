@@ -262,11 +262,14 @@ def _cpu_sample(plant_pid: int, agent_pids: list[int], bench_pids: list[int]) ->
     )
 
 
-def cpu_figures(a: _CpuSample, b: _CpuSample, rate: float) -> dict[str, float | None]:
+def cpu_figures(
+    a: _CpuSample, b: _CpuSample, rate: float, n_agents: int | None = None
+) -> dict[str, float | None]:
     """CPU use between two samples: system busy/steal [% of all CPUs], CPU pressure [% of wall
     time], plant [% of a core], agents in total [% of a core], per agent tick [us] of CPU and of
     run-queue wait, and what processes outside the run used [% of all CPUs]: busy time less the
-    plant's, the agents', this process's and the probe's (other sessions on a shared machine)."""
+    plant's, the agents', this process's and the probe's (other sessions on a shared machine).
+    Per agent tick: the agent processes' total over n_agents (default: one agent per process)."""
     wall = b.wall - a.wall
     capacity = wall * (os.cpu_count() or 1)
     idle, steal = b.system[0] - a.system[0], b.system[1] - a.system[1]
@@ -275,6 +278,7 @@ def cpu_figures(a: _CpuSample, b: _CpuSample, rate: float) -> dict[str, float | 
     agent_cpu = [(b.agents[p][0] - a.agents[p][0]) * 1e-9 for p in both]
     agent_wait = [(b.agents[p][1] - a.agents[p][1]) * 1e-9 for p in both]
     ticks = wall * rate
+    per_agent_ticks = ticks * (len(both) if n_agents is None else n_agents)
     plant = None
     if a.plant is not None and b.plant is not None and wall > 0:
         plant = 100.0 * (b.plant[0] - a.plant[0]) * 1e-9 / wall
@@ -292,11 +296,11 @@ def cpu_figures(a: _CpuSample, b: _CpuSample, rate: float) -> dict[str, float | 
         "bench_core_pct": 100.0 * bench / wall if wall > 0 else None,
         "plant_core_pct": plant,
         "agents_core_pct": 100.0 * sum(agent_cpu) / wall if wall > 0 and both else None,
-        "agent_cpu_us_per_tick": 1e6 * statistics.fmean(agent_cpu) / ticks
-        if both and ticks > 0
+        "agent_cpu_us_per_tick": 1e6 * sum(agent_cpu) / per_agent_ticks
+        if both and per_agent_ticks > 0
         else None,
-        "agent_runq_wait_us_per_tick": 1e6 * statistics.fmean(agent_wait) / ticks
-        if both and ticks > 0
+        "agent_runq_wait_us_per_tick": 1e6 * sum(agent_wait) / per_agent_ticks
+        if both and per_agent_ticks > 0
         else None,
     }
 
@@ -337,7 +341,9 @@ class _Sampler:
 
     def _run(self) -> None:
         plant_pid = self.launcher.plant.pid
-        pids = {name: p.pid for name, p in self.launcher.agents.items()}
+        # One entry per agent process (agents sharing a process share its pid).
+        pids = {p.pid: p.pid for p in self.launcher.agent_processes()}
+        n_agents = len(self.launcher.agents)
         while self._sim_time() <= 0.0:
             if self.stop.wait(SAMPLE_POLL):
                 return
@@ -352,7 +358,7 @@ class _Sampler:
         if not self._wait_until(0.75 * self.seconds):
             return
         last = _cpu_sample(plant_pid, list(pids.values()), self.bench_pids)
-        self.cpu = cpu_figures(first, last, self.rate)
+        self.cpu = cpu_figures(first, last, self.rate, n_agents)
 
 
 # --- one run ---------------------------------------------------------------------------------
@@ -398,6 +404,7 @@ def bench_one(
     gains: str = "scaled",
     progress: bool = False,
     log: Callable[[str], None] = lambda _msg: None,
+    per_process: int = 1,
 ) -> dict[str, Any]:
     """One swarm run of n agents for `seconds` of sim time, with its floors; returns a flat dict.
 
@@ -422,6 +429,7 @@ def bench_one(
         kd=kd,
         duration=seconds,
         end_on_settle=False,
+        agents_per_process=per_process,
     )
     probe_file = spec.run_dir / "floor-probe.json"
     log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
@@ -460,13 +468,15 @@ def bench_one(
     telemetry = _telemetry_by_agent(spec.record_path)
     jitter_ms = [t["jitter_p99_us"] / 1e3 for t in telemetry.values() if "jitter_p99_us" in t]
     body_us = [t["loop_time_p50_us"] for t in telemetry.values() if "loop_time_p50_us" in t]
-    rss = [v["VmRSS"] / 1024 for v in sampler.rss.values() if "VmRSS" in v]
-    anon = [v["RssAnon"] / 1024 for v in sampler.rss.values() if "RssAnon" in v]
+    # Sampled per process; a process of K agents counts K times at 1/K of its memory.
+    rss = [v["VmRSS"] / 1024 / per_process for v in sampler.rss.values() if "VmRSS" in v]
+    anon = [v["RssAnon"] / 1024 / per_process for v in sampler.rss.values() if "RssAnon" in v]
     fresh = summary.get("fresh_tick_share")
     floor_share = concurrent.share if concurrent is not None else None
     idle_share = idle.share if idle is not None else None
     return {
         "n": n,
+        "agents_per_process": per_process,
         "run": spec.run,
         "seconds": seconds,
         "gains": gains,
@@ -712,6 +722,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "decentralized T is N/2 I here, so with fixed gains the delay margin falls to ~10 ms "
         "at N=64 and the object diverges); paper: K_p=10, K_d=5 at every N",
     )
+    p.add_argument(
+        "--agents-per-process",
+        type=scenario_args.positive_int,
+        default=1,
+        metavar="K",
+        help="run the agents K to a process (agent_fw/group.py); the targets are judged for "
+        "K = 1 only, one process per agent (1)",
+    )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress on stderr")
@@ -737,6 +755,7 @@ def run(args: argparse.Namespace) -> int:
                 gains=args.gains,
                 progress=not args.no_progress,
                 log=log,
+                per_process=args.agents_per_process,
             )
         except (RuntimeError, TimeoutError, OSError) as exc:
             log(f"N={n}: run failed: {exc}")
@@ -748,7 +767,11 @@ def run(args: argparse.Namespace) -> int:
                 f"p50 {_f(r['latency_p50_ms'])} ms, cold start {_f(r['cold_start_s'])} s"
             )
         results.append(r)
+    per = args.agents_per_process
     targets = evaluate_targets(results)
+    if per != 1:  # the issue's targets are for one process per agent
+        why = f"not judged: {per} agents per process (the targets are for one each)"
+        targets = [{**t, "value": None, "status": "n/a", "why": why} for t in targets]
     failed = any(r.get("error") for r in results)
     if args.json:
         print(json.dumps({
@@ -759,6 +782,7 @@ def run(args: argparse.Namespace) -> int:
         header = (
             f"eciton bench runtime: {RATE:g} Hz, real time, {args.seconds:g} s of sim per run, "
             f"{os.cpu_count()} CPUs, gains {args.gains}"
+            + (f", {per} agents per process" if per != 1 else ", one process per agent")
             + (" (K_p, K_d = 10, 5 times 4/N)" if args.gains == "scaled" else " (K_p=10, K_d=5)")
         )
         print(format_table(results, targets, header))

@@ -91,7 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--agents-per-process",
-        type=int,
+        type=scenario_args.positive_int,
         default=1,
         metavar="K",
         help="run the agents K to a process, sharing its Zenoh session and clock, for swarms "

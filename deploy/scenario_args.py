@@ -40,6 +40,17 @@ def count_list(text: str) -> tuple[int, ...]:
     return counts
 
 
+def positive_int(text: str) -> int:
+    """An integer >= 1, with an argparse error naming the problem."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
 def target3(text: str) -> tuple[float, float, float]:
     values = float_list(text)
     if len(values) != 3:

@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from deploy.bench_runtime import (
+    _CpuSample,
     bare_loop,
     bench_gains,
+    cpu_figures,
     evaluate_targets,
     floor_from_lateness,
     format_table,
@@ -117,3 +119,15 @@ def _live_pids_mentioning(text: str) -> list[int]:
         if text in cmdline and state != "Z":
             found.append(int(entry.name))
     return found
+
+
+def test_cpu_per_agent_tick_counts_agents_not_processes() -> None:
+    """Two processes of 4 agents each, 0.8 s of CPU each over 2 s at 100 Hz: 1 ms per agent
+    tick; the same samples read as one agent per process would say 4 ms."""
+    a = _CpuSample(10.0, (0.0, 0.0, None), (0, 0), {1: (0, 0), 2: (0, 0)}, {})
+    ms = 1_000_000
+    b = _CpuSample(12.0, (2.0, 0.0, None), (0, 0), {1: (800 * ms, 0), 2: (800 * ms, 0)}, {})
+    grouped = cpu_figures(a, b, rate=100.0, n_agents=8)
+    assert grouped["agent_cpu_us_per_tick"] == pytest.approx(1000.0)
+    assert grouped["agents_core_pct"] == pytest.approx(80.0)
+    assert cpu_figures(a, b, rate=100.0)["agent_cpu_us_per_tick"] == pytest.approx(4000.0)
