@@ -17,6 +17,9 @@ housekeeping. The step takes tens of microseconds, short enough for a Zenoh call
 subscribes to the plant's state and events only, never to another agent. SIGTERM / SIGINT, or
 the plant's end-of-run event, shut it down: a last zero force, its liveliness token withdrawn,
 the session closed within a bounded time, and its counters printed.
+
+With --members the process runs several agents on one session (agent_fw/group.py); each is
+still an AgentProcess, driven through boot / attach / go_live / finish as run() drives one.
 """
 
 from __future__ import annotations
