@@ -16,7 +16,10 @@ def register(sub: argparse._SubParsersAction) -> None:
             "attachment point, computes its K_i once), waits for the plant, and runs its "
             "control loop until the run ends or it gets Ctrl-C / SIGTERM, when it publishes a "
             "zero force and leaves cleanly. Example, joining a live run: "
-            "eciton agent --run fig3 --angle 45"
+            "eciton agent --run fig3 --angle 45. With --members, one process runs several "
+            "agents on one Zenoh session (e.g. many agents on another host): "
+            'eciton agent --run fig3 --members \'[{"id": "h1", "r": [0.2, 0]}, '
+            '{"id": "h2", "r": [0, 0.2]}]\''
         ),
     )
     agent_main.add_arguments(p)

@@ -12,13 +12,19 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
+import sys
+import threading
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from bus.keys import RunKeys
+from bus.session import Bus, BusConfig
 from deploy.launcher import Fault
 from plant.record import read_record
+from tests.integration.conftest import pid_alive
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -96,3 +102,45 @@ def test_killing_a_shared_process_drops_its_agents_and_only_those(make_spec, lau
     # stale, never make it leave).
     left = {e["agent_id"] for e in record.events if e["kind"] == "leave"}
     assert left == {"a0", "a1"}, record.events
+
+
+def test_a_group_joined_by_hand_leaves_cleanly_on_ctrl_c(make_spec, launch):
+    spec = make_spec(FIG3, prefix="grp-hand", end_on_settle=False, duration=30.0)
+    launcher = launch(spec)
+    keys = RunKeys(spec.run)
+    members = [{"id": "h1", "r": [0.2, 0.0]}, {"id": "h2", "r": [0.0, -0.2]}]
+    joined = {m["id"]: threading.Event() for m in members}
+
+    def on_alive(key: str, alive: bool) -> None:
+        for agent_id, ev in joined.items():
+            if alive and key == keys.alive(agent_id):
+                ev.set()
+
+    with Bus(BusConfig(mode="client", connect=(launcher.endpoint,))) as watcher:
+        watcher.watch_liveliness(keys.all_alive, on_alive)
+        group = subprocess.Popen(
+            [sys.executable, "-m", "agent_fw", "--run", spec.run, "--members",
+             json.dumps(members), "--runs-dir", str(spec.out_dir)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        try:
+            for agent_id, ev in joined.items():
+                assert ev.wait(30), f"{agent_id} never joined"
+            group.send_signal(signal.SIGINT)
+            out, _ = group.communicate(timeout=15)
+        finally:
+            if group.poll() is None:
+                group.kill()
+                group.wait(5)
+    assert group.returncode == 0, out
+    statuses = status_lines(out.decode())
+    assert [s["agent_id"] for s in statuses] == ["h1", "h2"], out
+    assert all(s["stop_reason"] == "SIGINT" and s["session_closed"] for s in statuses), out
+    launcher.plant.send_signal(signal.SIGTERM)  # end the run early; the plant writes its record
+    summary = launcher.wait(timeout=60)
+    record = read_record(summary["record"])
+    for agent_id in ("h1", "h2"):
+        kinds = {e["kind"] for e in record.events if e["agent_id"] == agent_id}
+        assert {"join", "leave"} <= kinds, record.events
+    assert not pid_alive(group.pid)
