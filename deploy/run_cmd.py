@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -12,6 +13,11 @@ import numpy as np
 
 from deploy import scenario_args
 from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
+
+# Real time, one process per agent: beyond this many per CPU the machine is mostly waking
+# processes (`eciton bench runtime` on 2 CPUs: 67% busy at 32 agents, 94% and 36% fresh ticks
+# at 64), so `eciton run` suggests --agents-per-process.
+PROCESSES_PER_CPU = 16
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -214,6 +220,18 @@ def print_summary(s: dict) -> None:
     )
 
 
+def crowding_note(spec: RunSpec, cpus: int) -> str | None:
+    """A hint when a real-time run has more agent processes than the machine can wake in time."""
+    n = len(spec.agents)
+    if spec.clock != "realtime" or spec.agents_per_process != 1 or n <= PROCESSES_PER_CPU * cpus:
+        return None
+    return (
+        f"note: {n} agent processes on {cpus} CPUs: in real time expect late ticks (each "
+        f"process costs ~0.3 ms of CPU a tick to wake); --agents-per-process 8 runs them 8 "
+        f"to a process"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         spec = spec_from_args(args)
@@ -222,6 +240,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not args.json:
         per = spec.agents_per_process
+        note = crowding_note(spec, os.cpu_count() or 1)
+        if note:
+            print(note, file=sys.stderr)
         print(
             f"run {spec.run}: {len(spec.agents)} agents"
             + (f", {per} per process" if per > 1 else "")

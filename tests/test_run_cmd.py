@@ -1,0 +1,44 @@
+"""`eciton run` options that need no processes: the run spec and the crowding hint."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+import pytest
+
+from deploy import run_cmd
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    run_cmd.register(p.add_subparsers())
+    return p.parse_args(["run", *argv])
+
+
+def test_agents_per_process_reaches_the_run_spec() -> None:
+    spec = run_cmd.spec_from_args(parse("--agents", "8", "--agents-per-process", "4"))
+    assert (len(spec.agents), spec.agents_per_process) == (8, 4)
+    assert run_cmd.spec_from_args(parse()).agents_per_process == 1
+
+
+@pytest.mark.parametrize("bad", ["0", "-2", "two"])
+def test_agents_per_process_must_be_a_positive_integer(
+    bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        parse("--agents-per-process", bad)
+    assert exc.value.code == 2
+    assert "--agents-per-process" in capsys.readouterr().err
+
+
+def test_a_crowded_real_time_run_suggests_sharing_processes() -> None:
+    crowded = run_cmd.spec_from_args(parse("--agents", "64"))
+    note = run_cmd.crowding_note(crowded, cpus=2)
+    assert note is not None and "64 agent processes on 2 CPUs" in note
+    assert "--agents-per-process" in note
+    assert run_cmd.crowding_note(crowded, cpus=8) is None
+    assert run_cmd.crowding_note(replace(crowded, clock="lockstep"), cpus=2) is None
+    assert run_cmd.crowding_note(replace(crowded, agents_per_process=8), cpus=2) is None
+    fits = run_cmd.spec_from_args(parse("--agents", "32"))
+    assert run_cmd.crowding_note(fits, cpus=2) is None
