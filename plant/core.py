@@ -19,6 +19,7 @@ for these dynamics, and the plant process defaults physics_dt to the tick period
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -29,7 +30,7 @@ from plant.model import (
     initial_state,
     object_error,
     object_error_rate,
-    resultant,
+    resultant_floats,
     rk4_step,
 )
 from plant.reference import SETTLE_THRESHOLD
@@ -158,10 +159,7 @@ class PlantCore:
         if cached is not None and cached[0] == only_seq:
             return cached[1]
         slots = [s for _, s in sorted(self.forces.items()) if only_seq is None or s.seq == only_seq]
-        if not slots:
-            F = np.zeros(3)
-        else:
-            F = resultant(np.array([s.f for s in slots]), np.array([s.r for s in slots]))
+        F = np.array(resultant_floats([s.f for s in slots], [s.r for s in slots]))
         self._resultant = (only_seq, F)
         return F
 
@@ -186,7 +184,8 @@ class PlantCore:
         y = self.y
         if obs is None or obs[0] is not y:
             e = object_error(y, self.config.params.target)
-            obs = (y, e, object_error_rate(y), float(np.sqrt(e @ e)))
+            e0, e1, e2 = e.tolist()
+            obs = (y, e, object_error_rate(y), math.sqrt(e0 * e0 + e1 * e1 + e2 * e2))
             self._observed = obs
         return obs
 

@@ -60,8 +60,14 @@ def world_error(y: np.ndarray, target: tuple[float, float, float]) -> np.ndarray
 def object_error(y: np.ndarray, target: tuple[float, float, float]) -> np.ndarray:
     """Oe = O_W R We (eq. 1): the linear error rotated into the object frame; theta unchanged.
 
-    Works on a single state (6,) or a batch (..., 6).
+    Works on a single state (6,) or a batch (..., 6). A single state takes a plain-float path
+    (the plant observes one object every tick); tests/test_model.py checks both paths agree.
     """
+    if np.ndim(y) == 1:
+        x, y_, theta = float(y[0]), float(y[1]), float(y[2])
+        wx, wy, wtheta = target[0] - x, target[1] - y_, target[2] - theta
+        c, s = math.cos(theta), math.sin(theta)
+        return np.array([c * wx + s * wy, -s * wx + c * wy, wtheta])
     we = world_error(y, target)
     c, s = np.cos(y[..., 2]), np.sin(y[..., 2])
     return np.stack(
@@ -79,6 +85,19 @@ def resultant(forces: np.ndarray, r: np.ndarray) -> np.ndarray:
     F = forces.sum(axis=-2)
     M = (r[..., 0] * forces[..., 1] - r[..., 1] * forces[..., 0]).sum(axis=-1)
     return np.concatenate([F, M[..., None]], axis=-1)
+
+
+def resultant_floats(
+    forces: list[tuple[float, float]], r: list[tuple[float, float]]
+) -> tuple[float, float, float]:
+    """resultant() for one formation in plain floats, summed in the order given (the plant's
+    path: a handful of agents every tick, where numpy's per-call overhead dominates)."""
+    Fx = Fy = Mz = 0.0
+    for (fx, fy), (rx, ry) in zip(forces, r, strict=True):
+        Fx += fx
+        Fy += fy
+        Mz += rx * fy - ry * fx
+    return (Fx, Fy, Mz)
 
 
 def dynamics(y: np.ndarray, F: np.ndarray, params: ObjectParams) -> np.ndarray:

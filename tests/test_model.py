@@ -17,6 +17,7 @@ from plant.model import (
     object_error,
     object_error_rate,
     resultant,
+    resultant_floats,
     rim_points,
     rk4_step,
     rotation,
@@ -233,3 +234,24 @@ def test_rk4_single_state_float_path_equals_the_batched_numpy_path():
     batched = rk4_step(y, F, 0.01, params)
     single = np.stack([rk4_step(y[k], F[k], 0.01, params) for k in range(200)])
     np.testing.assert_allclose(single, batched, rtol=0, atol=1e-14)
+
+
+def test_object_error_single_state_float_path_equals_the_batched_numpy_path():
+    """object_error takes a plain-float path for one state; it must agree with the numpy path."""
+    rng = np.random.default_rng(11)
+    y = rng.normal(scale=3.0, size=(200, 6))
+    target = (1.0, -0.5, 2.0)
+    batched = object_error(y, target)
+    single = np.stack([object_error(y[k], target) for k in range(200)])
+    np.testing.assert_allclose(single, batched, rtol=0, atol=1e-14)
+
+
+def test_resultant_floats_equals_the_numpy_resultant():
+    rng = np.random.default_rng(12)
+    for n in (1, 2, 4, 9, 64):
+        f, r = rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+        pairs = resultant_floats([tuple(v) for v in f], [tuple(v) for v in r])
+        np.testing.assert_allclose(pairs, resultant(f, r), rtol=0, atol=1e-12)
+    assert resultant_floats([], []) == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError):
+        resultant_floats([(1.0, 0.0)], [])
