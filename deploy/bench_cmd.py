@@ -15,6 +15,7 @@ _SUB_BENCHES = (
     ("deploy.bench_paper", True),
     ("deploy.bench_runtime", False),
     ("deploy.bench_lockstep", False),
+    ("deploy.bench_tick", False),
 )
 
 

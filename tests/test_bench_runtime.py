@@ -131,3 +131,10 @@ def test_cpu_per_agent_tick_counts_agents_not_processes() -> None:
     assert grouped["agent_cpu_us_per_tick"] == pytest.approx(1000.0)
     assert grouped["agents_core_pct"] == pytest.approx(80.0)
     assert cpu_figures(a, b, rate=100.0)["agent_cpu_us_per_tick"] == pytest.approx(4000.0)
+
+
+def test_bench_tick_times_the_plant_and_an_agent(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "tick", "--agents", "1,3", "--ticks", "30", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["plant_tick_us"]) == {"1", "3"}
+    assert all(us > 0 for us in out["plant_tick_us"].values()) and out["agent_tick_us"] > 0

@@ -1,0 +1,141 @@
+"""`eciton bench tick`: the Python work of one lockstep tick, timed in this process.
+
+The plant's side of a tick of N agents: decode N answers, close the barrier, integrate, record
+(the MCAP record in a temporary directory), encode and "publish" the next state. One agent's
+side: decode the state, step the firmware, encode its force. Both run the code the processes
+run (PlantProcess's and AgentProcess's message handlers), with publishers that encode each
+message and drop it instead of handing it to Zenoh. No process, thread or socket is involved,
+so these are the hot-cache costs; `eciton bench lockstep` measures the same work in place, where
+the transport, process switches and cold caches come on top.
+
+Measures and reports; it asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from agent_fw.firmware import AgentConfig
+from agent_fw.main import AgentProcess
+from bus.messages import AgentForce, Message, PlantState, decode, encode
+from bus.session import BusConfig
+from deploy import scenario_args
+from plant.core import PlantConfig
+from plant.model import rim_points
+from plant.process import PlantProcess, PlantRunConfig
+from plant.record import RunRecorder
+
+DEFAULT_AGENTS = (1, 4, 16, 64)
+DEFAULT_TICKS = 2000
+REPEATS = 5  # the figure is the median of this many timed passes
+
+
+class _DroppingPublisher:
+    """Stands in for a bus publisher: encodes like the real one, sends nothing."""
+
+    def put(self, msg: Message) -> None:
+        encode(msg)
+
+
+def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
+    """Median microseconds per lockstep tick of the plant with n agents answering at once."""
+    config = PlantRunConfig(
+        run="bench-tick",
+        bus=BusConfig(),
+        record_path=out_dir / f"plant-{n}.mcap",
+        clock="lockstep",
+        plant=PlantConfig(physics_dt=0.01, duration=1e9, end_on_settle=False),
+    )
+    plant = PlantProcess(config)
+    ids = [f"a{i}" for i in range(n)]
+    r = [tuple(map(float, p)) for p in rim_points([360.0 * i / n for i in range(n)], 0.2)]
+    passes = []
+    with RunRecorder(config.record_path, {}) as recorder:
+        plant.recorder = recorder
+        plant.state_pub = plant.progress_pub = plant.events_pub = _DroppingPublisher()
+        plant.live = set(ids)
+        with plant.cond:
+            plant._lockstep_open()
+        for _ in range(REPEATS):
+            # The answers are encoded before the clock starts: only the plant's work is timed.
+            first = plant.open_tick
+            payloads = [
+                [encode(AgentForce(a, first + k, (0.1, 0.0), r_i, 0.0, 1e-4)) for a, r_i in
+                 zip(ids, r, strict=True)]
+                for k in range(ticks)
+            ]  # fmt: skip
+            started = time.perf_counter()
+            for answers in payloads:
+                for payload in answers:
+                    plant._on_force("", decode(payload, AgentForce))
+            passes.append((time.perf_counter() - started) / ticks)
+            if plant.open_tick != first + ticks:  # every tick must have closed on its answers
+                raise RuntimeError(f"the plant is at tick {plant.open_tick}, not {first + ticks}")
+    return 1e6 * statistics.median(passes)
+
+
+def agent_tick_us(ticks: int) -> float:
+    """Median microseconds per lockstep tick of one agent (decode, firmware step, encode)."""
+    agent = AgentProcess(AgentConfig(agent_id="a0", r_i=(0.2, 0.0)), "bench-tick", BusConfig(),
+                         "lockstep")  # fmt: skip
+    agent.boot()
+    agent.force_pub = agent.telemetry_pub = _DroppingPublisher()
+    z = (0.1, -0.2, 0.3)
+    passes = []
+    seq = 0
+    for _ in range(REPEATS):
+        payloads = [encode(PlantState(seq + k, (seq + k) / 100.0, z, z, z, z, True))
+                    for k in range(ticks)]  # fmt: skip
+        seq += ticks
+        started = time.perf_counter()
+        for payload in payloads:
+            agent._on_state_lockstep("", decode(payload, PlantState))
+        passes.append((time.perf_counter() - started) / ticks)
+        if agent.published != seq:  # one force per state
+            raise RuntimeError(f"the agent answered {agent.published} of {seq} states")
+    return 1e6 * statistics.median(passes)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "tick",
+        help="the Python work of one lockstep tick (plant and agent), without the bus",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--agents",
+        type=scenario_args.count_list,
+        default=list(DEFAULT_AGENTS),
+        metavar="N,N,...",
+        help="swarm sizes for the plant's side (1,4,16,64)",
+    )
+    p.add_argument(
+        "--ticks",
+        type=scenario_args.positive_int,
+        default=DEFAULT_TICKS,
+        metavar="K",
+        help=f"ticks per timed pass, {REPEATS} passes each ({DEFAULT_TICKS})",
+    )
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    with tempfile.TemporaryDirectory(prefix="eciton-bench-tick-") as tmp:
+        plant = {n: plant_tick_us(n, args.ticks, Path(tmp)) for n in args.agents}
+    agent = agent_tick_us(args.ticks)
+    if args.json:
+        print(json.dumps({"ticks": args.ticks, "plant_tick_us": plant, "agent_tick_us": agent}))
+        return 0
+    print(f"one lockstep tick in this process, no bus (median of {REPEATS} x {args.ticks} ticks)")
+    print(f"{'N':>4} {'plant us/tick':>14} {'per answer us':>14}")
+    for n, us in plant.items():
+        print(f"{n:>4} {us:14.1f} {us / n:14.1f}")
+    print(f"one agent: {agent:.1f} us/tick (decode state, firmware step, encode force)")
+    return 0
