@@ -134,6 +134,7 @@ class RunSpec:
             "target": list(self.target),
             "object": {"m": self.mass, "I": self.inertia, "R": self.radius},
             "duration": self.duration,
+            "agents_per_process": self.agents_per_process,
             "faults": [{"t": f.t, "agent_id": f.agent_id, "signal": f.signal} for f in self.faults],
             "joins": [
                 {"t": j.t, "agent_id": j.agent.agent_id, "r": list(j.agent.r_i)} for j in self.joins

@@ -56,6 +56,10 @@ def test_grouped_agents_give_the_same_lockstep_record_as_one_process_each(make_s
         (f["seq"], f["agent_id"], f["f"]) for f in rec_grouped.forces
     ]
     assert sorted(grouped["agents_seen"]) == ["a0", "a1", "a2", "a3"]
+    assert (
+        rec_alone.scenario["agents_per_process"],
+        rec_grouped.scenario["agents_per_process"],
+    ) == (1, 3)
 
 
 def test_grouped_agents_run_in_real_time_and_each_reports_its_own_counters(make_spec, launch):
