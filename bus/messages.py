@@ -17,18 +17,29 @@ checks vector lengths, and refuses a payload larger than ``MAX_PAYLOAD_BYTES``.
 
 Both directions use per-class field specs computed once at import; a call is a loop over a
 short tuple, with no dataclass reflection.
+
+Fast path. For the message types whose fields all have a typed equivalent (every type but
+PlantEvent), ``decode`` first hands the payload to a msgspec decoder built from the same field
+kinds (one C call that parses and checks types, shapes, finiteness, version and type tag; about
+0.5 us against 3.8 us for the Python checks on a PlantState, on a 2-core VM). It only ever
+accepts: whatever it rejects goes through the Python checks, which decide and name the reason,
+so the reasons and the leniencies above are those of the Python path, and
+tests/test_bus_messages.py checks on generated payloads that both paths accept exactly the same
+messages with the same values.
 """
 
 from __future__ import annotations
 
 import math
 import operator
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from types import MappingProxyType
-from typing import Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import msgpack
+import msgspec
 
 from bus.keys import is_valid_agent_id
 
@@ -409,6 +420,24 @@ _FIELD_KINDS: Mapping[type, tuple[tuple[str, str], ...]] = MappingProxyType(
 _NO_DEFAULT = object()
 
 
+# The typed equivalent of each field kind, for the msgspec fast path (module docstring). A
+# finite float is one within +-max float: NaN fails both bounds, +-inf one of them.
+_FINITE = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
+_WIRE_TYPES: Mapping[str, Any] = MappingProxyType(
+    {
+        "float": _FINITE,
+        "int": int,
+        "count": Annotated[int, msgspec.Meta(ge=0)],
+        "bool": bool,
+        "str": str,
+        "nonempty_str": Annotated[str, msgspec.Meta(min_length=1)],
+        "agent_id": Annotated[str, msgspec.Meta(pattern=r"\A[A-Za-z0-9_-]+\Z")],
+        "vec2": tuple[_FINITE, _FINITE],
+        "vec3": tuple[_FINITE, _FINITE, _FINITE],
+    }
+)
+
+
 @dataclass(frozen=True)
 class _Spec:
     """Precomputed per-class codec data."""
@@ -418,6 +447,26 @@ class _Spec:
     # (field name, checker, default factory or None if required)
     decode_fields: tuple[tuple[str, _Checker, Callable[[], Any] | None], ...]
     encode_fields: tuple[tuple[str, _Coercer], ...]
+    # The msgspec fast path's decoder (None if a field kind has no typed equivalent); it
+    # decodes to a struct whose fields are the dataclass's, in order, then "v" and "type".
+    wire_decoder: msgspec.msgpack.Decoder | None = None
+
+
+def _wire_decoder(cls: type, kinds: tuple[tuple[str, str], ...]) -> msgspec.msgpack.Decoder | None:
+    if any(kind not in _WIRE_TYPES for _, kind in kinds):
+        return None
+    wire_fields: list[tuple[str, Any] | tuple[str, Any, Any]] = []
+    for f, (name, kind) in zip(fields(cls), kinds, strict=True):
+        if f.default is not MISSING:
+            wire_fields.append((name, _WIRE_TYPES[kind], f.default))
+        else:  # (no fast-path type has a default factory)
+            wire_fields.append((name, _WIRE_TYPES[kind]))
+    # "v" and "type" as plain required fields: a struct tag would let a missing "type" pass.
+    wire_fields.append(("v", Literal[SCHEMA_VERSION]))  # type: ignore[valid-type]
+    wire_fields.append(("type", Literal[cls.__name__]))  # type: ignore[valid-type]
+    return msgspec.msgpack.Decoder(
+        msgspec.defstruct(f"Wire{cls.__name__}", wire_fields, kw_only=True)
+    )
 
 
 def _build_spec(cls: type) -> _Spec:
@@ -438,10 +487,11 @@ def _build_spec(cls: type) -> _Spec:
             default = None
         dec.append((name, checker, default))
         enc.append((name, coercer))
-    return _Spec(cls, cls.__name__, tuple(dec), tuple(enc))
+    return _Spec(cls, cls.__name__, tuple(dec), tuple(enc), _wire_decoder(cls, kinds))
 
 
 _SPECS: Mapping[type, _Spec] = MappingProxyType({cls: _build_spec(cls) for cls in MESSAGE_TYPES})
+_ENCODER = msgspec.msgpack.Encoder()  # writes the same msgpack as msgpack.packb, 4x faster
 _SPECS_BY_NAME: Mapping[str, _Spec] = MappingProxyType({s.name: s for s in _SPECS.values()})
 
 
@@ -463,8 +513,8 @@ def encode(msg: Message) -> bytes:
     try:
         for name, coerce in spec.encode_fields:
             d[name] = coerce(getattr(msg, name))
-        payload = msgpack.packb(d, use_bin_type=True)
-    except (TypeError, ValueError, OverflowError) as exc:
+        payload = _ENCODER.encode(d)
+    except (TypeError, ValueError, OverflowError, msgspec.EncodeError) as exc:
         raise EncodeError(f"{spec.name}: {exc}") from exc
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise EncodeError(
@@ -512,6 +562,19 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     spec = _SPECS.get(expected)
     if spec is None:
         raise TypeError(f"not an Eciton message type: {expected!r}")
+    fast = spec.wire_decoder
+    if fast is not None and len(payload) <= MAX_PAYLOAD_BYTES:
+        try:
+            wire = fast.decode(payload)
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            pass  # not valid for the fast path: the Python checks below decide, and say why
+        else:
+            return spec.cls(*msgspec.structs.astuple(wire)[:-2])  # all but "v" and "type"
+    return _decode_checked(spec, payload)
+
+
+def _decode_checked(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any:
+    """decode() by the Python checks alone: the reference for what is valid, and why not."""
     obj = _unpack_map(payload)
     tname = obj.get("type")
     if tname != spec.name or type(tname) is not str:

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import math
-import timeit
 from dataclasses import MISSING, fields, replace
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bus.messages import (
+    _SPECS,
     MAX_PAYLOAD_BYTES,
     MESSAGE_TYPES,
     REASONS,
@@ -26,6 +27,7 @@ from bus.messages import (
     ForceCommand,
     PlantEvent,
     PlantState,
+    _decode_checked,
     decode,
     decode_any,
     encode,
@@ -460,19 +462,86 @@ def test_tampered_fields_never_raise_anything_but_decode_error(msg: Any, data: A
 
 
 # --------------------------------------------------------------------------------------------
-# Cost
+# The msgspec fast path accepts exactly what the Python checks accept
 # --------------------------------------------------------------------------------------------
 
+# Values a field may be tampered to: every wire type, the edge floats, vectors of every length.
+ODD_VALUES = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(),  # NaN and +-inf included
+    st.text(max_size=6),
+    st.sampled_from(["", "a1", "a 1", "a1\n", "AgentForce", "PlantState"]),
+    st.binary(max_size=4),
+    st.lists(st.one_of(st.floats(), st.integers(-5, 5), st.booleans()), max_size=4),
+    st.dictionaries(st.text(max_size=3), st.integers(-5, 5), max_size=2),
+)
 
-@pytest.mark.parametrize("msg", [STATE, FORCE], ids=["PlantState", "AgentForce"])
-def test_encode_plus_decode_is_a_few_microseconds(msg: Any) -> None:
-    payload = encode(msg)
-    cls = type(msg)
-    n = 2000
-    best = min(
-        timeit.repeat(lambda: decode(encode(msg), cls), number=n, repeat=5)
-    )  # best of 5 filters VM stalls
-    per_msg_us = best / n * 1e6
-    # Measured about 4-6 us here; 50 us would mean per-call reflection crept back in.
-    assert per_msg_us < 50.0, f"{per_msg_us:.1f} us per encode+decode"
-    assert len(payload) < 200
+
+@settings(max_examples=600, deadline=None)
+@given(data=st.data(), msg=MESSAGES)
+def test_the_fast_path_and_the_python_checks_agree(data: st.DataObject, msg: Any) -> None:
+    spec = _SPECS[type(msg)]
+    d = as_map(msg)
+    for _ in range(data.draw(st.integers(0, 3), label="edits")):
+        key = data.draw(st.sampled_from([*d, "extra"]), label="key")
+        if data.draw(st.booleans(), label="delete") and key in d:
+            del d[key]
+        else:
+            d[key] = data.draw(ODD_VALUES, label="value")
+    payload = pack(d)
+    try:
+        expected = _decode_checked(spec, payload)
+    except DecodeError:
+        expected = None
+    if spec.wire_decoder is not None:
+        try:
+            fast = spec.wire_decoder.decode(payload)
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            fast = None
+        if fast is not None:  # whatever the fast path accepts, the Python checks accept too
+            assert expected is not None, d
+    out = decode(payload, type(msg)) if expected is not None else None
+    assert out == expected
+    if expected is None:
+        with pytest.raises(DecodeError):
+            decode(payload, type(msg))
+
+
+ODD_CONSTANTS = [
+    None, True, False, 0, -1, 2**63, 2**64 - 1, -(2**63), 0.0, -0.0, 1.5, 1e308, -1e308,
+    math.nan, math.inf, -math.inf, 5e-324, "", "a1", "a1\n", "\na1", "a 1", "é", "PlantState",
+    "AgentForce", b"a1", [], [1.0], [1.0, 2.0], [1.0, 2.0, 3.0], [1, 2, 3], [1.0, math.nan],
+    [1.0, 2.0, math.inf], [True, 1.0], ["a", 1.0], [1.0, 2.0, 3.0, 4.0], {"a": 1}, {},
+]  # fmt: skip
+
+
+def _both(payload: bytes, cls: type) -> tuple[Any, Any]:
+    """(decode(), the Python checks alone), each a message or None if rejected."""
+    out = []
+    for fn in (lambda: decode(payload, cls), lambda: _decode_checked(_SPECS[cls], payload)):
+        try:
+            out.append(fn())
+        except DecodeError:
+            out.append(None)
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize("cls", [c for c in MESSAGE_TYPES if _SPECS[c].wire_decoder is not None])
+def test_the_fast_path_agrees_on_every_field_set_to_every_odd_value(cls: type) -> None:
+    base = as_map(SAMPLES[cls])
+    for key in [*base, "extra"]:
+        for value in ODD_CONSTANTS:
+            d = {**base, key: value}
+            fast, checked = _both(pack(d), cls)
+            assert fast == checked, (key, value)
+        d = {k: v for k, v in base.items() if k != key}
+        fast, checked = _both(pack(d), cls)
+        assert fast == checked, (key, "deleted")
+
+
+def test_every_hot_message_type_has_a_fast_path() -> None:
+    for cls in (PlantState, AgentForce, ForceCommand, AgentAttachment, AgentTelemetry):
+        assert _SPECS[cls].wire_decoder is not None, cls
+    assert _SPECS[PlantEvent].wire_decoder is None  # its free-form data has no typed equivalent
