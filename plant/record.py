@@ -52,6 +52,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
 
+import msgspec
 import numpy as np
 from mcap.records import Channel, Footer, Message
 from mcap.stream_reader import StreamReader
@@ -200,6 +201,22 @@ def _to_json_value(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+def _json_bytes(msg: dict) -> bytes:
+    """msg as compact JSON, exactly as json.dumps writes it (NaN and Infinity included).
+
+    msgspec writes it 5-8x faster but turns a non-finite float into null; so whenever its
+    output has a null (a None, a non-finite float, or the word in a string) json.dumps writes
+    the message instead, and a record never says null for NaN.
+    """
+    data = _JSON_ENCODER.encode(msg)
+    if b"null" in data:
+        data = json.dumps(msg, separators=(",", ":"), default=_to_json_value).encode()
+    return data
+
+
+_JSON_ENCODER = msgspec.json.Encoder(enc_hook=_to_json_value)
+
+
 def _sim_ns(t: float) -> int:
     return round(float(t) * 1e9)
 
@@ -327,7 +344,7 @@ class RunRecorder:
 
     def _write(self, topic: str, msg: dict, log_ns: int) -> None:
         self._check_open()
-        data = json.dumps(msg, separators=(",", ":"), default=_to_json_value).encode()
+        data = _json_bytes(msg)
         last = self._last_log_ns[topic]
         if log_ns < last:
             if self.clamped_count == 0:

@@ -25,6 +25,7 @@ from plant.record import (
     TOPICS,
     RunRecord,
     RunRecorder,
+    _json_bytes,
     read_record,
     resolve_record_path,
 )
@@ -524,3 +525,24 @@ def test_resolve_record_path(tmp_path: Path) -> None:
     os.utime(tmp_path / "run.mcap", (0, 0))
     assert resolve_record_path(tmp_path) == tmp_path / "run.mcap"  # run.mcap wins
     assert resolve_record_path(str(tmp_path)) == tmp_path / "run.mcap"
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        {"seq": 3, "t": 0.03, "pose": [0.1, -2.5e-7, 3.0], "n": 10**18, "ok": True},
+        {"t": 1.0, "f": (float("nan"), 1.0)},  # NaN: json.dumps writes NaN, never null
+        {"t": 1.0, "e": [float("inf"), -float("inf")]},
+        {"settling_time": None, "converged": False},
+        {"detail": "null pointer", "data": {"x": "null"}},
+        {"y": np.array([1.0, 2.0]), "k": np.float64(0.5), "i": np.int64(7)},
+        {"unicode": "é ✓", "empty": {}, "list": []},
+    ],
+)
+def test_json_bytes_read_back_as_what_json_dumps_writes(msg: dict) -> None:
+    expected = json.dumps(msg, separators=(",", ":"), default=lambda o: o.tolist()).encode()
+    got = _json_bytes(msg)
+    if b"NaN" in expected or b"Infinity" in expected:
+        assert got == expected  # never null for a non-finite float
+    else:
+        assert json.loads(got) == json.loads(expected)
