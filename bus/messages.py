@@ -20,12 +20,12 @@ short tuple, with no dataclass reflection.
 
 Fast path. For the message types whose fields all have a typed equivalent (every type but
 PlantEvent), ``decode`` first hands the payload to a msgspec decoder built from the same field
-kinds (one C call that parses and checks types, shapes, finiteness, version and type tag; about
-0.5 us against 3.8 us for the Python checks on a PlantState, on a 2-core VM). It only ever
+kinds (one C call that parses and checks types, shapes, finiteness, version and type name;
+about 0.5 us against 3.8 us for the Python checks on a PlantState, on a 2-core VM). It only ever
 accepts: whatever it rejects goes through the Python checks, which decide and name the reason,
-so the reasons and the leniencies above are those of the Python path, and
-tests/test_bus_messages.py checks on generated payloads that both paths accept exactly the same
-messages with the same values.
+so the reasons and the leniencies above are those of the Python path. tests/test_bus_messages.py
+checks on tampered payloads that ``decode`` returns exactly what the Python checks alone return
+(the same message, or a rejection) and that the fast path never accepts what they reject.
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ control, the whole duration (no end on settling). The figure is the plant's own
 processes is reported apart, as `cold_start_s`). Targets on a 2-core machine: >= 20x at N = 4
 and >= 2x at N = 64.
 
+With --agents-per-process K,K,... each N is run once per K with the agents K to a process
+(agent_fw/group.py); the targets are judged for K = 1 only.
+
 With --floor, each N is also measured without Eciton on top: a bare barrier over the same bus
 (`bus.Bus`, the plant's router session, the same keys and messages) with N echo processes that
 answer each state with a constant force, and no physics, firmware, record or launcher monitor.
@@ -97,8 +100,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=scenario_args.count_list,
         default=[1],
         metavar="K,K,...",
-        help="also measure with the agents K to a process (agent_fw/group.py); the targets are "
-        "for one process per agent (1)",
+        help="measure each N with the agents K to a process, for each K given (agent_fw/group.py;"
+        " 1: one process per agent, the case the targets are for) (1)",
     )
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
