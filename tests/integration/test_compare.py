@@ -23,9 +23,9 @@ def test_compare_runs_both_controllers_and_measures_the_cost_of_communication(tm
     for row in rows:
         n = row["N"]
         # Per tick: the state and N forces; centralized adds N commands (+ boot-time reports).
-        assert row["dec_msgs_per_tick"] == pytest.approx(n + 1, abs=0.5)
-        assert row["cen_msgs_per_tick"] == pytest.approx(2 * n + 1, abs=0.5)
-        assert row["cen_bytes_per_tick"] > row["dec_bytes_per_tick"]
+        assert row["dec_msgs_per_tick"] == pytest.approx(n + 1, abs=0.5), row
+        assert row["cen_msgs_per_tick"] == pytest.approx(2 * n + 1, abs=0.5), row
+        assert row["cen_bytes_per_tick"] > row["dec_bytes_per_tick"], row
         # Over the bus in lockstep, each controller matches the reference simulator.
         r = rim_points(formation(n, "random", 0), 0.2)
         for key, controller in (("dec", "decentralized"), ("cen", "centralized")):
@@ -35,7 +35,7 @@ def test_compare_runs_both_controllers_and_measures_the_cost_of_communication(tm
                 method="rk4",
                 physics_dt=0.01,
             )
-            assert row[f"{key}_settling_time"] == pytest.approx(ref.settling_time, abs=0.011)
+            assert row[f"{key}_settling_time"] == pytest.approx(ref.settling_time, abs=0.011), row
         assert np.isfinite(row["rms_distance"]) and row["rms_distance"] > 0
         assert row["coordinator_compute_us"] > 0 and row["agent_compute_us"] > 0
 
