@@ -405,6 +405,7 @@ def bench_one(
     progress: bool = False,
     log: Callable[[str], None] = lambda _msg: None,
     per_process: int = 1,
+    echo_agents: bool = False,
 ) -> dict[str, Any]:
     """One swarm run of n agents for `seconds` of sim time, with its floors; returns a flat dict.
 
@@ -430,6 +431,7 @@ def bench_one(
         duration=seconds,
         end_on_settle=False,
         agents_per_process=per_process,
+        agent_program="deploy.echo_agent" if echo_agents else "agent_fw",
     )
     probe_file = spec.run_dir / "floor-probe.json"
     log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
@@ -477,6 +479,7 @@ def bench_one(
     return {
         "n": n,
         "agents_per_process": per_process,
+        "echo_agents": echo_agents,
         "run": spec.run,
         "seconds": seconds,
         "gains": gains,
@@ -730,6 +733,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run the agents K to a process (agent_fw/group.py); the targets are judged for "
         "K = 1 only, one process per agent (1)",
     )
+    p.add_argument(
+        "--echo-agents",
+        action="store_true",
+        help="agents that only answer the newest state with a zero force on their own 100 Hz "
+        "loop (deploy/echo_agent.py): the floor one process per agent leaves on this machine; "
+        "targets are not judged",
+    )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress on stderr")
@@ -737,6 +747,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.echo_agents and args.agents_per_process != 1:
+        print("eciton bench runtime: error: --echo-agents runs one agent per process",
+              file=sys.stderr)  # fmt: skip
+        return 2
     stamp = time.strftime("%Y%m%d-%H%M%S")
 
     def log(msg: str) -> None:
@@ -756,6 +770,7 @@ def run(args: argparse.Namespace) -> int:
                 progress=not args.no_progress,
                 log=log,
                 per_process=args.agents_per_process,
+                echo_agents=args.echo_agents,
             )
         except (RuntimeError, TimeoutError, OSError) as exc:
             log(f"N={n}: run failed: {exc}")
@@ -769,8 +784,12 @@ def run(args: argparse.Namespace) -> int:
         results.append(r)
     per = args.agents_per_process
     targets = evaluate_targets(results)
+    why = None
     if per != 1:  # the issue's targets are for one process per agent
         why = f"not judged: {per} agents per process (the targets are for one each)"
+    if args.echo_agents:
+        why = "not judged: echo agents, not the firmware"
+    if why:
         targets = [{**t, "value": None, "status": "n/a", "why": why} for t in targets]
     failed = any(r.get("error") for r in results)
     if args.json:
@@ -783,6 +802,7 @@ def run(args: argparse.Namespace) -> int:
             f"eciton bench runtime: {RATE:g} Hz, real time, {args.seconds:g} s of sim per run, "
             f"{os.cpu_count()} CPUs, gains {args.gains}"
             + (f", {per} agents per process" if per != 1 else ", one process per agent")
+            + (", echo agents (deploy/echo_agent.py)" if args.echo_agents else "")
             + (" (K_p, K_d = 10, 5 times 4/N)" if args.gains == "scaled" else " (K_p=10, K_d=5)")
         )
         print(format_table(results, targets, header))

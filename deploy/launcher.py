@@ -104,11 +104,16 @@ class RunSpec:
     extra_plant_args: tuple[str, ...] = field(default=())
     agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
     agents_per_process: int = 1  # >1: the starting agents share processes (agent_fw/group.py)
+    # The module an agent process runs (python -m); benches swap in deploy.echo_agent, which the
+    # agent host cannot fork (it runs agent_fw only), so those are spawned.
+    agent_program: str = "agent_fw"
 
     def __post_init__(self) -> None:
         k = self.agents_per_process
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
+        if k > 1 and self.agent_program != "agent_fw":
+            raise ValueError(f"{self.agent_program} runs one agent per process")
 
     @property
     def run_dir(self) -> Path:
@@ -448,7 +453,11 @@ class Launcher:
 
     @property
     def uses_agent_host(self) -> bool:
-        return self.spec.agent_host and os.environ.get(AGENT_HOST_ENV, "1") != "0"
+        return (
+            self.spec.agent_host
+            and self.spec.agent_program == "agent_fw"
+            and os.environ.get(AGENT_HOST_ENV, "1") != "0"
+        )
 
     def _plant_log_tail(self) -> str:
         assert self.plant is not None
@@ -497,7 +506,7 @@ class Launcher:
     def agent_command(self, agents: AgentSpec | list[AgentSpec]) -> list[str]:
         """The command line of one agent process (of a group of agents with a list of them)."""
         s = self.spec
-        cmd = [self.python, "-m", "agent_fw"]
+        cmd = [self.python, "-m", s.agent_program]
         if isinstance(agents, AgentSpec):
             cmd += [
                 "--id", agents.agent_id,

@@ -42,3 +42,13 @@ def test_a_crowded_real_time_run_suggests_sharing_processes() -> None:
     assert run_cmd.crowding_note(replace(crowded, agents_per_process=8), cpus=2) is None
     fits = run_cmd.spec_from_args(parse("--agents", "32"))
     assert run_cmd.crowding_note(fits, cpus=2) is None
+
+
+def test_run_spec_checks_agents_per_process() -> None:
+    spec = run_cmd.spec_from_args(parse("--agents", "4"))
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(ValueError, match="agents_per_process"):
+            replace(spec, agents_per_process=bad)
+    with pytest.raises(ValueError, match="one agent per process"):
+        replace(spec, agents_per_process=2, agent_program="deploy.echo_agent")
+    assert replace(spec, agent_program="deploy.echo_agent").agents_per_process == 1

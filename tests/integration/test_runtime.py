@@ -224,3 +224,25 @@ def test_agent_joined_by_hand_leaves_cleanly_on_ctrl_c(make_spec, launch, tmp_pa
     assert events_of(record, "join", "hand") and events_of(record, "leave", "hand")
     assert "hand" in summary["agents_seen"]
     assert not pid_alive(agent.pid)
+
+
+def test_echo_agents_for_the_benchmark_floor_answer_every_tick(make_spec, launch):
+    """deploy/echo_agent.py, the least an agent process can do: spawned, answers on its own
+    clock with a zero force tagged with the newest state's seq, and leaves on the end event."""
+    spec = make_spec(
+        (0.0, 120.0, 240.0),
+        prefix="echo",
+        agent_program="deploy.echo_agent",
+        end_on_settle=False,
+        duration=1.5,
+    )
+    launcher = launch(spec)
+    assert not launcher.uses_agent_host  # the agent host forks agent_fw only
+    summary = launcher.wait(timeout=120)
+    assert sorted(summary["agents_seen"]) == ["a0", "a1", "a2"]
+    assert summary["fresh_tick_share"] is not None and summary["fresh_tick_share"] > 0.5, summary
+    record = read_record(summary["record"])
+    assert {f["agent_id"] for f in record.forces} == {"a0", "a1", "a2"}
+    assert all(f["f"] == [0.0, 0.0] for f in record.forces)
+    launcher.close()
+    assert all(p.returncode == 0 for p in launcher.agent_processes()), launcher.agent_processes()

@@ -1,0 +1,83 @@
+"""An echo agent for benchmarks: the least an agent process can do on the same bus.
+
+`python -m deploy.echo_agent` takes the agent's command line (agent_fw.main's options; it uses
+--run, --id, --r / --angle, --rate, --connect, --lease-ms and ignores the rest) and, on its own
+fixed-rate loop like the firmware's, answers the newest plant state with a zero force tagged
+with that state's seq. No calibration, firmware, watchdog, arrival stamp or telemetry: what an
+`eciton bench runtime --echo-agents` run measures is the floor that one process per agent, the
+bus and this machine's scheduler leave to any agent, beside the bare loop's own floor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+from agent_fw.clock import FixedRateLoop
+from agent_fw.main import add_arguments, connect_endpoints
+from bus.keys import RunKeys, validate_agent_id
+from bus.messages import AgentForce, PlantEvent, PlantState
+from bus.session import Bus, BusConfig
+
+
+def run(args: argparse.Namespace) -> int:
+    keys = RunKeys(args.run)
+    agent_id = validate_agent_id(args.agent_id or "echo")
+    if args.r is not None:
+        r_i = (float(args.r[0]), float(args.r[1]))
+    else:
+        a = np.deg2rad(args.angle)
+        r_i = (args.radius * float(np.cos(a)), args.radius * float(np.sin(a)))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    config = BusConfig(
+        mode="client",
+        connect=connect_endpoints(args),
+        lease_ms=args.lease_ms,
+        connect_timeout_ms=int(args.connect_timeout * 1000),
+        runtime_threads=1,
+    )
+
+    def on_event(_key: str, msg: PlantEvent) -> None:
+        if msg.kind == "end":
+            stop.set()
+
+    with Bus(config) as bus:
+        force_pub = bus.publisher(keys.force(agent_id))
+        state_in = bus.latest(keys.state, PlantState)
+        bus.subscribe(keys.events, PlantEvent, on_event)
+        bus.declare_token(keys.alive(agent_id))
+        newest: list[PlantState] = []
+        parent = os.getppid()
+
+        def tick(_now: float) -> None:
+            if args.exit_with_parent and os.getppid() != parent:
+                stop.set()  # the launcher is gone
+            msg = state_in.take()
+            if msg is not None:
+                newest[:] = [msg]
+            if newest:
+                force_pub.put(
+                    AgentForce(agent_id, newest[0].seq, (0.0, 0.0), r_i, time.monotonic())
+                )
+
+        FixedRateLoop(args.rate).run(tick, stop)
+        bus.close(timeout=2.0)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m deploy.echo_agent", description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
