@@ -15,8 +15,8 @@ from deploy import scenario_args
 from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
 
 # Real time, one process per agent: beyond this many per CPU the machine is mostly waking
-# processes (`eciton bench runtime` on 2 CPUs: 67% busy at 32 agents, 94% and 36% fresh ticks
-# at 64), so `eciton run` suggests --agents-per-process.
+# processes (`eciton bench runtime` on 2 CPUs: 65-67% busy at 32 agents; at 64, 94-95% busy and
+# 22-46% fresh ticks), so `eciton run` suggests --agents-per-process.
 PROCESSES_PER_CPU = 16
 
 
