@@ -72,33 +72,51 @@ class CentralizedLaw:
 
 
 class CoordinatorProcess:
+    """The coordinator's process: the agents' attachments and presence in, commands out.
+
+    Attachments and liveliness changes are not handled by callbacks of their own but drained,
+    in arrival order, when a state comes in: Zenoh keeps one link's messages in order but runs
+    each subscriber's callback on its own thread, and an agent's attachment and token reach the
+    plant (which then publishes tick 0 with that agent counted in) before that tick's state
+    reaches us. Drained first, they are always in the J+ that answers the state; as callbacks
+    they could lose the race to it, and the agent would get no command for the tick (a barrier
+    timeout in lockstep).
+    """
+
     def __init__(self, run: str, bus_config: BusConfig, gains: Gains) -> None:
         self.keys = RunKeys(run)
         self.bus_config = bus_config
         self.law = CentralizedLaw(gains)
-        self.lock = threading.Lock()
         self.stop = threading.Event()
         self.compute_s: list[float] = []
         self.commands = 0
 
-    def _on_attachment(self, _key: str, msg: AgentAttachment) -> None:
-        with self.lock:
-            if self.law.set_attachment(msg.agent_id, msg.r_hat):
-                self.law.rebuild()
-
-    def _on_alive(self, key: str, alive: bool) -> None:
-        try:
-            agent_id = self.keys.agent_id_from_key(key)
-        except ValueError:
-            return
-        with self.lock:
+    def _update_agents(self) -> None:
+        """Apply the attachments and liveliness changes that arrived since the last state."""
+        changed = False
+        # Attachments first: an agent publishes its attachment before it declares its token, so
+        # any liveliness change drained with it is newer (a withdrawal then wins).
+        for _key, msg in self.attachments_in.drain():
+            # An attachment also makes its agent present: the token's news may come after the
+            # state that counts the agent in.
+            changed = self.law.set_attachment(msg.agent_id, msg.r_hat) or changed
+            if msg.agent_id not in self.law.present:
+                self.law.set_present(msg.agent_id, True)
+                changed = True
+        for key, alive in self.alive_in.drain():
+            try:
+                agent_id = self.keys.agent_id_from_key(key)
+            except ValueError:
+                continue
             self.law.set_present(agent_id, alive)
+            changed = True
+        if changed:
             self.law.rebuild()
 
     def _on_state(self, _key: str, msg: PlantState) -> None:
+        self._update_agents()
         started = time.perf_counter()
-        with self.lock:
-            forces = self.law.forces(msg.e, msg.e_dot)
+        forces = self.law.forces(msg.e, msg.e_dot)
         self.compute_s.append(time.perf_counter() - started)
         for agent_id, f in forces.items():
             self.bus.put(
@@ -114,8 +132,8 @@ class CoordinatorProcess:
     def run(self) -> dict:
         with Bus(self.bus_config) as bus:
             self.bus = bus
-            bus.subscribe(self.keys.all_attachments, AgentAttachment, self._on_attachment)
-            bus.watch_liveliness(self.keys.all_alive, self._on_alive)
+            self.attachments_in = bus.inbox(self.keys.all_attachments, AgentAttachment)
+            self.alive_in = bus.liveliness_inbox(self.keys.all_alive)
             bus.subscribe(self.keys.events, PlantEvent, self._on_event)
             bus.subscribe(self.keys.state, PlantState, self._on_state)
             bus.declare_token(self.keys.coordinator_alive)

@@ -449,6 +449,77 @@ class Latest(Generic[M]):
         return msg
 
 
+class Inbox(Generic[M]):
+    """Every valid ``msg_type`` message on a key expression since the last ``drain()``, in order.
+
+    Backed by a Zenoh ring channel (no Python code runs on Zenoh's side, no thread is woken;
+    beyond ``capacity`` undrained samples the oldest are dropped, never the network thread
+    blocked). For state that must be up to date when another message is handled: Zenoh
+    delivers one link's messages in order, so what arrived on the link before the message in
+    hand is in the inbox, whichever thread runs that message's callback. Made by
+    ``Bus.inbox``; drain it from one thread. Rejections are counted as ``Bus.subscribe`` does.
+    """
+
+    def __init__(self, bus: Bus, msg_type: type[M]) -> None:
+        self._bus = bus
+        self._msg_type = msg_type
+        self._check_id = "agent_id" in msg_type.__dataclass_fields__
+        self._zsub: zenoh.Subscriber[Any] | None = None
+
+    def drain(self) -> list[tuple[str, M]]:
+        """(key, message) for every valid sample that arrived since the last drain."""
+        assert self._zsub is not None
+        out: list[tuple[str, M]] = []
+        while True:
+            try:
+                sample = self._zsub.try_recv()
+            except zenoh.ZError:
+                if self._bus._closing:
+                    return out
+                raise
+            if sample is None:
+                return out
+            if sample.kind != zenoh.SampleKind.PUT:
+                continue
+            key = str(sample.key_expr)
+            try:
+                msg = decode(sample.payload.to_bytes(), self._msg_type)
+            except DecodeError as exc:
+                self._bus._reject(exc.reason, key, exc.detail)
+                continue
+            key_id = agent_id_in_key(key) if self._check_id else None
+            if key_id is not None and key_id != msg.agent_id:
+                self._bus._reject(
+                    KEY_MISMATCH, key, f"agent_id {msg.agent_id!r} on {key_id!r}'s key"
+                )
+                continue
+            out.append((key, msg))
+
+
+class LivelinessInbox:
+    """Liveliness changes on a key expression since the last ``drain()``, in order, as
+    (key, alive). Like ``Inbox`` (a ring channel polled by its owner); made by
+    ``Bus.liveliness_inbox``."""
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+        self._zsub: zenoh.Subscriber[Any] | None = None
+
+    def drain(self) -> list[tuple[str, bool]]:
+        assert self._zsub is not None
+        out: list[tuple[str, bool]] = []
+        while True:
+            try:
+                sample = self._zsub.try_recv()
+            except zenoh.ZError:
+                if self._bus._closing:
+                    return out
+                raise
+            if sample is None:
+                return out
+            out.append((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+
 class Bus:
     """One Zenoh session and everything declared on it. Use as a context manager.
 
@@ -617,6 +688,40 @@ class Bus:
         self._track(sub)
         latest._zsub = sub
         return latest
+
+    def inbox(self, key_expr: str, msg_type: type[M], *, capacity: int = 1024) -> Inbox[M]:
+        """Every valid ``msg_type`` published on ``key_expr``, polled in order with ``.drain()``.
+
+        See ``Inbox``: up to ``capacity`` undrained samples are kept (the oldest dropped first).
+        """
+        if msg_type not in MESSAGE_TYPES:
+            raise TypeError(f"not an Eciton message type: {msg_type!r}")
+        self._check_open()
+        inbox = Inbox(self, msg_type)
+        try:
+            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+        inbox._zsub = sub
+        return inbox
+
+    def liveliness_inbox(
+        self, key_expr: str, *, history: bool = True, capacity: int = 1024
+    ) -> LivelinessInbox:
+        """Liveliness changes on ``key_expr`` polled in order with ``.drain()`` (see
+        ``watch_liveliness`` for ``history``, ``Inbox`` for ``capacity``)."""
+        self._check_open()
+        inbox = LivelinessInbox(self)
+        try:
+            sub = self._session.liveliness().declare_subscriber(
+                key_expr, zenoh.handlers.RingChannel(capacity), history=history
+            )
+        except zenoh.ZError as exc:
+            raise self._error(f"liveliness subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+        inbox._zsub = sub
+        return inbox
 
     def count_traffic(self, key_expr: str) -> TrafficCounter:
         """Count messages and payload bytes published on ``key_expr`` (no decoding).

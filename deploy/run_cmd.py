@@ -57,6 +57,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the plant waits for every agent each tick, deterministic",
     )
     p.add_argument(
+        "--controller",
+        choices=("decentralized", "centralized"),
+        default="decentralized",
+        help="decentralized (default): each agent's own K_i phi(e), no communication; "
+        "centralized: the paper's benchmark, a coordinator process computes J+ phi(e) from every "
+        "agent's reported attachment and commands each agent's force",
+    )
+    p.add_argument(
         "--duration",
         type=scenario_args.positive_float,
         default=30.0,
@@ -164,6 +172,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         out_dir=Path(args.out),
         rate=args.rate,
         clock=args.clock,
+        controller=args.controller,
         rate_limit=args.rate_limit,
         **scenario_args.run_spec_fields(args),
         duration=args.duration,
@@ -246,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"run {spec.run}: {len(spec.agents)} agents"
             + (f", {per} per process" if per > 1 else "")
-            + f" at {spec.rate:g} Hz ({spec.clock}); "
+            + f" at {spec.rate:g} Hz ({spec.clock}, {spec.controller}); "
             f"join it with: eciton agent --run {spec.run} --angle DEG --runs-dir {args.out}",
             file=sys.stderr,
         )

@@ -52,3 +52,11 @@ def test_run_spec_checks_agents_per_process() -> None:
     with pytest.raises(ValueError, match="one agent per process"):
         replace(spec, agents_per_process=2, agent_program="deploy.echo_agent")
     assert replace(spec, agent_program="deploy.echo_agent").agents_per_process == 1
+
+
+def test_controller_reaches_the_run_spec(capsys: pytest.CaptureFixture[str]) -> None:
+    assert run_cmd.spec_from_args(parse()).controller == "decentralized"
+    assert run_cmd.spec_from_args(parse("--controller", "centralized")).controller == "centralized"
+    with pytest.raises(SystemExit):
+        parse("--controller", "telepathic")
+    assert "invalid choice" in capsys.readouterr().err

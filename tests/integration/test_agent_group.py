@@ -148,3 +148,18 @@ def test_a_group_joined_by_hand_leaves_cleanly_on_ctrl_c(make_spec, launch):
         kinds = {e["kind"] for e in record.events if e["agent_id"] == agent_id}
         assert {"join", "leave"} <= kinds, record.events
     assert not pid_alive(group.pid)
+
+
+def test_centralized_lockstep_with_groups_never_misses_a_tick(make_spec, launch):
+    """The coordinator drains attachments before answering a state: every agent of a group
+    that went live together is commanded on tick 0 (as callbacks, a group's last agent lost
+    that race in 2 of 8 runs), and the run is the one-process-per-agent run bit for bit."""
+    angles = tuple(np.arange(8) * 45.0 + 10.0)
+    spec = make_spec(angles, prefix="grp-cen", clock="lockstep", controller="centralized")
+    alone = launch(spec).wait(timeout=WAIT)
+    grouped = launch(
+        replace(spec, run=spec.run.replace("grp-cen", "grp-cen4"), agents_per_process=4)
+    ).wait(timeout=WAIT)
+    for s in (alone, grouped):
+        assert s["converged"] and s["barrier_timeouts"] == 0 and s["late_answers"] == 0, s
+    assert read_record(alone["record"]).states == read_record(grouped["record"]).states

@@ -557,3 +557,58 @@ def test_listening_on_a_taken_port_is_a_bus_error() -> None:
 def test_client_with_nothing_to_connect_to_is_a_bus_error() -> None:
     with pytest.raises(BusError, match="cannot open"):
         Bus(BusConfig(mode="client", connect=(loopback_endpoint(free_loopback_port()),)))
+
+
+# --------------------------------------------------------------------------------------------
+# Inboxes: polled, in arrival order
+# --------------------------------------------------------------------------------------------
+
+
+def test_an_inbox_holds_what_arrived_on_the_link_before_the_message_in_hand(
+    pair: tuple[Bus, Bus],
+) -> None:
+    """What the coordinator relies on: messages put before a state on one session are in the
+    inbox when that state's callback runs (another subscriber, another thread)."""
+    plant, agent = pair
+    inbox = plant.inbox(K.all_forces, AgentForce)
+    seen: Inbox[tuple[int, list[int]]] = Inbox()
+    drained: list[int] = []
+
+    def on_state(_key: str, s: PlantState) -> None:
+        drained.extend(m.seq for _, m in inbox.drain())
+        seen.put((s.seq, list(drained)))
+
+    plant.subscribe(K.state, PlantState, on_state)
+    force_pub, state_pub = agent.publisher(K.force("a1")), agent.publisher(K.state)
+    assert force_pub.wait_for_subscribers(WAIT) and state_pub.wait_for_subscribers(WAIT)
+    for seq in range(40):
+        force_pub.put(force(seq))
+        if seq == 20:
+            agent.put_raw(K.force("a1"), b"\xc1 not msgpack")
+        state_pub.put(state(seq))
+    assert seen.wait_for(lambda items: len(items) == 40)
+    for seq, so_far in seen.items:
+        assert so_far[: seq + 1] == list(range(seq + 1)), (seq, so_far)  # in order, none late
+    assert drained == list(range(40))
+    assert plant.rejections.snapshot() == {"not_msgpack": 1}
+    with pytest.raises(TypeError):
+        plant.inbox(K.state, dict)  # type: ignore[type-var]
+
+
+def test_a_liveliness_inbox_reports_appearance_and_withdrawal_in_order(
+    pair: tuple[Bus, Bus],
+) -> None:
+    plant, agent = pair
+    inbox = plant.liveliness_inbox(K.all_alive)
+    changes: Inbox[bool] = Inbox()
+    plant.watch_liveliness(K.all_alive, lambda _key, alive: changes.put(alive))
+    agent.declare_token(K.alive("a1"))
+    assert changes.wait_for(lambda items: items == [True])
+    agent.withdraw_token(K.alive("a1"))
+    assert changes.wait_for(lambda items: items == [True, False])
+    got: list[tuple[str, bool]] = []
+    deadline = time.monotonic() + WAIT  # the ring channel has no event to await: poll, bounded
+    while len(got) < 2 and time.monotonic() < deadline:
+        got += inbox.drain()
+        threading.Event().wait(0.01)
+    assert got == [(K.alive("a1"), True), (K.alive("a1"), False)]
