@@ -27,6 +27,10 @@ from bus.session import Bus, BusConfig
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.members is not None:
+        print("python -m deploy.echo_agent: error: one agent per process (no --members)",
+              file=sys.stderr)  # fmt: skip
+        return 2
     keys = RunKeys(args.run)
     agent_id = validate_agent_id(args.agent_id or "echo")
     if args.r is not None:
