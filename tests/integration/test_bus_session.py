@@ -193,15 +193,29 @@ def test_latest_keeps_only_the_newest_and_counts_a_bad_one(
         assert sent <= latest.last_arrival <= time.monotonic()
     else:
         assert latest.last_arrival is None
+    # A second subscriber on the same key says when state 5 is in (no sleep): by then the
+    # Latest has had 1..5 too, and kept only the newest.
+    seen: Inbox[int] = Inbox()
+    agent.subscribe(K.state, PlantState, lambda _key, m: seen.put(m.seq))
+    assert pub.wait_for_subscribers(WAIT)
     for seq in range(1, 6):
         pub.put(state(seq))
-    time.sleep(0.2)
-    assert latest.take() == state(5)  # the older ones were overwritten unread
+    assert seen.wait_for(lambda seqs: 5 in seqs)
+    taken = []
+    deadline = time.monotonic() + WAIT  # the slot may be filled a hair after the callback ran
+    while state(5) not in taken and time.monotonic() < deadline:
+        msg = latest.take()
+        if msg is not None:
+            taken.append(msg)
+        threading.Event().wait(0.001)
+    assert taken[-1] == state(5) and len(taken) <= 2, taken  # the older ones overwritten unread
     assert latest.take() is None  # nothing new since
     pub.put_raw(b"not msgpack \xc1")
-    time.sleep(0.2)
-    assert latest.take() is None
-    assert agent.rejections.total == 1
+    deadline = time.monotonic() + WAIT  # the bad sample is judged when taken: poll, bounded
+    while agent.rejections.total < 2 and time.monotonic() < deadline:
+        assert latest.take() is None
+        threading.Event().wait(0.001)
+    assert agent.rejections.total == 2  # once by the Latest, once by the second subscriber
     with pytest.raises(TypeError):
         agent.latest(K.state, dict)  # type: ignore[type-var]
 
