@@ -470,15 +470,7 @@ class Inbox(Generic[M]):
         """(key, message) for every valid sample that arrived since the last drain."""
         assert self._zsub is not None
         out: list[tuple[str, M]] = []
-        while True:
-            try:
-                sample = self._zsub.try_recv()
-            except zenoh.ZError:
-                if self._bus._closing:
-                    return out
-                raise
-            if sample is None:
-                return out
+        for sample in _pending_samples(self._zsub, self._bus):
             if sample.kind != zenoh.SampleKind.PUT:
                 continue
             key = str(sample.key_expr)
@@ -494,6 +486,7 @@ class Inbox(Generic[M]):
                 )
                 continue
             out.append((key, msg))
+        return out
 
 
 class LivelinessInbox:
@@ -507,17 +500,25 @@ class LivelinessInbox:
 
     def drain(self) -> list[tuple[str, bool]]:
         assert self._zsub is not None
-        out: list[tuple[str, bool]] = []
-        while True:
-            try:
-                sample = self._zsub.try_recv()
-            except zenoh.ZError:
-                if self._bus._closing:
-                    return out
-                raise
-            if sample is None:
+        return [
+            (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            for sample in _pending_samples(self._zsub, self._bus)
+        ]
+
+
+def _pending_samples(zsub: zenoh.Subscriber[Any], bus: Bus) -> list[zenoh.Sample]:
+    """Every sample waiting in a ring-channel subscriber, oldest first (none once closing)."""
+    out: list[zenoh.Sample] = []
+    while True:
+        try:
+            sample = zsub.try_recv()
+        except zenoh.ZError:
+            if bus._closing:
                 return out
-            out.append((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            raise
+        if sample is None:
+            return out
+        out.append(sample)
 
 
 class Bus:
