@@ -365,7 +365,10 @@ class PlantProcess:
                 tick_start = t0 + core.seq * period
             self._process_presence()
             arrivals, live = self._take_arrivals()
-            pending.extend(a for a in arrivals if a[1].agent_id in live)
+            # Also drop what is still pending from an agent that has just left: a force that
+            # arrived in the last physics step of the previous tick waits here, and applied
+            # after the leave it would bring the departed agent back until it went stale.
+            pending = [a for a in [*pending, *arrivals] if a[1].agent_id in live]
             pending.sort(key=lambda arrival: arrival[0])
             for j in range(substeps):
                 step_start = tick_start + j * dt
