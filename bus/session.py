@@ -396,7 +396,6 @@ class Latest(Generic[M]):
         self._bus = bus
         self._msg_type = msg_type
         self._zsub: zenoh.Subscriber[Any] | None = None
-        self._check_id = "agent_id" in msg_type.__dataclass_fields__
         self.stamp_arrival = stamp_arrival
         self.last_arrival: float | None = None
         self._slot_lock = threading.Lock()
@@ -431,22 +430,10 @@ class Latest(Generic[M]):
             if self._bus._closing:
                 return None
             raise
-        if sample is None or sample.kind != zenoh.SampleKind.PUT:
+        if sample is None:
             return None
-        try:
-            msg = decode(sample.payload.to_bytes(), self._msg_type)
-        except DecodeError as exc:
-            self._bus._reject(exc.reason, str(sample.key_expr), exc.detail)
-            return None
-        if self._check_id:
-            key = str(sample.key_expr)
-            key_id = agent_id_in_key(key)
-            if key_id is not None and key_id != msg.agent_id:
-                self._bus._reject(
-                    KEY_MISMATCH, key, f"agent_id {msg.agent_id!r} on {key_id!r}'s key"
-                )
-                return None
-        return msg
+        accepted = self._bus._accept(sample, self._msg_type)
+        return None if accepted is None else accepted[1]
 
 
 class Inbox(Generic[M]):
@@ -463,30 +450,14 @@ class Inbox(Generic[M]):
     def __init__(self, bus: Bus, msg_type: type[M]) -> None:
         self._bus = bus
         self._msg_type = msg_type
-        self._check_id = "agent_id" in msg_type.__dataclass_fields__
         self._zsub: zenoh.Subscriber[Any] | None = None
 
     def drain(self) -> list[tuple[str, M]]:
         """(key, message) for every valid sample that arrived since the last drain."""
         assert self._zsub is not None
-        out: list[tuple[str, M]] = []
-        for sample in _pending_samples(self._zsub, self._bus):
-            if sample.kind != zenoh.SampleKind.PUT:
-                continue
-            key = str(sample.key_expr)
-            try:
-                msg = decode(sample.payload.to_bytes(), self._msg_type)
-            except DecodeError as exc:
-                self._bus._reject(exc.reason, key, exc.detail)
-                continue
-            key_id = agent_id_in_key(key) if self._check_id else None
-            if key_id is not None and key_id != msg.agent_id:
-                self._bus._reject(
-                    KEY_MISMATCH, key, f"agent_id {msg.agent_id!r} on {key_id!r}'s key"
-                )
-                continue
-            out.append((key, msg))
-        return out
+        accept, msg_type = self._bus._accept, self._msg_type
+        samples = _pending_samples(self._zsub, self._bus)
+        return [m for m in (accept(sample, msg_type) for sample in samples) if m is not None]
 
 
 class LivelinessInbox:
@@ -582,6 +553,28 @@ class Bus:
             obj.undeclare()
             raise BusClosedError("the bus was closed during the declaration")
 
+    def _accept(self, sample: zenoh.Sample, msg_type: type[M]) -> tuple[str, M] | None:
+        """(key, message) of a sample that is a valid ``msg_type`` put, else None.
+
+        A bad payload is counted under its DecodeError reason, a message whose ``agent_id`` is
+        not the ``<id>`` of the per-agent key it came on as ``key_mismatch``; a deletion is
+        ignored. The one check behind subscribe, latest and inbox.
+        """
+        if sample.kind != zenoh.SampleKind.PUT:
+            return None
+        key = str(sample.key_expr)
+        try:
+            msg = decode(sample.payload.to_bytes(), msg_type)
+        except DecodeError as exc:
+            self._reject(exc.reason, key, exc.detail)
+            return None
+        agent_id = getattr(msg, "agent_id", None)
+        key_id = None if agent_id is None else agent_id_in_key(key)
+        if key_id is not None and key_id != agent_id:
+            self._reject(KEY_MISMATCH, key, f"agent_id {agent_id!r} on {key_id!r}'s key")
+            return None
+        return key, msg
+
     def _reject(self, reason: str, key: str, detail: str, *, exc_info: bool = False) -> None:
         n = self.rejections.count(reason)
         self._log.warn(
@@ -634,23 +627,13 @@ class Bus:
         if msg_type not in MESSAGE_TYPES:
             raise TypeError(f"not an Eciton message type: {msg_type!r}")
         self._check_open()
-        check_id = "agent_id" in msg_type.__dataclass_fields__
-        reject = self._reject
+        accept, reject = self._accept, self._reject
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
+            accepted = accept(sample, msg_type)
+            if accepted is None:
                 return
-            key = str(sample.key_expr)
-            try:
-                msg = decode(sample.payload.to_bytes(), msg_type)
-            except DecodeError as exc:
-                reject(exc.reason, key, exc.detail)
-                return
-            if check_id:
-                key_id = agent_id_in_key(key)
-                if key_id is not None and key_id != msg.agent_id:
-                    reject(KEY_MISMATCH, key, f"agent_id {msg.agent_id!r} on {key_id!r}'s key")
-                    return
+            key, msg = accepted
             try:
                 on_message(key, msg)
             except BusClosedError:

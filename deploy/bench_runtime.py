@@ -317,7 +317,7 @@ class _Sampler:
         self.seconds = seconds
         self.rate = rate
         self.stop = threading.Event()
-        self.rss: dict[str, dict[str, int]] = {}
+        self.rss: dict[int, dict[str, int]] = {}  # agent process pid -> its RSS
         self.cpu: dict[str, float | None] = {}
         self.plant_rss: dict[str, int] = {}
         self.started = 0.0  # monotonic time of the first state with t > 0
@@ -342,7 +342,7 @@ class _Sampler:
     def _run(self) -> None:
         plant_pid = self.launcher.plant.pid
         # One entry per agent process (agents sharing a process share its pid).
-        pids = {p.pid: p.pid for p in self.launcher.agent_processes()}
+        pids = [p.pid for p in self.launcher.agent_processes()]
         n_agents = len(self.launcher.agents)
         while self._sim_time() <= 0.0:
             if self.stop.wait(SAMPLE_POLL):
@@ -350,14 +350,14 @@ class _Sampler:
         self.started = time.monotonic()
         if not self._wait_until(0.25 * self.seconds):
             return
-        first = _cpu_sample(plant_pid, list(pids.values()), self.bench_pids)
+        first = _cpu_sample(plant_pid, pids, self.bench_pids)
         if not self._wait_until(0.5 * self.seconds):
             return
-        self.rss = {name: rss_kib(pid) for name, pid in pids.items()}
+        self.rss = {pid: rss_kib(pid) for pid in pids}
         self.plant_rss = rss_kib(plant_pid)
         if not self._wait_until(0.75 * self.seconds):
             return
-        last = _cpu_sample(plant_pid, list(pids.values()), self.bench_pids)
+        last = _cpu_sample(plant_pid, pids, self.bench_pids)
         self.cpu = cpu_figures(first, last, self.rate, n_agents)
 
 

@@ -17,11 +17,9 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from agent_fw.clock import FixedRateLoop
-from agent_fw.main import add_arguments, connect_endpoints
-from bus.keys import RunKeys, validate_agent_id
+from agent_fw.main import add_arguments, config_from_args, connect_endpoints
+from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
 from bus.session import Bus, BusConfig
 
@@ -32,12 +30,8 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     keys = RunKeys(args.run)
-    agent_id = validate_agent_id(args.agent_id or "echo")
-    if args.r is not None:
-        r_i = (float(args.r[0]), float(args.r[1]))
-    else:
-        a = np.deg2rad(args.angle)
-        r_i = (args.radius * float(np.cos(a)), args.radius * float(np.sin(a)))
+    agent = config_from_args(args)  # the firmware's reading of --id, --r / --angle, --rate
+    agent_id, r_i = agent.agent_id, agent.r_i
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -72,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
                     AgentForce(agent_id, newest[0].seq, (0.0, 0.0), r_i, time.monotonic())
                 )
 
-        FixedRateLoop(args.rate).run(tick, stop)
+        FixedRateLoop(agent.rate).run(tick, stop)
         bus.close(timeout=2.0)
     return 0
 
