@@ -15,6 +15,11 @@ With --floor, each N is also measured without Eciton on top: a bare barrier over
 answer each state with a constant force, and no physics, firmware, record or launcher monitor.
 That is the transport's ceiling on this machine; the lockstep figure can only sit below it.
 
+With --keep-cpus-awake, each N is also run with one SCHED_IDLE busy loop per CPU
+(deploy/keep_awake.py, `eciton run --keep-cpus-awake`), reported beside the plain figure. On a
+VM that halts idle vCPUs it shows how much of a tick is spent waking them. The targets are
+judged on the plain figure.
+
 Measures and reports; it asserts nothing.
 """
 
@@ -103,6 +108,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="measure each N with the agents K to a process, for each K given (agent_fw/group.py;"
         " 1: one process per agent, the case the targets are for) (1)",
     )
+    p.add_argument(
+        "--keep-cpus-awake",
+        action="store_true",
+        help="also run each N with every CPU kept awake (eciton run --keep-cpus-awake)",
+    )
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
 
@@ -118,6 +128,7 @@ class Result:
     target: float | None  # None: no target for this N, or several agents per process
     floor_real_time_factor: float | None = None  # the bare barrier's, with --floor
     agents_per_process: int = 1
+    awake_real_time_factor: float | None = None  # with every CPU kept awake, --keep-cpus-awake
 
     @property
     def meets_target(self) -> bool | None:
@@ -134,7 +145,12 @@ def _run_name(kind: str, n: int) -> str:
 
 
 def measure(
-    n: int, seconds: float, out_dir: Path, physics_dt: float | None = None, per_process: int = 1
+    n: int,
+    seconds: float,
+    out_dir: Path,
+    physics_dt: float | None = None,
+    per_process: int = 1,
+    keep_cpus_awake: bool = False,
 ) -> Result:
     """One lockstep run of n agents (per_process to a process) for `seconds` of sim time."""
     angles = list(np.arange(n) * 360.0 / n)
@@ -149,6 +165,7 @@ def measure(
         end_on_settle=False,
         extra_plant_args=extra,
         agents_per_process=per_process,
+        keep_cpus_awake=keep_cpus_awake,
     )
     with Launcher(spec) as launcher:
         launcher.start()
@@ -282,11 +299,12 @@ def _fmt(v: float | None, spec: str) -> str:
 
 def print_table(results: list[Result], seconds: float) -> None:
     floor = any(r.floor_real_time_factor is not None for r in results)
+    awake = any(r.awake_real_time_factor is not None for r in results)
     print(f"lockstep real-time factor, {RATE:g} Hz control, {seconds:g} sim s per run, "
           f"{os.cpu_count()} CPUs")  # fmt: skip
     print(f"{'N':>4} {'K':>3} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
           f"{'cold start s':>13}" + (f" {'bare bus RTF':>13}" if floor else "")
-          + f" {'target':>12}")  # fmt: skip
+          + (f" {'RTF awake':>10}" if awake else "") + f" {'target':>12}")  # fmt: skip
     for r in results:
         verdict = "" if r.target is None else (
             f">={r.target:g}x " + ("ok" if r.meets_target else "MISSED")
@@ -296,12 +314,16 @@ def print_table(results: list[Result], seconds: float) -> None:
             f"{_fmt(r.ticks_per_s, '9.0f')} "
             f"{r.wall_time:8.2f} {r.barrier_timeouts:9d} {_fmt(r.cold_start_s, '13.2f')}"
             + (f" {_fmt(r.floor_real_time_factor, '13.2f')}" if floor else "")
+            + (f" {_fmt(r.awake_real_time_factor, '10.2f')}" if awake else "")
             + f" {verdict:>12}"
         )
     print("K: agents per process (the targets are for K = 1, one process per agent)")
     if floor:
         print("bare bus RTF: the same barrier over bus.Bus with echo processes and no physics, "
               "firmware, record or launcher monitor (the transport's ceiling here)")  # fmt: skip
+    if awake:
+        print("RTF awake: the same run with every CPU kept awake by a SCHED_IDLE busy loop "
+              "(--keep-cpus-awake); targets are judged on RTF")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -320,6 +342,11 @@ def run(args: argparse.Namespace) -> int:
                     print(f"N = {n}, K = {k} ...", file=sys.stderr, flush=True)
                 try:
                     result = measure(n, args.seconds, out, args.physics_dt, per_process=k)
+                    if args.keep_cpus_awake:
+                        awake = measure(
+                            n, args.seconds, out, args.physics_dt, k, keep_cpus_awake=True
+                        ).real_time_factor
+                        result = Result(**{**result.__dict__, "awake_real_time_factor": awake})
                     if args.floor and i == 0:
                         floor = measure_floor(n, ticks) / RATE
                         result = Result(**{**result.__dict__, "floor_real_time_factor": floor})

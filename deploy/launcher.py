@@ -107,6 +107,9 @@ class RunSpec:
     # The module an agent process runs (python -m); benches swap in deploy.echo_agent, which the
     # agent host cannot fork (it runs agent_fw only), so those are spawned.
     agent_program: str = "agent_fw"
+    # One SCHED_IDLE busy loop per CPU while the run lasts (deploy/keep_awake.py): faster small
+    # lockstep runs on VMs that halt idle vCPUs, at the cost of every idle CPU cycle.
+    keep_cpus_awake: bool = False
 
     def __post_init__(self) -> None:
         k = self.agents_per_process
@@ -434,6 +437,11 @@ class Launcher:
         )
         self.launched_at = time.monotonic()
         self.start_plant()
+        if spec.keep_cpus_awake:
+            for cpu in sorted(os.sched_getaffinity(0)):
+                self.start_helper(
+                    f"keep-awake-cpu{cpu}", [self.python, "-m", "deploy.keep_awake", str(cpu)]
+                )
         if self.uses_agent_host:
             self.start_agent_host()  # its imports overlap the plant's start
         try:

@@ -113,6 +113,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the agent's whole process; see agent_fw/group.py",
     )
     p.add_argument(
+        "--keep-cpus-awake",
+        action="store_true",
+        help="keep every CPU busy at the lowest priority while the run lasts, so that no "
+        "message waits for an idle CPU to wake (virtual machines without guest halt polling). "
+        "Lockstep with a few agents runs up to ~2x faster; with more agent processes than "
+        "CPUs can serve it is slower. Burns all idle CPU; see deploy/keep_awake.py",
+    )
+    p.add_argument(
         "--run-name",
         default=None,
         metavar="NAME",
@@ -181,6 +189,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         joins=tuple(joins),
         extra_plant_args=physics_args,
         agents_per_process=args.agents_per_process,
+        keep_cpus_awake=args.keep_cpus_awake,
     )
 
 

@@ -60,3 +60,8 @@ def test_controller_reaches_the_run_spec(capsys: pytest.CaptureFixture[str]) -> 
     with pytest.raises(SystemExit):
         parse("--controller", "telepathic")
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_keep_cpus_awake_is_opt_in_and_reaches_the_run_spec() -> None:
+    assert run_cmd.spec_from_args(parse()).keep_cpus_awake is False
+    assert run_cmd.spec_from_args(parse("--keep-cpus-awake")).keep_cpus_awake is True

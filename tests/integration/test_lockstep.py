@@ -14,6 +14,7 @@ left); every wait is bounded.
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 from collections.abc import Callable
@@ -139,9 +140,19 @@ def run_once(launch: Callable[..., Launcher], spec) -> tuple[dict[str, Any], Run
 
 
 def test_two_lockstep_runs_give_identical_records(make_spec, launch):
+    """Also when the second run keeps the CPUs awake (deploy/keep_awake.py): only time changes."""
     spec = lockstep_spec(make_spec, "det-a", noise=NOISE, seed=SEED, f_max=F_MAX)
     first, rec_a = run_once(launch, spec)
-    second, rec_b = run_once(launch, replace(spec, run=spec.run.replace("det-a", "det-b")))
+    awake = replace(spec, run=spec.run.replace("det-a", "det-b"), keep_cpus_awake=True)
+    launcher = launch(awake)
+    second = launcher.wait(timeout=WAIT)
+    rec_b = read_record(second["record"])
+    assert rec_b.complete
+    spinners = {name: p.pid for name, p in launcher.helpers.items()}
+    assert set(spinners) == {f"keep-awake-cpu{c}" for c in os.sched_getaffinity(0)}
+    for name, pid in spinners.items():
+        assert launcher.helpers[name].poll() is None, f"{name} is not running"
+        assert os.sched_getscheduler(pid) == os.SCHED_IDLE, name
     for s in (first, second):
         assert s["converged"] and s["barrier_timeouts"] == 0 and s["late_answers"] == 0, s
     assert rec_a.states == rec_b.states  # the /state channel, bit for bit

@@ -1,0 +1,72 @@
+"""deploy/keep_awake.py: a SCHED_IDLE busy loop on one CPU that ends when its parent does."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from deploy import keep_awake
+
+WAIT = 10.0  # [s] bound on every wait below
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _wait_until(condition, what: str) -> None:
+    """Poll a process property that no event announces, within WAIT seconds."""
+    deadline = time.monotonic() + WAIT
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {WAIT:g} s waiting until {what}")
+        time.sleep(0.01)
+
+
+PARENT = (
+    "import subprocess, sys\n"
+    "p = subprocess.Popen([sys.executable, '-m', 'deploy.keep_awake', sys.argv[1]])\n"
+    "print(p.pid, flush=True)\n"
+    "sys.stdin.readline()\n"  # exit (without stopping the spinner) when the test says so
+)
+
+
+def test_spinner_idles_on_its_cpu_and_exits_when_its_parent_is_gone():
+    cpu = max(os.sched_getaffinity(0))
+    parent = subprocess.Popen(
+        [sys.executable, "-c", PARENT, str(cpu)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    spinner = None
+    try:
+        spinner = int(parent.stdout.readline())
+        _wait_until(lambda: os.sched_getscheduler(spinner) == os.SCHED_IDLE, "it is SCHED_IDLE")
+        assert os.sched_getaffinity(spinner) == {cpu}
+        assert _alive(spinner)
+        parent.stdin.close()  # the parent exits and leaves the spinner behind
+        parent.wait(timeout=WAIT)
+        _wait_until(lambda: not _alive(spinner), "the orphaned spinner has exited")
+    finally:
+        if spinner is not None and _alive(spinner):
+            os.kill(spinner, 9)
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(timeout=WAIT)
+
+
+def test_a_cpu_this_process_may_not_use_is_refused(capsys):
+    bad = max(os.sched_getaffinity(0)) + 1
+    with pytest.raises(SystemExit) as exc:
+        keep_awake.main([str(bad)])
+    assert exc.value.code == 2
+    assert f"CPU {bad} is not one this process may run on" in capsys.readouterr().err
