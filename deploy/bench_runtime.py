@@ -406,6 +406,7 @@ def bench_one(
     log: Callable[[str], None] = lambda _msg: None,
     per_process: int = 1,
     echo_agents: bool = False,
+    keep_cpus_awake: bool = False,
 ) -> dict[str, Any]:
     """One swarm run of n agents for `seconds` of sim time, with its floors; returns a flat dict.
 
@@ -432,6 +433,7 @@ def bench_one(
         end_on_settle=False,
         agents_per_process=per_process,
         agent_program="deploy.echo_agent" if echo_agents else "agent_fw",
+        keep_cpus_awake=keep_cpus_awake,
     )
     probe_file = spec.run_dir / "floor-probe.json"
     log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
@@ -480,6 +482,7 @@ def bench_one(
         "n": n,
         "agents_per_process": per_process,
         "echo_agents": echo_agents,
+        "keep_cpus_awake": keep_cpus_awake,
         "run": spec.run,
         "seconds": seconds,
         "gains": gains,
@@ -740,6 +743,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "loop (deploy/echo_agent.py): the floor one process per agent leaves on this machine; "
         "targets are not judged",
     )
+    p.add_argument(
+        "--keep-cpus-awake",
+        action="store_true",
+        help="run with every CPU kept awake by a SCHED_IDLE busy loop (eciton run "
+        "--keep-cpus-awake; the concurrent floor runs beside them); targets are not judged",
+    )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress on stderr")
@@ -771,6 +780,7 @@ def run(args: argparse.Namespace) -> int:
                 log=log,
                 per_process=args.agents_per_process,
                 echo_agents=args.echo_agents,
+                keep_cpus_awake=args.keep_cpus_awake,
             )
         except (RuntimeError, TimeoutError, OSError) as exc:
             log(f"N={n}: run failed: {exc}")
@@ -789,6 +799,8 @@ def run(args: argparse.Namespace) -> int:
         why = f"not judged: {per} agents per process (the targets are for one each)"
     if args.echo_agents:
         why = "not judged: echo agents, not the firmware"
+    if args.keep_cpus_awake:
+        why = "not judged: CPUs kept awake (--keep-cpus-awake)"
     if why:
         targets = [{**t, "value": None, "status": "n/a", "why": why} for t in targets]
     failed = any(r.get("error") for r in results)
@@ -803,6 +815,7 @@ def run(args: argparse.Namespace) -> int:
             f"{os.cpu_count()} CPUs, gains {args.gains}"
             + (f", {per} agents per process" if per != 1 else ", one process per agent")
             + (", echo agents (deploy/echo_agent.py)" if args.echo_agents else "")
+            + (", CPUs kept awake" if args.keep_cpus_awake else "")
             + (" (K_p, K_d = 10, 5 times 4/N)" if args.gains == "scaled" else " (K_p=10, K_d=5)")
         )
         print(format_table(results, targets, header))

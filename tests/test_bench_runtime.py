@@ -86,15 +86,20 @@ def test_table_and_targets_with_missing_and_failed_runs():
     assert "-7.00" in table and "99.00" in table
 
 
-def test_tiny_run_through_the_cli(tmp_path, capsys):
+@pytest.mark.parametrize("awake", [False, True], ids=["plain", "keep-cpus-awake"])
+def test_tiny_run_through_the_cli(tmp_path, capsys, awake):
     rc = main(
         ["bench", "runtime", "--agents", "2", "--seconds", "2", "--no-idle-floor",
          "--no-progress", "--json", "--out", str(tmp_path / "runs")]
+        + (["--keep-cpus-awake"] if awake else [])
     )  # fmt: skip
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
     (r,) = out["results"]
     assert r["error"] is None and r["n"] == 2 and r["agents_seen"] == 2
+    assert r["keep_cpus_awake"] is awake
+    judged = [t["target"] for t in out["targets"] if t["status"] != "n/a"]
+    assert bool(judged) is not awake, out["targets"]  # e.g. RSS is judged on any run, not awake
     assert r["floor"]["ticks"] > 0 and r["rss_agents_sampled"] == 2
     for key in ("fresh_tick_share", "latency_p50_ms", "jitter_p99_ms_max", "cold_start_s"):
         assert r[key] is not None, key
