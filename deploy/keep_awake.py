@@ -10,11 +10,14 @@ runs a task only when nothing else on that CPU wants to run and gives the CPU up
 something does. The CPU never halts, so a wake-up on it is only a context switch.
 
 It costs a whole CPU of power for as long as it runs and it helps only while CPUs would
-otherwise sit idle: measured on a 2-core VM, lockstep with 1 and 4 agent processes ran 1.8-2.3x
-and 1.3-1.45x faster with it, with 16 and 64 about 10-20 % slower (`eciton bench lockstep
---keep-cpus-awake`). Hence opt-in: `eciton run --keep-cpus-awake` starts one per CPU the run may
-use and stops them with the run. Should the launcher die without stopping it, it notices that
-its parent is gone (it is re-parented) within about 20 ms and exits.
+otherwise sit idle. Measured on a 2-core VM (this machine is noisy; the gain was larger when
+the machine was busier): lockstep with 1 agent process ran 1.1-2.3x faster with it and with 4
+1.05-1.45x, with 16 and 64 10-25 % slower (`eciton bench lockstep --keep-cpus-awake`); in real
+time 4 agents' latency p50 fell from 0.6-0.8 to about 0.5 ms while 32 agents lost 5 points of
+fresh ticks (`eciton bench runtime --keep-cpus-awake`). Hence opt-in: `eciton run
+--keep-cpus-awake` starts one per CPU the run may use and stops them with the run. Should the
+launcher die without stopping it, it notices that its parent is gone (it is re-parented) within
+about 20 ms and exits.
 """
 
 from __future__ import annotations

@@ -117,8 +117,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="keep every CPU busy at the lowest priority while the run lasts, so that no "
         "message waits for an idle CPU to wake (virtual machines without guest halt polling). "
-        "Lockstep with a few agents runs up to ~2x faster; with more agent processes than "
-        "CPUs can serve it is slower. Burns all idle CPU; see deploy/keep_awake.py",
+        "Helps a few agent processes (lockstep 1.05-2.3x faster, lower latency in real "
+        "time); with many it is slower. Burns all idle CPU; see deploy/keep_awake.py",
     )
     p.add_argument(
         "--run-name",
