@@ -1,0 +1,116 @@
+"""`eciton run` stopped from outside (Ctrl-C, SIGTERM, SIGHUP) stops everything it started.
+
+The command runs as a user runs it, in its own process group like a shell job; Ctrl-C is
+SIGINT to that group (the plant leads a group of its own, as the launcher arranges, so only the
+launcher gets it). Every descendant seen while the run was live must be gone afterwards.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from bus.keys import RunKeys
+from bus.messages import PlantState
+from bus.session import Bus, BusConfig
+from tests.integration.conftest import pid_alive, unique_run
+
+pytestmark = pytest.mark.timeout(120)
+
+WAIT = 60.0  # [s] bound on every wait
+
+
+def descendants(root: int) -> set[int]:
+    """Every live process below root, from /proc's parent links."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(entry.name))
+    found, todo = set(), [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+def wait_for_file(path: Path) -> None:
+    """The launcher writes run.json as it starts; nothing announces it, so look, bounded."""
+    deadline = time.monotonic() + WAIT
+    while not path.exists():
+        if time.monotonic() > deadline:
+            pytest.fail(f"{path} did not appear within {WAIT:g} s")
+        time.sleep(0.02)
+
+
+def wait_until_ticking(run: str, run_file: Path, t: float) -> None:
+    """Block until the plant publishes a state at sim time >= t."""
+    connect = tuple(json.loads(run_file.read_text())["connect"])
+    reached = threading.Event()
+
+    def on_state(_key: str, msg: PlantState) -> None:
+        if msg.t >= t:
+            reached.set()
+
+    with Bus(BusConfig(mode="client", connect=connect, connect_timeout_ms=10000)) as bus:
+        bus.subscribe(RunKeys(run).state, PlantState, on_state)
+        assert reached.wait(WAIT), f"the run did not reach t = {t} s within {WAIT:g} s"
+
+
+@pytest.mark.parametrize(
+    ("sig", "to_group", "code", "extra"),
+    [
+        (signal.SIGINT, True, 130, []),  # Ctrl-C in the terminal: the job's whole group
+        (signal.SIGTERM, False, 128 + signal.SIGTERM, ["--keep-cpus-awake"]),
+        (signal.SIGHUP, False, 128 + signal.SIGHUP, []),
+    ],
+    ids=["ctrl-c", "sigterm", "sighup"],
+)
+def test_eciton_run_stopped_from_outside_leaves_no_process_behind(
+    tmp_path, sig, to_group, code, extra
+):
+    run = unique_run("sig")
+    out = tmp_path / "runs"
+    cli = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "run", "--duration", "60", "--no-end-on-settle",
+         "--no-plot", "--run-name", run, "--out", str(out), *extra],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        process_group=0,
+    )  # fmt: skip
+    seen: set[int] = set()
+    try:
+        wait_for_file(out / run / "run.json")
+        wait_until_ticking(run, out / run / "run.json", 0.3)
+        seen = descendants(cli.pid)
+        assert len(seen) >= 5, f"expected the plant and 4 agents below the launcher: {seen}"
+        if to_group:
+            os.killpg(cli.pid, sig)
+        else:
+            cli.send_signal(sig)
+        _, err = cli.communicate(timeout=WAIT)
+        assert cli.returncode == code, err.decode(errors="replace")[-2000:]
+        left = sorted(pid for pid in seen if pid_alive(pid))
+        assert not left, f"processes left behind after {signal.Signals(sig).name}: {left}"
+    finally:
+        for pid in seen | descendants(cli.pid):
+            if pid_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        if cli.poll() is None:
+            cli.kill()
+            cli.communicate(timeout=WAIT)
