@@ -294,7 +294,11 @@ def _stop_all(procs: list[subprocess.Popen]) -> None:
 
 
 def _fmt(v: float | None, spec: str) -> str:
-    return "n/a" if v is None else format(v, spec)
+    """``v`` formatted by ``spec`` (e.g. '8.2f'), or 'n/a' right-aligned to the same width."""
+    if v is None:
+        width = spec.split(".")[0]
+        return f"{'n/a':>{width}}" if width.isdigit() else "n/a"
+    return format(v, spec)
 
 
 def print_table(results: list[Result], seconds: float) -> None:

@@ -73,6 +73,7 @@ DEFAULT_SECONDS = 12.0  # [s] of sim time per run
 RADIUS = 0.2  # [m] object radius; agents evenly spaced on the rim
 PAPER_GAINS = (10.0, 5.0)  # (K_p, K_d) of the paper's Table 1
 GAINS_REFERENCE_N = 4  # --gains scaled keeps the closed loop of this N at every N
+WALL_LIMIT_FACTOR = 4  # a run is stopped after this many times its sim seconds (+30 s) of wall
 PROBE_STOP_TIMEOUT = 5.0  # [s] for the floor helper to write its result after SIGTERM
 SAMPLE_POLL = 0.05  # [s] the sampler's poll of the plant's sim time
 BUSY_MACHINE_PCT = 5.0  # [% of all CPUs] used by other processes: the table says so
@@ -449,7 +450,10 @@ def bench_one(
             ],
         )  # fmt: skip
         with _Sampler(launcher, seconds, RATE, probe.pid) as sampler:
-            summary = launcher.wait(progress=progress)
+            # A plant this far behind real time has collapsed: stop the run and report what ran.
+            summary = launcher.wait(
+                progress=progress, timeout=seconds * WALL_LIMIT_FACTOR + 30, stop_at_timeout=True
+            )
         ended = time.monotonic()
         probe.terminate()
         try:
@@ -518,6 +522,8 @@ def bench_one(
         "plant_stalls": summary.get("plant_stalls"),
         "ticks": summary.get("ticks"),
         "real_time_factor": summary.get("real_time_factor"),
+        "sim_time": summary.get("sim_time"),
+        "stopped_at_timeout_s": summary.get("stopped_at_timeout_s"),
         "final_error": summary.get("final_error"),
         "agents_seen": len(summary.get("agents_seen") or []),
         "agents_dropped": list(summary.get("agents_dropped") or []),
@@ -675,6 +681,14 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
             + ", ".join(busy)
             + " of all CPUs): the figures for those runs are pessimistic"
         )
+    for r in results:
+        if r.get("stopped_at_timeout_s") is not None:
+            lines.append("")
+            lines.append(
+                f"note: N={r.get('n')} was stopped after {r['stopped_at_timeout_s']:.0f} s of wall "
+                f"time with {_f(r.get('sim_time'), '.2f')} s simulated: the plant fell behind "
+                "real time, and its column covers what ran"
+            )
     lines.append("")
     lines.append("targets:")
     for t in targets:

@@ -640,14 +640,24 @@ class Launcher:
             proc.send_signal(sig)
 
     # --- waiting --------------------------------------------------------------------------
-    def wait(self, progress: bool = False, timeout: float | None = None) -> dict[str, Any]:
-        """Run the fault/join schedule and wait for the plant to end; returns its summary."""
+    def wait(
+        self, progress: bool = False, timeout: float | None = None, stop_at_timeout: bool = False
+    ) -> dict[str, Any]:
+        """Run the fault/join schedule and wait for the plant to end; returns its summary.
+
+        ``timeout`` bounds the wall time (default: 20x the run's duration + 60 s). When it
+        passes, TimeoutError; with ``stop_at_timeout`` the run is ended instead (SIGTERM to the
+        plant, which ends it and writes its summary, as on Ctrl-C) and the summary returned
+        says so (``stopped_at_timeout_s``): for benches, where a plant that fell far behind
+        real time is a finding, not a failure.
+        """
         assert self.plant is not None and self.monitor is not None
         spec = self.spec
         faults = sorted(spec.faults, key=lambda f: f.t)
         joins = sorted(spec.joins, key=lambda j: j.t)
         limit = timeout if timeout is not None else spec.duration * 20 + 60
         deadline = time.monotonic() + limit
+        stopped_at: float | None = None
         bar = None
         if progress:
             from tqdm import tqdm
@@ -663,7 +673,12 @@ class Launcher:
         try:
             while self.plant.poll() is None:
                 if time.monotonic() > deadline:
-                    raise TimeoutError(f"the run did not end within {limit:.0f} s")
+                    if not stop_at_timeout or stopped_at is not None:
+                        raise TimeoutError(f"the run did not end within {limit:.0f} s")
+                    logger.warning("the run did not end within %.0f s: stopping it", limit)
+                    stopped_at = limit
+                    self.plant.terminate()
+                    deadline = time.monotonic() + STOP_GRACE + PLANT_READY_TIMEOUT
                 t, err, alive = self.monitor.snapshot()
                 while faults and t >= faults[0].t:
                     f = faults.pop(0)
@@ -689,6 +704,7 @@ class Launcher:
         summary["cold_start_s"] = None if mono is None else mono - self.launched_at
         summary["record"] = str(spec.record_path)
         summary["agents_failed"] = dict(self.failed)
+        summary["stopped_at_timeout_s"] = stopped_at
         if self.monitor.traffic is not None:
             messages, size = self.monitor.traffic.snapshot()
             ticks = max(1, summary.get("ticks") or 1)

@@ -71,7 +71,8 @@ def test_table_and_targets_with_missing_and_failed_runs():
         {"n": 4, "fresh_tick_share": 0.99, "floor_share": 0.995, "gap_pp": -0.5,
          "latency_p50_ms": 0.8, "cold_start_s": 1.2, "rss_mib_max": 44.0, "cpu": {}},
         {"n": 32, "fresh_tick_share": 0.9, "floor_share": 0.97, "gap_pp": -7.0,
-         "latency_p50_ms": 2.5, "cold_start_s": None, "rss_mib_max": 70.0},
+         "latency_p50_ms": 2.5, "cold_start_s": None, "rss_mib_max": 70.0,
+         "stopped_at_timeout_s": 78.0, "sim_time": 3.25},
         {"n": 64, "error": "the plant exited with code 1"},
     ]  # fmt: skip
     targets = evaluate_targets(results)
@@ -84,6 +85,8 @@ def test_table_and_targets_with_missing_and_failed_runs():
     for text in ("N=4", "N=32", "N=64", "failed: the plant exited", "MISS", "PASS", "n/a"):
         assert text in table
     assert "-7.00" in table and "99.00" in table
+    assert "note: N=32 was stopped after 78 s of wall time with 3.25 s simulated" in table
+    assert "N=4 was stopped" not in table
 
 
 @pytest.mark.parametrize("awake", [False, True], ids=["plain", "keep-cpus-awake"])

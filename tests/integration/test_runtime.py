@@ -246,3 +246,14 @@ def test_echo_agents_for_the_benchmark_floor_answer_every_tick(make_spec, launch
     assert all(f["f"] == [0.0, 0.0] for f in record.forces)
     launcher.close()
     assert all(p.returncode == 0 for p in launcher.agent_processes()), launcher.agent_processes()
+
+
+def test_a_run_past_its_wall_limit_fails_or_is_stopped_with_its_summary(make_spec, launch):
+    launcher = launch(make_spec(FIG3, prefix="wall", duration=60.0, end_on_settle=False))
+    with pytest.raises(TimeoutError):
+        launcher.wait(timeout=1.0)  # the default: a run that overstays is an error
+    summary = launcher.wait(timeout=1.0, stop_at_timeout=True)  # benches: stop it, keep figures
+    assert summary["stopped_at_timeout_s"] == 1.0
+    assert summary["end_reason"] == "SIGTERM" and 0 < summary["sim_time"] < 60.0, summary
+    record = read_record(summary["record"])
+    assert record.complete and len(record.states) == summary["ticks"]

@@ -1,0 +1,47 @@
+"""`eciton bench lockstep`: a tiny run through the CLI, and its table."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from deploy.bench_lockstep import Result, print_table
+from deploy.cli import main
+
+
+def test_tiny_bench_through_the_cli_with_floor_and_cpus_kept_awake(tmp_path, capsys):
+    rc = main(
+        ["bench", "lockstep", "--agents", "1,4", "--seconds", "0.5", "--floor",
+         "--keep-cpus-awake", "--json", "--out", str(tmp_path / "runs")]
+    )  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    one, four = out["results"]
+    assert (one["agents"], four["agents"]) == (1, 4)
+    for r in (one, four):
+        assert r["sim_time"] == pytest.approx(0.5, abs=0.011), r
+        assert r["barrier_timeouts"] == 0, r
+        for key in ("real_time_factor", "floor_real_time_factor", "awake_real_time_factor"):
+            assert r[key] is not None and r[key] > 0, (key, r)
+    assert one["target"] is None and one["meets_target"] is None
+    assert four["target"] == 20.0 and four["meets_target"] is (four["real_time_factor"] >= 20.0)
+
+
+def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):
+    def result(floor: float | None, awake: float | None) -> Result:
+        return Result(4, 12.5, 1250.0, 10.0, 0.8, 0, 1.1, 20.0, floor, 1, awake)
+
+    print_table([result(18.0, 16.0), result(None, None)], seconds=10.0)
+    lines = capsys.readouterr().out.splitlines()
+    header = next(line for line in lines if line.lstrip().startswith("N "))
+    rows = [line for line in lines if line.lstrip().startswith("4 ")]
+    assert len(rows) == 2
+    assert "bare bus RTF" in header and "RTF awake" in header
+    assert [len(row) for row in rows] == [len(header)] * 2, "\n".join([header, *rows])
+    assert rows[1].count("n/a") == 2
+
+
+def test_seconds_must_be_positive(capsys):
+    assert main(["bench", "lockstep", "--seconds", "0"]) == 2
+    assert "--seconds must be > 0" in capsys.readouterr().err
