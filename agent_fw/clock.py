@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -34,6 +33,41 @@ class LoopReport:
         return dict(self.__dict__)
 
 
+def percentile(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (its default: linear interpolation) by one partial sort.
+
+    np.percentile goes through layers of Python that cost ~125 us for a minute of 100 Hz ticks,
+    one np.partition ~12 us; the agent's loop reports its stats once a second, inside its loop.
+    tests/test_clock.py checks it against np.percentile.
+    """
+    n = values.size
+    pos = (n - 1) * (q / 100.0)
+    lo = math.floor(pos)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(values, (lo, hi))
+    a, b, t = float(part[lo]), float(part[hi]), pos - lo
+    return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t  # as numpy interpolates
+
+
+class _Window:
+    """The last STATS_WINDOW values in a preallocated array (no copy to take percentiles)."""
+
+    def __init__(self) -> None:
+        self._values = np.zeros(STATS_WINDOW)
+        self._next = 0
+        self.count = 0
+
+    def append(self, value: float) -> None:
+        self._values[self._next] = value
+        self._next = (self._next + 1) % STATS_WINDOW
+        if self.count < STATS_WINDOW:
+            self.count += 1
+
+    def percentile(self, q: float) -> float:
+        """Of the values held, in any order (0.0 while empty)."""
+        return percentile(self._values[: self.count], q) if self.count else 0.0
+
+
 class LoopStats:
     """Counters of a fixed-rate loop; cheap to update every tick."""
 
@@ -42,8 +76,8 @@ class LoopStats:
         self.ticks = 0
         self.overruns = 0
         self.late_ticks = 0
-        self.loop_times: deque[float] = deque(maxlen=STATS_WINDOW)
-        self.jitters: deque[float] = deque(maxlen=STATS_WINDOW)
+        self.loop_times = _Window()
+        self.jitters = _Window()
         self._last_start: float | None = None
         self.loop_time_max = 0.0
 
@@ -62,15 +96,13 @@ class LoopStats:
             self.loop_time_max = busy
 
     def report(self) -> LoopReport:
-        lt = np.fromiter(self.loop_times, float) if self.loop_times else np.zeros(1)
-        jt = np.fromiter(self.jitters, float) if self.jitters else np.zeros(1)
         return LoopReport(
             ticks=self.ticks,
             overruns=self.overruns,
             late_ticks=self.late_ticks,
-            loop_time_p50_us=float(np.percentile(lt, 50) * 1e6),
+            loop_time_p50_us=self.loop_times.percentile(50) * 1e6,
             loop_time_max_us=float(self.loop_time_max * 1e6),
-            jitter_p99_us=float(np.percentile(jt, 99) * 1e6),
+            jitter_p99_us=self.jitters.percentile(99) * 1e6,
         )
 
 

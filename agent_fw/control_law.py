@@ -15,6 +15,7 @@ Conventions (object frame {O}, planar):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -154,6 +155,27 @@ def local_gain(r_i: object, a_i: object | None = None) -> np.ndarray:
 def decentralized_force(K_i: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
     """The decentralized law f_i = K_i phi(e) (eq. 10: the agent's own rows of J_i+ phi(e))."""
     return K_i @ phi_value
+
+
+Rows2x3 = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+def decentralized_force_floats(
+    K_rows: Rows2x3, e: Sequence[float], e_dot: Sequence[float], gains: Gains
+) -> tuple[float, float]:
+    """decentralized_force(K_i, phi(e, e_dot, gains)) for one agent, in plain floats.
+
+    The firmware runs this every control tick: each numpy call costs a microsecond or more of
+    overhead, several times that with the caches cold after a process wakes up. ``K_rows`` is
+    K_i as nested tuples (``tuple(map(tuple, K_i.tolist()))``); tests/test_control_law.py
+    checks it against the numpy form.
+    """
+    K_p, K_d = gains.K_p, gains.K_d
+    phi_x = K_p * e[0] + K_d * e_dot[0]
+    phi_y = K_p * e[1] + K_d * e_dot[1]
+    phi_m = K_p * e[2] + K_d * e_dot[2]
+    (a, b, c), (d, g, h) = K_rows
+    return (a * phi_x + b * phi_y + c * phi_m, d * phi_x + g * phi_y + h * phi_m)
 
 
 def decentralized_gains(r: object, a: object | None = None) -> np.ndarray:

@@ -21,12 +21,11 @@ import numpy as np
 
 from agent_fw.control_law import (
     Gains,
+    Rows2x3,
     as_vector,
-    decentralized_force,
+    decentralized_force_floats,
     local_gain,
     measured_attachment,
-    phi,
-    saturate,
 )
 
 Vec2 = tuple[float, float]
@@ -105,34 +104,42 @@ class Inputs:
 
 @dataclass(frozen=True)
 class Outputs:
-    f: np.ndarray  # (2,) force to apply, object frame [N], after the actuator model
+    f: Vec2  # force to apply, object frame [N], after the actuator model
     seq: int  # plant state seq the force was computed from (-1: none, e.g. failsafe)
     phase: Phase
     saturated: bool
 
 
 class Actuator:
-    """Saturating motors: |f| <= f_max (norm clip, direction kept) and an optional rate limit."""
+    """Saturating motors: |f| <= f_max (norm clip, direction kept) and an optional rate limit.
+
+    In plain floats (this runs every control tick; see decentralized_force_floats).
+    """
 
     def __init__(self, f_max: float | None, rate_limit: float | None) -> None:
         self.f_max = f_max
         self.rate_limit = rate_limit
-        self.f = np.zeros(2)
+        self.f: Vec2 = (0.0, 0.0)
         self._last_time: float | None = None
 
-    def apply(self, now: float, f_cmd: np.ndarray) -> tuple[np.ndarray, bool]:
-        saturated = self.f_max is not None and math.hypot(f_cmd[0], f_cmd[1]) > self.f_max
-        f = saturate(f_cmd, self.f_max)
+    def apply(self, now: float, f_cmd: Vec2) -> tuple[Vec2, bool]:
+        fx, fy = f_cmd
+        saturated = False
+        if self.f_max is not None:
+            norm = math.hypot(fx, fy)
+            if norm > self.f_max:
+                scale = self.f_max / norm
+                fx, fy, saturated = fx * scale, fy * scale, True
         if self.rate_limit is not None and self._last_time is not None:
             max_step = self.rate_limit * max(0.0, now - self._last_time)
-            delta = f - self.f
-            norm = float(np.hypot(delta[0], delta[1]))
+            dx, dy = fx - self.f[0], fy - self.f[1]
+            norm = math.hypot(dx, dy)
             if norm > max_step:
-                f = self.f + delta * (max_step / norm)
-                saturated = True
+                scale = max_step / norm
+                fx, fy, saturated = self.f[0] + dx * scale, self.f[1] + dy * scale, True
         self._last_time = now
-        self.f = f
-        return f, saturated
+        self.f = (fx, fy)
+        return self.f, saturated
 
 
 @dataclass
@@ -152,6 +159,7 @@ class Firmware:
         self.phase = Phase.BOOT
         self.r_hat: np.ndarray | None = None
         self.K_i: np.ndarray | None = None
+        self._K_rows: Rows2x3 | None = None  # K_i as floats, for the per-tick law
         self.actuator = Actuator(config.f_max, config.rate_limit)
         self.counters = Counters()
 
@@ -167,6 +175,8 @@ class Firmware:
         self.r_hat = measured_attachment(c.r_i, c.noise, c.seed, c.index)
         if c.controller == "decentralized":
             self.K_i = local_gain(self.r_hat)  # rows 1-2 of J_i+ (eq. 14/16), computed once
+            (k0, k1) = self.K_i.tolist()
+            self._K_rows = ((k0[0], k0[1], k0[2]), (k1[0], k1[1], k1[2]))
         self.phase = Phase.WAITING
         return self.r_hat
 
@@ -176,7 +186,7 @@ class Firmware:
             raise RuntimeError("step() before calibrate()")
         self.counters.ticks += 1
         if self.phase is Phase.SHUTDOWN:
-            return Outputs(self.actuator.f * 0.0, -1, self.phase, False)
+            return Outputs((0.0, 0.0), -1, self.phase, False)
         f_cmd, seq = self._command(now, inputs)
         if f_cmd is None:
             if self.phase is Phase.RUNNING:
@@ -184,7 +194,7 @@ class Firmware:
                 self.counters.failsafe_entries += 1
             if self.phase is Phase.FAILSAFE:
                 self.counters.failsafe_ticks += 1
-            f_cmd, seq = np.zeros(2), -1
+            f_cmd, seq = (0.0, 0.0), -1
         else:
             self.phase = Phase.RUNNING
             self.counters.running_ticks += 1
@@ -193,7 +203,7 @@ class Firmware:
             self.counters.saturated_ticks += 1
         return Outputs(f, seq, self.phase, saturated)
 
-    def _command(self, now: float, inputs: Inputs) -> tuple[np.ndarray | None, int]:
+    def _command(self, now: float, inputs: Inputs) -> tuple[Vec2 | None, int]:
         """The commanded force from fresh inputs, or (None, -1) if the watchdog has expired."""
         timeout = self.config.watchdog_timeout
         state = inputs.state
@@ -201,16 +211,16 @@ class Firmware:
             cmd = inputs.command
             if cmd is None or now - cmd.received_at > timeout:
                 return None, -1
-            return np.asarray(cmd.f, dtype=float), cmd.seq
+            return (float(cmd.f[0]), float(cmd.f[1])), cmd.seq
         if state is None or now - state.received_at > timeout:
             return None, -1
-        assert self.K_i is not None
-        f = decentralized_force(self.K_i, phi(state.e, state.e_dot, self.config.gains))
+        assert self._K_rows is not None
+        f = decentralized_force_floats(self._K_rows, state.e, state.e_dot, self.config.gains)
         return f, state.seq
 
     def shutdown(self, now: float) -> Outputs:
         """Enter SHUTDOWN and return the zero force to publish last."""
         self.phase = Phase.SHUTDOWN
-        self.actuator.f = np.zeros(2)
+        self.actuator.f = (0.0, 0.0)
         self.actuator._last_time = now
-        return Outputs(np.zeros(2), -1, self.phase, False)
+        return Outputs((0.0, 0.0), -1, self.phase, False)

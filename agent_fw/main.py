@@ -148,7 +148,7 @@ class AgentProcess:
             AgentForce(
                 agent_id=self.config.agent_id,
                 seq=int(seq),
-                f=(float(out.f[0]), float(out.f[1])),
+                f=out.f,
                 r=self.config.r_i,
                 t_agent=now,
                 dwell=max(0.0, now - t_state) if out.seq >= 0 else 0.0,
@@ -256,13 +256,12 @@ class AgentProcess:
             held = self._held = self.firmware.step(now, Inputs(sample, command))
             self._next_step = now + self.config.period
         self.last_seq = msg.seq
-        f = held.f
         started, sent = self._tick_started, time.monotonic()
         self.force_pub.put(
             AgentForce(
                 agent_id=self.config.agent_id,
                 seq=msg.seq,
-                f=(float(f[0]), float(f[1])),
+                f=held.f,
                 r=self.config.r_i,
                 t_agent=sent,
                 dwell=sent - started,

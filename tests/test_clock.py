@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
-from agent_fw.clock import FixedRateLoop, LoopStats
+from agent_fw.clock import STATS_WINDOW, FixedRateLoop, LoopStats, percentile
 
 
 def test_ticks_are_never_early_and_stay_on_the_absolute_grid():
@@ -60,3 +64,24 @@ def test_stats_report_loop_time_and_jitter():
 def test_rate_must_be_positive():
     with pytest.raises(ValueError):
         FixedRateLoop(0.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    arrays(float, st.integers(1, 300), elements=st.floats(-1e6, 1e6)),
+    st.floats(0.0, 100.0),
+)
+def test_percentile_is_numpys_linear_percentile(values, q):
+    assert percentile(values, q) == pytest.approx(
+        float(np.percentile(values, q)), rel=1e-12, abs=1e-9
+    )
+
+
+def test_stats_keep_the_last_window_of_ticks():
+    stats = LoopStats(0.01)
+    for k in range(STATS_WINDOW + 10):  # busy time k us at tick k
+        stats.record(k * 0.01, k * 0.01, k * 0.01 + k * 1e-6)
+    assert stats.loop_times.count == STATS_WINDOW
+    assert stats.loop_times.percentile(0) == pytest.approx(10e-6)  # the first 10 fell out
+    assert stats.report().loop_time_p50_us == pytest.approx((10 + STATS_WINDOW + 9) / 2, rel=1e-9)
+    assert LoopStats(0.01).report().jitter_p99_us == 0.0  # nothing recorded yet

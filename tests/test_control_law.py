@@ -20,6 +20,7 @@ from agent_fw.control_law import (
     centralized_forces,
     centralized_pinv,
     decentralized_force,
+    decentralized_force_floats,
     decentralized_gains,
     delta,
     full_jacobian,
@@ -134,6 +135,21 @@ def test_decentralized_force_is_the_agents_rows_of_J_i_pinv_phi(pts, phi_value):
     for i, r_i in enumerate(pts):
         full = np.linalg.pinv(local_jacobian(r_i)) @ phi_value  # all 4 entries of J_i+ phi
         np.testing.assert_allclose(decentralized_force(K[i], phi_value), full[:2], atol=1e-9)
+
+
+vec3 = st.tuples(*[st.floats(-10, 10)] * 3)
+
+
+@FAST
+@given(point, vec3, vec3, st.floats(0, 50), st.floats(0, 50))
+def test_the_floats_form_of_the_decentralized_law_equals_the_numpy_form(r_i, e, e_dot, kp, kd):
+    gains = Gains(K_p=kp, K_d=kd)
+    K = local_gain(r_i)
+    rows = (tuple(K[0].tolist()), tuple(K[1].tolist()))
+    f = decentralized_force_floats(rows, e, e_dot, gains)
+    assert all(type(v) is float for v in f)
+    expected = decentralized_force(K, phi(e, e_dot, gains))
+    np.testing.assert_allclose(f, expected, rtol=1e-12, atol=1e-12)
 
 
 # --- eqs. (15), (17), (18), (19): the resultant map T -----------------------------------------

@@ -37,19 +37,20 @@ def test_lifecycle_boot_wait_run_failsafe_recover_shutdown():
     fw.calibrate()
     assert fw.phase is Phase.WAITING
     out = fw.step(0.0, Inputs())
-    assert out.phase is Phase.WAITING and np.all(out.f == 0) and out.seq == -1
+    assert out.phase is Phase.WAITING and out.f == (0.0, 0.0) and out.seq == -1
     out = fw.step(0.01, sample(1, 0.01))
-    assert out.phase is Phase.RUNNING and out.seq == 1 and np.any(out.f != 0)
+    assert out.phase is Phase.RUNNING and out.seq == 1 and out.f != (0.0, 0.0)
+    assert all(isinstance(v, float) for v in out.f)  # floats, as AgentForce carries them
     # No fresh state for longer than the watchdog: zero force.
     out = fw.step(0.07, sample(1, 0.01))
-    assert out.phase is Phase.FAILSAFE and np.all(out.f == 0)
+    assert out.phase is Phase.FAILSAFE and out.f == (0.0, 0.0)
     assert fw.counters.failsafe_entries == 1
     # Fresh data again: recover.
     out = fw.step(0.08, sample(8, 0.08))
     assert out.phase is Phase.RUNNING and out.seq == 8
     out = fw.shutdown(0.09)
-    assert out.phase is Phase.SHUTDOWN and np.all(out.f == 0)
-    assert np.all(fw.step(0.10, sample(9, 0.10)).f == 0)
+    assert out.phase is Phase.SHUTDOWN and out.f == (0.0, 0.0)
+    assert fw.step(0.10, sample(9, 0.10)).f == (0.0, 0.0)
 
 
 def test_running_force_is_the_decentralized_law_on_the_measured_point():
@@ -66,7 +67,8 @@ def test_saturation_clips_the_norm_and_keeps_the_direction():
     raw = local_gain(fw.r_hat) @ phi(E, E_DOT, Gains())
     assert np.linalg.norm(raw) > 0.05
     assert np.linalg.norm(out.f) == pytest.approx(0.05)
-    np.testing.assert_allclose(out.f / np.linalg.norm(out.f), raw / np.linalg.norm(raw))
+    f = np.asarray(out.f)
+    np.testing.assert_allclose(f / np.linalg.norm(f), raw / np.linalg.norm(raw))
     assert out.saturated and fw.counters.saturated_ticks == 1
 
 
