@@ -264,7 +264,9 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"run {spec.run}: {len(spec.agents)} agents"
             + (f", {per} per process" if per > 1 else "")
-            + f" at {spec.rate:g} Hz ({spec.clock}, {spec.controller}); "
+            + f" at {spec.rate:g} Hz ({spec.clock}, {spec.controller}"
+            + (", CPUs kept awake" if spec.keep_cpus_awake else "")
+            + "); "
             f"join it with: eciton agent --run {spec.run} --angle DEG --runs-dir {args.out}",
             file=sys.stderr,
         )
