@@ -250,6 +250,26 @@ def crowding_note(spec: RunSpec, cpus: int) -> str | None:
     )
 
 
+BEHIND_RATE = 0.95  # a real-time plant below this sim/wall rate fell behind real time
+
+
+def behind_note(spec: RunSpec, summary: dict) -> str | None:
+    """A warning when a real-time run's plant could not keep up with the wall clock."""
+    rate = summary.get("real_time_factor")
+    if spec.clock != "realtime" or rate is None or rate >= BEHIND_RATE:
+        return None
+    hint = (
+        "; --agents-per-process 8 runs them 8 to a process"
+        if spec.agents_per_process == 1 and len(spec.agents) > 1
+        else ""
+    )
+    return (
+        f"warning: the plant ran at {rate:.2f}x real time (stalls: "
+        f"{summary.get('plant_stalls')}): the machine could not keep up with "
+        f"{len(spec.agents)} agents, and the run's timing figures show the overload{hint}"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         spec = spec_from_args(args)
@@ -286,4 +306,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print_summary(summary)
+        note = behind_note(spec, summary)
+        if note:
+            print(note, file=sys.stderr)
     return 0 if summary["converged"] or not spec.end_on_settle else 1

@@ -65,3 +65,15 @@ def test_controller_reaches_the_run_spec(capsys: pytest.CaptureFixture[str]) -> 
 def test_keep_cpus_awake_is_opt_in_and_reaches_the_run_spec() -> None:
     assert run_cmd.spec_from_args(parse()).keep_cpus_awake is False
     assert run_cmd.spec_from_args(parse("--keep-cpus-awake")).keep_cpus_awake is True
+
+
+def test_a_real_time_plant_that_fell_behind_is_reported() -> None:
+    spec = run_cmd.spec_from_args(parse("--agents", "64"))
+    note = run_cmd.behind_note(spec, {"real_time_factor": 0.146, "plant_stalls": 56})
+    assert note is not None and "0.15x real time" in note and "--agents-per-process" in note
+    assert run_cmd.behind_note(spec, {"real_time_factor": 0.999, "plant_stalls": 0}) is None
+    assert run_cmd.behind_note(spec, {"real_time_factor": None}) is None
+    lockstep = replace(spec, clock="lockstep")
+    assert run_cmd.behind_note(lockstep, {"real_time_factor": 0.5, "plant_stalls": 0}) is None
+    grouped = replace(spec, agents_per_process=8)
+    assert "--agents-per-process" not in run_cmd.behind_note(grouped, {"real_time_factor": 0.5})
