@@ -167,8 +167,8 @@ def decentralized_force_floats(
 
     The firmware runs this every control tick: each numpy call costs a microsecond or more of
     overhead, several times that with the caches cold after a process wakes up. ``K_rows`` is
-    K_i as nested tuples (``tuple(map(tuple, K_i.tolist()))``); tests/test_control_law.py
-    checks it against the numpy form.
+    K_i's two rows as tuples of floats; tests/test_control_law.py checks it against the numpy
+    form.
     """
     K_p, K_d = gains.K_p, gains.K_d
     phi_x = K_p * e[0] + K_d * e_dot[0]

@@ -10,16 +10,9 @@ import time
 import pytest
 
 from deploy import keep_awake
+from tests.integration.conftest import pid_alive
 
 WAIT = 10.0  # [s] bound on every wait below
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def _wait_until(condition, what: str) -> None:
@@ -52,12 +45,12 @@ def test_spinner_idles_on_its_cpu_and_exits_when_its_parent_is_gone():
         spinner = int(parent.stdout.readline())
         _wait_until(lambda: os.sched_getscheduler(spinner) == os.SCHED_IDLE, "it is SCHED_IDLE")
         assert os.sched_getaffinity(spinner) == {cpu}
-        assert _alive(spinner)
+        assert pid_alive(spinner)
         parent.stdin.close()  # the parent exits and leaves the spinner behind
         parent.wait(timeout=WAIT)
-        _wait_until(lambda: not _alive(spinner), "the orphaned spinner has exited")
+        _wait_until(lambda: not pid_alive(spinner), "the orphaned spinner has exited")
     finally:
-        if spinner is not None and _alive(spinner):
+        if spinner is not None and pid_alive(spinner):
             os.kill(spinner, 9)
         if parent.poll() is None:
             parent.kill()
