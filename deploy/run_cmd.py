@@ -11,6 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
+from agent_fw.control_law import (
+    DegenerateFormationError,
+    Gains,
+    centralized_pinv,
+    resultant_map,
+    stability,
+)
 from deploy import scenario_args
 from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
 
@@ -250,6 +257,34 @@ def crowding_note(spec: RunSpec, cpus: int) -> str | None:
     )
 
 
+def formation_note(spec: RunSpec) -> str | None:
+    """A warning when the starting formation can never settle under the run's controller.
+
+    Decentralized: the closed loop linearized at the target with the true mounting points
+    (``control_law.stability``, what `eciton sim` refuses to run open-ended); centralized: the
+    full Jacobian must have rank 3 (``centralized_pinv``). The run still goes ahead: watching
+    firmware fail is a use too. Agents that join later are not counted.
+    """
+    r = np.array([a.r_i for a in spec.agents], dtype=float)
+    ids = ", ".join(a.agent_id for a in spec.agents)
+    until = f"it runs until --duration ({spec.duration:g} s)"
+    try:
+        if spec.controller == "centralized":
+            centralized_pinv(r)
+            return None
+        verdict = stability(resultant_map(r), Gains(spec.kp, spec.kd), spec.mass, spec.inertia)
+    except DegenerateFormationError as exc:
+        return f"warning: the formation ({ids}) cannot be controlled: {exc}; {until}"
+    if verdict.stable:
+        return None
+    eig = np.array2string(np.real_if_close(verdict.T_eigenvalues, tol=1e3), precision=3)
+    return (
+        f"warning: the formation ({ids}) is unstable under the decentralized law (eig(T) = "
+        f"{eig}; closed-loop poles not all in the left half-plane), so it will not settle; "
+        f"{until}"
+    )
+
+
 BEHIND_RATE = 0.95  # a real-time plant below this sim/wall rate fell behind real time
 
 
@@ -276,6 +311,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"eciton run: error: {exc}", file=sys.stderr)
         return 2
+    note = formation_note(spec)
+    if note:
+        print(note, file=sys.stderr)
     if not args.json:
         per = spec.agents_per_process
         note = crowding_note(spec, os.cpu_count() or 1)

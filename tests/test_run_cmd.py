@@ -77,3 +77,20 @@ def test_a_real_time_plant_that_fell_behind_is_reported() -> None:
     assert run_cmd.behind_note(lockstep, {"real_time_factor": 0.5, "plant_stalls": 0}) is None
     grouped = replace(spec, agents_per_process=8)
     assert "--agents-per-process" not in run_cmd.behind_note(grouped, {"real_time_factor": 0.5})
+
+
+def test_a_formation_that_cannot_settle_is_warned_about_before_the_run() -> None:
+    assert run_cmd.formation_note(run_cmd.spec_from_args(parse())) is None  # Fig. 3
+    assert run_cmd.formation_note(run_cmd.spec_from_args(parse("--agents", "3"))) is None
+    same_point = run_cmd.spec_from_args(parse("--angles", "0,0"))
+    note = run_cmd.formation_note(same_point)
+    assert note is not None and "unstable under the decentralized law" in note
+    assert "a0, a1" in note and "--duration (30 s)" in note
+    alone = run_cmd.spec_from_args(parse("--agents", "1"))
+    assert "unstable" in run_cmd.formation_note(alone)
+    central = replace(same_point, controller="centralized")
+    assert "rank < 3" in run_cmd.formation_note(central)
+    assert (
+        run_cmd.formation_note(replace(central, agents=run_cmd.spec_from_args(parse()).agents))
+        is None
+    )
