@@ -322,12 +322,18 @@ class AgentProcess:
         bus.declare_token(self.keys.alive(self.config.agent_id))
 
     def finish(self) -> None:
-        """Shut the firmware down (no tick after this) and publish its last zero force."""
+        """Shut the firmware down (no tick after this) and, in real time, publish a zero force.
+
+        In lockstep a force acts only on the tick it answers, and this agent has answered its
+        last one: a zero force tagged with it would be a second answer to that tick (dropped by
+        the plant, or counted late). Leaving is withdrawing the token.
+        """
         with self._step_lock:  # no lockstep tick in progress, none after this
             self.stop.set()
             out = self.firmware.shutdown(time.monotonic())
         try:
-            self._publish(out, time.monotonic())
+            if self.clock == "realtime":
+                self._publish(out, time.monotonic())
             self.publish_telemetry()
         except Exception:  # the bus may already be gone; shutting down regardless
             logger.debug("final publish failed", exc_info=True)

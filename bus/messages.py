@@ -205,6 +205,13 @@ def _check_float(name: str, v: Any) -> float:
     raise DecodeError("bad_field_type", f"{name}: expected float, got {t.__name__}")
 
 
+def _check_duration(name: str, v: Any) -> float:
+    v = _check_float(name, v)
+    if v < 0:
+        raise DecodeError("bad_value", f"{name} = {v!r} is negative")
+    return v
+
+
 def _check_int(name: str, v: Any) -> int:
     if type(v) is not int:
         raise DecodeError("bad_field_type", f"{name}: expected int, got {type(v).__name__}")
@@ -353,6 +360,7 @@ _Coercer = Callable[[Any], Any]
 _KINDS: Mapping[str, tuple[_Checker, _Coercer]] = MappingProxyType(
     {
         "float": (_check_float, _to_float),
+        "duration": (_check_duration, _to_float),
         "int": (_check_int, _to_int),
         "count": (_check_count, _to_int),
         "bool": (_check_bool, _to_bool),
@@ -384,7 +392,7 @@ _FIELD_KINDS: Mapping[type, tuple[tuple[str, str], ...]] = MappingProxyType(
             ("f", "vec2"),
             ("r", "vec2"),
             ("t_agent", "float"),
-            ("dwell", "float"),
+            ("dwell", "duration"),
         ),
         AgentTelemetry: (
             ("agent_id", "agent_id"),
@@ -426,6 +434,7 @@ _FINITE = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_inf
 _WIRE_TYPES: Mapping[str, Any] = MappingProxyType(
     {
         "float": _FINITE,
+        "duration": Annotated[float, msgspec.Meta(ge=0.0, le=sys.float_info.max)],
         "int": int,
         "count": Annotated[int, msgspec.Meta(ge=0)],
         "bool": bool,

@@ -120,6 +120,7 @@ class PlantProcess:
         self.waiting: set[str] = set()  # agents the open tick still waits for
         self.late_answers = 0  # answers that came after their tick closed (dropped)
         self.late_from: set[str] = set()  # who sent them, since the loop last looked
+        self.duplicate_answers = 0  # second answers from one agent to the open tick (dropped)
         self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
         self.lockstep_result: str | None = None  # why the run ended (set by whoever ended it)
         self.lockstep_done = False  # the loop is over: no callback may advance the plant
@@ -148,6 +149,9 @@ class PlantProcess:
             if not self.lockstep:
                 self.arrivals.append((now, msg))
             elif msg.seq == self.open_tick:
+                if agent_id in self.answers:  # the first answer to a tick is the one that acts
+                    self.duplicate_answers += 1
+                    return
                 self.answers[agent_id] = (msg, now)
                 waiting = self.waiting
                 if agent_id in waiting:
@@ -569,6 +573,7 @@ class PlantProcess:
             "all_forces_monotonic": self.all_in_wall,
             "barrier_timeouts": self.barrier_timeouts,
             "late_answers": self.late_answers,
+            "duplicate_answers": self.duplicate_answers,
             "physics_dt": self.config.plant.physics_dt,
             "plant_stalls": self.stalls,
             "agent_overruns": int(sum(t.overruns for t in telemetry.values())),

@@ -382,6 +382,8 @@ def test_bad_shape(cls: type, name: str, value: Any) -> None:
         (AgentForce, "agent_id", "*"),
         (AgentForce, "seq", -1),
         (PlantState, "seq", -5),
+        (AgentForce, "dwell", -1e-9),
+        (AgentForce, "dwell", -1),
         (AgentTelemetry, "overruns", -1),
         (PlantEvent, "kind", ""),
         (PlantEvent, "agent_id", "x y"),

@@ -244,3 +244,27 @@ def test_sigstopped_agent_is_released_by_the_deadline_and_its_late_answer_droppe
     # No answer acted on any other tick than the one it was computed for.
     assert all(f["state_seq"] == f["seq"] for f in record.forces)
     assert events_of(record, "late_answer", "a2")
+
+
+def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
+    """A firmware agent stopped mid-run leaves by its token and sends no final zero force:
+    in lockstep it would be a second answer to the tick it last answered (dropped or late)."""
+    spec = lockstep_spec(
+        make_spec,
+        "ls-term",
+        barrier_timeout=30.0,
+        settle_hold=2.0,
+        faults=(Fault(0.5, "a1", signal.SIGTERM),),
+    )
+    launcher = launch(spec)
+    summary = launcher.wait(timeout=WAIT)
+    record = read_record(summary["record"])
+    assert launcher.agents["a1"].returncode == 0
+    assert summary["converged"], summary
+    assert summary["late_answers"] == 0 and not events_of(record, "late_answer"), summary
+    assert summary["duplicate_answers"] == 0 and summary["barrier_timeouts"] == 0, summary
+    (leave,) = events_of(record, "leave", "a1")
+    a1 = [f for f in record.forces if f["agent_id"] == "a1"]
+    assert a1 and all(s["agents_alive"] == 3 for s in record.states if s["t"] > leave["t"])
+    assert all(f["seq"] <= leave["t"] * spec.rate for f in a1)
+    assert all(f["state_seq"] == f["seq"] for f in record.forces)
