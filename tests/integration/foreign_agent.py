@@ -104,7 +104,8 @@ def run_agent(session: zenoh.Session, args: argparse.Namespace, stop: threading.
     token = session.liveliness().declare_token(f"{base}/agent/{args.agent_id}/alive")
     log.info("agent %s joined run %s", args.agent_id, args.run)
 
-    stop.wait()
+    while not stop.wait(1.0):  # until the end event or a signal; a bounded wait each time
+        continue
 
     with answering:  # an answer in progress goes out before the token is withdrawn
         token.undeclare()
