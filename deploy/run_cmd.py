@@ -232,9 +232,15 @@ def print_summary(s: dict) -> None:
         f"  fresh ticks     : {_fmt(None if share is None else 100 * share, ' %', '.1f')} "
         f"(every live agent's force from state <= 2 ticks old)"
     )
+    barrier = ""
+    if s["clock"] == "lockstep":
+        barrier = (
+            f"; barrier timeouts: {s['barrier_timeouts']}, late answers: "
+            f"{s.get('late_answers', 0)}, duplicate answers: {s.get('duplicate_answers', 0)}"
+        )
     print(
         f"  overruns        : {s['agent_overruns']} of {s['agent_ticks']} agent ticks; "
-        f"plant stalls: {s['plant_stalls']}; barrier timeouts: {s['barrier_timeouts']}"
+        f"plant stalls: {s['plant_stalls']}{barrier}"
     )
     print(f"  cold start      : {_fmt(s.get('cold_start_s'), ' s', '.2f')}")
     rej = s.get("rejections") or {}

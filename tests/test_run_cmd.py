@@ -94,3 +94,26 @@ def test_a_formation_that_cannot_settle_is_warned_about_before_the_run() -> None
         run_cmd.formation_note(replace(central, agents=run_cmd.spec_from_args(parse()).agents))
         is None
     )
+
+
+def summary_of(clock: str) -> dict:
+    return {
+        "run": "r", "clock": clock, "end_reason": "settled", "sim_time": 3.3, "wall_time": 0.2,
+        "real_time_factor": 16.5, "settling_time": 2.3, "converged": True, "final_error": 1e-3,
+        "agents_seen": ["a0", "a1"], "agents_dropped": [], "latency_p50_ms": 0.5,
+        "latency_p99_ms": 1.0, "control_delay_p50_ms": 0.6, "control_delay_p99_ms": 1.1,
+        "fresh_tick_share": 1.0, "agent_overruns": 0, "agent_ticks": 660, "plant_stalls": 0,
+        "barrier_timeouts": 2, "late_answers": 1, "duplicate_answers": 0, "cold_start_s": 1.0,
+        "rejections": {}, "record": "runs/r/run.mcap",
+    }  # fmt: skip
+
+
+def test_the_summary_shows_the_barrier_figures_in_lockstep_only(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    run_cmd.print_summary(summary_of("lockstep"))
+    lockstep = capsys.readouterr().out
+    assert "barrier timeouts: 2, late answers: 1, duplicate answers: 0" in lockstep
+    run_cmd.print_summary(summary_of("realtime"))
+    realtime = capsys.readouterr().out
+    assert "barrier" not in realtime and "plant stalls: 0" in realtime
