@@ -66,7 +66,6 @@ CLOCKS = ("realtime", "lockstep")
 TELEMETRY_PERIOD = 1.0  # [s] of wall time
 ATTACHMENT_WAIT = 5.0  # [s] wall: at most this long for the coordinator to be known
 EXIT_DEGENERATE = 3
-AGENT_RUNTIME_THREADS = 1  # Zenoh workers per runtime pool: one link, one message each way a tick
 
 
 @dataclass
@@ -556,7 +555,6 @@ def run_from_args(args: argparse.Namespace) -> int:
             connect=connect_endpoints(args),
             lease_ms=args.lease_ms,
             connect_timeout_ms=int(args.connect_timeout * 1000),
-            runtime_threads=AGENT_RUNTIME_THREADS,
         )
     except ValueError as exc:
         print(f"eciton agent: error: {exc}", file=sys.stderr)

@@ -48,6 +48,7 @@ MODES: tuple[str, ...] = ("peer", "client", "router")
 
 RUNTIME_ENV = "ZENOH_RUNTIME"
 RUNTIME_POOLS: tuple[str, ...] = ("rx", "tx", "app", "net", "acc")
+RUNTIME_HOST_POOL = "app"  # with runtime_threads set, every other pool is handed over to it
 
 HANDLER_ERROR = "handler_error"
 """Rejection reason: the user's callback raised."""
@@ -99,12 +100,20 @@ class BusConfig:
     ``lease_ms`` sets ``transport/link/tx/lease``: how long the other side waits for silence on
     this link before it drops it (and withdraws this session's liveliness tokens).
 
-    ``runtime_threads`` sets the worker threads of each of Zenoh's runtime pools (rx, tx, app,
-    net, acc) through the ``ZENOH_RUNTIME`` environment variable, which Zenoh reads once per
-    process, when its first session opens: it takes effect only for the first Bus of a process
-    and never overrides a ``ZENOH_RUNTIME`` the user set. None keeps Zenoh's defaults (two rx and
-    two app workers here). One worker per pool suits a process with one link and one message
-    each way per tick (an agent): fewer threads woken per message.
+    ``runtime_threads`` runs Zenoh on one runtime with that many worker threads: the rx, tx,
+    net and acc pools are handed over to the app pool (Zenoh's ``handover``), through the
+    ``ZENOH_RUNTIME`` environment variable, which Zenoh reads once per process, when its first
+    session opens: it takes effect only for the first Bus of a process and never overrides a
+    ``ZENOH_RUNTIME`` the user set. The default, one worker, suits every Eciton process (each
+    handles one message at a time in Python anyway); None keeps Zenoh's defaults (separate
+    pools, two rx and two app workers here). Why one runtime: a link's socket is registered
+    with the reactor of the pool that opened it (app on the connecting side, acc on the
+    listening side), while the task that reads it runs on rx, so with separate pools every
+    message received wakes two Zenoh threads, the reactor's and the reader's, before the
+    subscriber's. On one runtime the thread that the socket wakes reads it (zenoh 1.10.2,
+    2-core VM: per-thread context switches of one subscriber process, one Zenoh wake-up per
+    message instead of two; `eciton run --clock lockstep`, 4 interleaved pairs, 4 / 16 agent
+    processes 15.4 -> 17.6x / 6.7 -> 7.9x).
 
     ``low_latency`` turns on Zenoh's low-latency unicast transport
     (``transport/unicast/lowlatency``, which needs ``transport/unicast/qos/enabled = false``):
@@ -123,7 +132,7 @@ class BusConfig:
     multicast_scouting: bool = False
     lease_ms: int | None = None
     connect_timeout_ms: int | None = None  # keep retrying `connect` this long on open
-    runtime_threads: int | None = None  # workers per Zenoh runtime pool (first Bus of a process)
+    runtime_threads: int | None = 1  # Zenoh on one runtime of this many workers (first Bus only)
     low_latency: bool = True  # Zenoh's low-latency unicast transport (no batching, no QoS)
 
     def __post_init__(self) -> None:
@@ -154,8 +163,13 @@ class BusConfig:
         n = self.runtime_threads
         if n is None or RUNTIME_ENV in os.environ:
             return
-        pools = ", ".join(f"{pool}: (worker_threads: {n})" for pool in RUNTIME_POOLS)
-        os.environ[RUNTIME_ENV] = f"({pools})"
+        handed_over = [
+            f"{pool}: (handover: {RUNTIME_HOST_POOL})"
+            for pool in RUNTIME_POOLS
+            if pool != RUNTIME_HOST_POOL
+        ]
+        host = f"{RUNTIME_HOST_POOL}: (worker_threads: {n})"
+        os.environ[RUNTIME_ENV] = f"({', '.join([host, *handed_over])})"
 
     def to_zenoh(self) -> zenoh.Config:
         """The Zenoh configuration; the one place where Zenoh config keys are written."""

@@ -40,7 +40,6 @@ def run(args: argparse.Namespace) -> int:
         connect=connect_endpoints(args),
         lease_ms=args.lease_ms,
         connect_timeout_ms=int(args.connect_timeout * 1000),
-        runtime_threads=1,
     )
 
     def on_event(_key: str, msg: PlantEvent) -> None:

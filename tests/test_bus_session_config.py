@@ -146,12 +146,12 @@ def test_runtime_threads_sets_zenoh_runtime_once_and_never_overrides(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
-    BusConfig().apply_runtime()
+    BusConfig(runtime_threads=None).apply_runtime()  # Zenoh's own defaults
     assert "ZENOH_RUNTIME" not in os.environ
-    BusConfig(runtime_threads=1).apply_runtime()
+    BusConfig().apply_runtime()  # the default: one runtime of one worker
     assert os.environ["ZENOH_RUNTIME"] == (
-        "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1), "
-        "net: (worker_threads: 1), acc: (worker_threads: 1))"
+        "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+        "net: (handover: app), acc: (handover: app))"
     )
     monkeypatch.setenv("ZENOH_RUNTIME", "(rx: (worker_threads: 3))")
     BusConfig(runtime_threads=1).apply_runtime()
