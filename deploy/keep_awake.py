@@ -12,7 +12,9 @@ something does. The CPU never halts, so a wake-up on it is only a context switch
 It costs a whole CPU of power for as long as it runs and it helps only while CPUs would
 otherwise sit idle. Measured on a 2-core VM (this machine is noisy; the gain was larger when
 the machine was busier): lockstep with 1 agent process ran 1.1-2.3x faster with it and with 4
-1.05-1.45x, with 16 and 64 10-25 % slower (`eciton bench lockstep --keep-cpus-awake`); in real
+1.05-1.45x, with 16 and 64 10-25 % slower (`eciton bench lockstep --keep-cpus-awake`); since
+Zenoh runs on one runtime per process (one wake-up less per message), 1.7x with 1 agent process
+and no gain with 4 (22.2 -> 21.4x, one run); in real
 time 4 agents' latency p50 fell from 0.6-0.8 to about 0.5 ms while 32 agents lost 5 points of
 fresh ticks (`eciton bench runtime --keep-cpus-awake`). Hence opt-in: `eciton run
 --keep-cpus-awake` starts one per CPU the run may use and stops them with the run. Should the

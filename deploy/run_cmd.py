@@ -124,8 +124,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="keep every CPU busy at the lowest priority while the run lasts, so that no "
         "message waits for an idle CPU to wake (virtual machines without guest halt polling). "
-        "Helps a few agent processes (lockstep 1.05-2.3x faster, lower latency in real "
-        "time); with many it is slower. Burns all idle CPU; see deploy/keep_awake.py",
+        "Helps a single agent process (lockstep 1.7x faster on a 2-CPU VM, "
+        "lower latency in real time); with 4 or more it is no faster or slower. Burns all idle "
+        "CPU; see deploy/keep_awake.py",
     )
     p.add_argument(
         "--run-name",
