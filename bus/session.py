@@ -112,8 +112,8 @@ class BusConfig:
     message received wakes two Zenoh threads, the reactor's and the reader's, before the
     subscriber's. On one runtime the thread that the socket wakes reads it (zenoh 1.10.2,
     2-core VM: per-thread context switches of one subscriber process, one Zenoh wake-up per
-    message instead of two; `eciton run --clock lockstep`, 4 interleaved pairs, 4 / 16 agent
-    processes 15.4 -> 17.6x / 6.7 -> 7.9x).
+    message instead of two; lockstep runs of 4 / 16 agent processes through the launcher, 40
+    sim s, 4 interleaved pairs: 15.4 -> 17.6x / 6.7 -> 7.9x real time).
 
     ``low_latency`` turns on Zenoh's low-latency unicast transport
     (``transport/unicast/lowlatency``, which needs ``transport/unicast/qos/enabled = false``):
