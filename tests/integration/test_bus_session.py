@@ -6,9 +6,13 @@ side); multicast scouting is off. Every wait is on an Event or Condition with a 
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import socket
 import statistics
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -29,6 +33,7 @@ from bus.messages import (
 from bus.session import (
     HANDLER_ERROR,
     KEY_MISMATCH,
+    RUNTIME_POOLS,
     Bus,
     BusClosedError,
     BusConfig,
@@ -626,3 +631,37 @@ def test_a_liveliness_inbox_reports_appearance_and_withdrawal_in_order(
         got += inbox.drain()
         threading.Event().wait(0.01)
     assert got == [(K.alive("a1"), True), (K.alive("a1"), False)]
+
+
+# A fresh interpreter: Zenoh reads ZENOH_RUNTIME once per process, and this one has started it.
+ZENOH_THREADS_OF_A_BUS = """
+import json, os, sys
+from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
+threads = None if sys.argv[1] == "none" else int(sys.argv[1])
+config = BusConfig(listen=(loopback_endpoint(free_loopback_port()),), runtime_threads=threads)
+with Bus(config) as bus:
+    bus.publisher("eciton/threads/probe")
+    tasks = os.listdir("/proc/self/task")
+    names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in tasks]
+    bus.close(timeout=2.0)
+print(json.dumps(names))
+"""
+
+
+def zenoh_pools_of_a_bus(runtime_threads: str) -> set[str]:
+    """Zenoh's runtime pools (rx, tx, app, net, acc) with a thread in a process with one Bus."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    out = subprocess.run(
+        [sys.executable, "-c", ZENOH_THREADS_OF_A_BUS, runtime_threads],
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    names = json.loads(out.stdout.splitlines()[-1])
+    return {name.split("-")[0] for name in names if name.split("-")[0] in RUNTIME_POOLS}
+
+
+def test_by_default_zenoh_runs_on_one_runtime_and_none_keeps_its_pools() -> None:
+    """The handover in ZENOH_RUNTIME really takes (a Zenoh that ignored it would start rx, tx,
+    acc and net threads beside app), and runtime_threads=None leaves Zenoh's pools alone."""
+    assert zenoh_pools_of_a_bus("1") == {"app"}
+    assert zenoh_pools_of_a_bus("none") - {"app"}  # e.g. acc and net, listening here
