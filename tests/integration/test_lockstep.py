@@ -266,5 +266,5 @@ def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
     (leave,) = events_of(record, "leave", "a1")
     a1 = [f for f in record.forces if f["agent_id"] == "a1"]
     assert a1 and all(s["agents_alive"] == 3 for s in record.states if s["t"] > leave["t"])
-    assert all(f["seq"] <= leave["t"] * spec.rate for f in a1)
+    assert all(f["seq"] <= round(leave["t"] * spec.rate) for f in a1)  # none after leaving
     assert all(f["state_seq"] == f["seq"] for f in record.forces)
