@@ -14,7 +14,6 @@ Conventions (object frame {O}, planar):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -284,9 +283,6 @@ def saturate(f: np.ndarray, f_max: float | None) -> np.ndarray:
         return f
     if f_max < 0:
         raise ValueError(f"f_max must be >= 0, got {f_max}")
-    if f.shape == (2,):  # one agent's force, every control tick: skip numpy's reductions
-        norm = math.hypot(f[0], f[1])
-        return f * (f_max / norm) if norm > f_max else f
     norm = np.linalg.norm(f, axis=-1, keepdims=True)
     scale = np.where(norm > f_max, f_max / np.where(norm > 0, norm, 1.0), 1.0)
     return f * scale

@@ -185,18 +185,25 @@ def test_lockstep_run_equals_the_reference_simulator(make_spec, launch):
     assert np.abs(applied - f_ref).max() <= 1e-9
 
 
-def test_sigkilled_agent_is_released_by_liveliness_and_run_converges(make_spec, launch):
-    # A long barrier deadline: a release by the deadline would show as a barrier_timeout.
+def run_with_a1_stopped(make_spec, launch, prefix: str, sig: int):
+    """A Fig. 3 lockstep run in which a1 gets ``sig`` at t = 0.5 s: (launcher, summary, record).
+
+    A long barrier deadline: a release by the deadline would show as a barrier_timeout.
+    """
     spec = lockstep_spec(
         make_spec,
-        "ls-kill",
+        prefix,
         barrier_timeout=30.0,
         settle_hold=2.0,
-        faults=(Fault(0.5, "a1", signal.SIGKILL),),
+        faults=(Fault(0.5, "a1", sig),),
     )
     launcher = launch(spec)
     summary = launcher.wait(timeout=WAIT)
-    record = read_record(summary["record"])
+    return launcher, summary, read_record(summary["record"])
+
+
+def test_sigkilled_agent_is_released_by_liveliness_and_run_converges(make_spec, launch):
+    launcher, summary, record = run_with_a1_stopped(make_spec, launch, "ls-kill", signal.SIGKILL)
     assert launcher.agents["a1"].returncode == -signal.SIGKILL
     assert summary["converged"], summary
     assert summary["barrier_timeouts"] == 0 and not events_of(record, "barrier_timeout")
@@ -249,16 +256,7 @@ def test_sigstopped_agent_is_released_by_the_deadline_and_its_late_answer_droppe
 def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
     """A firmware agent stopped mid-run leaves by its token and sends no final zero force:
     in lockstep it would be a second answer to the tick it last answered (dropped or late)."""
-    spec = lockstep_spec(
-        make_spec,
-        "ls-term",
-        barrier_timeout=30.0,
-        settle_hold=2.0,
-        faults=(Fault(0.5, "a1", signal.SIGTERM),),
-    )
-    launcher = launch(spec)
-    summary = launcher.wait(timeout=WAIT)
-    record = read_record(summary["record"])
+    launcher, summary, record = run_with_a1_stopped(make_spec, launch, "ls-term", signal.SIGTERM)
     assert launcher.agents["a1"].returncode == 0
     assert summary["converged"], summary
     assert summary["late_answers"] == 0 and not events_of(record, "late_answer"), summary
@@ -266,5 +264,5 @@ def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
     (leave,) = events_of(record, "leave", "a1")
     a1 = [f for f in record.forces if f["agent_id"] == "a1"]
     assert a1 and all(s["agents_alive"] == 3 for s in record.states if s["t"] > leave["t"])
-    assert all(f["seq"] <= round(leave["t"] * spec.rate) for f in a1)  # none after leaving
+    assert all(f["seq"] <= round(leave["t"] * launcher.spec.rate) for f in a1)  # none after leaving
     assert all(f["state_seq"] == f["seq"] for f in record.forces)
