@@ -635,21 +635,29 @@ def test_a_liveliness_inbox_reports_appearance_and_withdrawal_in_order(
 
 # A fresh interpreter: Zenoh reads ZENOH_RUNTIME once per process, and this one has started it.
 ZENOH_THREADS_OF_A_BUS = """
-import json, os, sys
+import json, os, sys, threading
+from bus.messages import PlantEvent
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 threads = None if sys.argv[1] == "none" else int(sys.argv[1])
-config = BusConfig(listen=(loopback_endpoint(free_loopback_port()),), runtime_threads=threads)
-with Bus(config) as bus:
-    bus.publisher("eciton/threads/probe")
+endpoint = loopback_endpoint(free_loopback_port())
+listening = BusConfig(mode="router", listen=(endpoint,), runtime_threads=threads)
+connecting = BusConfig(mode="client", connect=(endpoint,), runtime_threads=threads)
+arrived = threading.Event()
+with Bus(listening) as plant, Bus(connecting) as agent:
+    plant.subscribe("eciton/threads/probe", PlantEvent, lambda _key, _msg: arrived.set())
+    pub = agent.publisher("eciton/threads/probe")
+    pub.wait_for_subscribers(10.0)
+    pub.put(PlantEvent("probe", 0.0))  # a message over a link: Zenoh's reader has run
+    assert arrived.wait(10.0), "the probe message did not arrive"
     tasks = os.listdir("/proc/self/task")
     names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in tasks]
-    bus.close(timeout=2.0)
 print(json.dumps(names))
 """
 
 
 def zenoh_pools_of_a_bus(runtime_threads: str) -> set[str]:
-    """Zenoh's runtime pools (rx, tx, app, net, acc) with a thread in a process with one Bus."""
+    """Zenoh's runtime pools (rx, tx, app, net, acc) with a thread in a process whose two Buses
+    have exchanged a message over a link."""
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     out = subprocess.run(
         [sys.executable, "-c", ZENOH_THREADS_OF_A_BUS, runtime_threads],
@@ -664,4 +672,4 @@ def test_by_default_zenoh_runs_on_one_runtime_and_none_keeps_its_pools() -> None
     """The handover in ZENOH_RUNTIME really takes (a Zenoh that ignored it would start rx, tx,
     acc and net threads beside app), and runtime_threads=None leaves Zenoh's pools alone."""
     assert zenoh_pools_of_a_bus("1") == {"app"}
-    assert zenoh_pools_of_a_bus("none") - {"app"}  # e.g. acc and net, listening here
+    assert "rx" in zenoh_pools_of_a_bus("none")  # Zenoh's own reader pool
