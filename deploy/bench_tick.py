@@ -1,7 +1,9 @@
 """`eciton bench tick`: the Python work of one lockstep tick, timed in this process.
 
 The plant's side of a tick of N agents: decode N answers, close the barrier, integrate, record
-(the MCAP record in a temporary directory), encode and "publish" the next state. One agent's
+(the plant's half: JSON and frames to a record writer process, plant/record_writer.py, which
+writes the MCAP file in a temporary directory beside this process, as it does beside the
+plant), encode and "publish" the next state. One agent's
 side: decode the state, step the firmware, encode its force. Both run the code the processes
 run (PlantProcess's and AgentProcess's message handlers), with publishers that encode each
 message and drop it instead of handing it to Zenoh. No process, thread or socket is involved,
@@ -29,6 +31,7 @@ from plant.core import PlantConfig
 from plant.model import rim_points
 from plant.process import PlantProcess, PlantRunConfig
 from plant.record import RunRecorder
+from plant.record_writer import WriterProcess
 
 DEFAULT_AGENTS = (1, 4, 16, 64)
 DEFAULT_TICKS = 2000
@@ -55,7 +58,7 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
     ids = [f"a{i}" for i in range(n)]
     r = [tuple(map(float, p)) for p in rim_points([360.0 * i / n for i in range(n)], 0.2)]
     passes = []
-    with RunRecorder(config.record_path, {}) as recorder:
+    with RunRecorder(config.record_path, {}, writer=WriterProcess) as recorder:
         plant.recorder = recorder
         plant.state_pub = plant.progress_pub = plant.events_pub = _DroppingPublisher()
         plant.live = set(ids)

@@ -40,10 +40,12 @@ from bus.session import Bus, BusConfig
 from plant.core import ForceSlot, PlantConfig, PlantCore
 from plant.model import ObjectParams
 from plant.record import RunRecorder
+from plant.record_writer import WriterProcess
 
 logger = logging.getLogger(__name__)
 
 CLOCKS = ("realtime", "lockstep")
+RECORD_WRITERS = ("process", "inline")  # where the MCAP writing runs (plant.record_writer)
 FRESH_TICKS = 2  # a force is fresh if computed from state at most this many ticks old
 MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its clock
 DIVERGED = 1e6  # ||e|| beyond which a run is ended as diverged
@@ -65,10 +67,15 @@ class PlantRunConfig:
     start_timeout: float = 30.0  # [s] wall; start anyway after this, recording who is missing
     barrier_timeout: float = 1.0  # [s] wall per lockstep tick
     scenario: dict = field(default_factory=dict)
+    record_writer: str = "process"  # MCAP writing in a writer process, or inline in this one
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        if self.record_writer not in RECORD_WRITERS:
+            raise ValueError(
+                f"record_writer must be one of {RECORD_WRITERS}, got {self.record_writer!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -509,7 +516,13 @@ class PlantProcess:
         cfg = self.config
         cfg.record_path.parent.mkdir(parents=True, exist_ok=True)
         wall_start = time.monotonic()
-        with Bus(cfg.bus) as bus, RunRecorder(cfg.record_path, cfg.scenario) as recorder:
+        # The writer process is started before the session opens: a child is never started
+        # from a process that holds one, even with exec (ZENOH-NOTES on fork).
+        writer = WriterProcess if cfg.record_writer == "process" else None
+        with (
+            RunRecorder(cfg.record_path, cfg.scenario, writer=writer) as recorder,
+            Bus(cfg.bus) as bus,
+        ):
             self.recorder = recorder
             self.state_pub = bus.publisher(self.keys.state)
             self.progress_pub = bus.publisher(self.keys.progress)
@@ -653,6 +666,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, default=0.2, help="R [m] (recorded only)")
     p.add_argument("--scenario-json", default="{}", help="scenario to record (JSON)")
     p.add_argument("--summary-out", type=Path, default=None, help="also write the summary here")
+    p.add_argument(
+        "--record-writer",
+        choices=RECORD_WRITERS,
+        default="process",
+        help="process: the MCAP writing runs in a writer process beside the plant, off the "
+        "tick (default); inline: in the plant's own tick",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
@@ -683,6 +703,7 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
         start_timeout=args.start_timeout,
         barrier_timeout=args.barrier_timeout,
         scenario=scenario,
+        record_writer=args.record_writer,
     )
 
 

@@ -36,6 +36,13 @@ loses only what was written in the last ``flush_interval_s``. There is no backgr
 the caller stops writing (a blocked plant), call ``flush()`` before blocking. There is no fsync:
 the data is in the OS page cache, which survives the process, not a power cut.
 
+Where the writing runs. ``RunRecorder`` does the cheap half (JSON, log times, the flush
+schedule) and hands each message to a RecordSink: ``McapFile`` in this process by default, or,
+as the plant does, ``plant.record_writer.WriterProcess``, which frames the messages down a pipe
+to a writer process that runs the McapFile, so that the MCAP work stays off the plant's tick.
+There a SIGKILLed plant loses only the frames not yet sent (at most 16 KiB), and the writer
+still finishes the file, footer included.
+
 The recorder knows nothing of the bus: it takes plain Python values (numpy arrays and scalars are
 converted with ``tolist()``). Non-finite floats are written as ``NaN`` / ``Infinity``, which
 Python's json reads back but strict JSON parsers reject.
@@ -50,7 +57,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 import msgspec
 import numpy as np
@@ -221,31 +228,28 @@ def _sim_ns(t: float) -> int:
     return round(float(t) * 1e9)
 
 
-class RunRecorder:
-    """Writes one run to an MCAP file. A context manager; ``close()`` finishes the file.
+class RecordSink(Protocol):
+    """Where RunRecorder's encoded messages go: the MCAP file, in this process or another."""
 
-    Every write method takes a plain dict and returns at once; the file is flushed at least every
-    ``flush_interval_s`` of wall time while writes keep coming (see the module docstring).
-    ``clock`` is the wall clock used for that schedule, injectable for tests.
+    def add(self, topic: str, log_ns: int, sequence: int, data: bytes) -> None: ...
+    def flush(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class McapFile:
+    """The MCAP file itself: schemas and channels, messages added to zstd chunks, the footer.
+
+    The costly half of recording (the mcap writer's per-message work is pure Python, and a flush
+    compresses the chunk); RunRecorder does the cheap half (JSON, log times, the flush schedule)
+    and hands each message here, or to plant.record_writer's process that runs one of these.
     """
 
-    def __init__(
-        self,
-        path: str | Path,
-        scenario: dict,
-        flush_interval_s: float = 0.5,
-        *,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.path = Path(path)
-        self._flush_interval_s = float(flush_interval_s)
-        self._clock = clock
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = self.path.open("wb")
+    def __init__(self, file: BinaryIO) -> None:
+        self._file = file
         # zstd chunks: Foxglove and PlotJuggler read them, and they shrink the JSON ~3.5x.
         # Message indexes stay on (the default): ~16 B a message outside the chunks, but they
         # are what lets a viewer seek a long run without decompressing it all.
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer = Writer(file, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"eciton; {LIBRARY_IDENTIFIER}")
         # Schemas and channels go into the first chunk (with the scenario) and, on close(), are
         # repeated in the summary section.
@@ -259,6 +263,57 @@ class RunRecorder:
             self._channel_ids[topic] = self._writer.register_channel(
                 topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
             )
+
+    def add(self, topic: str, log_ns: int, sequence: int, data: bytes) -> None:
+        self._writer.add_message(
+            channel_id=self._channel_ids[topic],
+            log_time=log_ns,
+            data=data,
+            publish_time=log_ns,
+            sequence=sequence,
+        )
+
+    def flush(self) -> None:
+        """Finish the open chunk, write it and its indexes, flush the file object."""
+        self._writer.flush()
+
+    def close(self) -> None:
+        """Write the footer and summary section and close the file."""
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+
+class RunRecorder:
+    """Writes one run to an MCAP file. A context manager; ``close()`` finishes the file.
+
+    Every write method takes a plain dict and returns at once; the file is flushed at least every
+    ``flush_interval_s`` of wall time while writes keep coming (see the module docstring).
+    ``clock`` is the wall clock used for that schedule, injectable for tests. ``writer`` makes
+    the RecordSink from the opened file: McapFile (the default) writes MCAP in this process,
+    ``plant.record_writer.WriterProcess`` hands the file to a writer process.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        scenario: dict,
+        flush_interval_s: float = 0.5,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        writer: Callable[[BinaryIO], RecordSink] | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self._flush_interval_s = float(flush_interval_s)
+        self._clock = clock
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        file = self.path.open("wb")
+        try:
+            self._sink: RecordSink = (writer or McapFile)(file)
+        except BaseException:
+            file.close()
+            raise
         self._last_flush = self._clock()
         self._last_log_ns: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self._sequence: dict[str, int] = dict.fromkeys(TOPICS, 0)
@@ -304,7 +359,7 @@ class RunRecorder:
     def flush(self) -> None:
         """Finish the open chunk and hand everything written so far to the OS."""
         self._check_open()
-        self._writer.flush()
+        self._sink.flush()
         self.flush_count += 1
         self._last_flush = self._clock()
 
@@ -313,10 +368,7 @@ class RunRecorder:
         if self._closed:
             return
         self._closed = True
-        try:
-            self._writer.finish()
-        finally:
-            self._file.close()
+        self._sink.close()
         log.info(
             "closed %s: %d messages, %d flushes, %d bytes",
             self.path,
@@ -361,13 +413,7 @@ class RunRecorder:
         self._last_log_ns[topic] = log_ns
         self._latest_ns = max(self._latest_ns, log_ns)
         self._sequence[topic] += 1
-        self._writer.add_message(
-            channel_id=self._channel_ids[topic],
-            log_time=log_ns,
-            data=data,
-            publish_time=log_ns,
-            sequence=self._sequence[topic],
-        )
+        self._sink.add(topic, log_ns, self._sequence[topic], data)
         self.message_count += 1
         if self._clock() - self._last_flush >= self._flush_interval_s:
             self.flush()

@@ -12,6 +12,7 @@ import time
 from multiprocessing.connection import Connection
 from multiprocessing.synchronize import Event as EventType
 from pathlib import Path
+from typing import Any
 
 import matplotlib.image
 import numpy as np
@@ -82,10 +83,15 @@ def _forces(k: int, agents: list[str]) -> dict:
     return {"t": k * DT, "seq": k, "forces": per_agent}
 
 
-def _write_run(path: Path, ticks: int = 200, summary: bool = True) -> dict[str, list[dict]]:
-    """A run: 4 agents join, a2 goes stale at tick 120, an end event; returns what was written."""
+def _write_run(
+    path: Path, ticks: int = 200, summary: bool = True, writer: Any = None
+) -> dict[str, list[dict]]:
+    """A run: 4 agents join, a2 goes stale at tick 120, an end event; returns what was written.
+
+    ``writer`` is RunRecorder's (None: the MCAP file in this process).
+    """
     written: dict[str, list[dict]] = {"states": [], "forces": [], "events": [], "telemetry": []}
-    with RunRecorder(path, SCENARIO) as rec:
+    with RunRecorder(path, SCENARIO, writer=writer) as rec:
         for agent in AGENTS:
             ev = {"t": 0.0, "kind": "join", "agent_id": agent, "detail": "", "data": {}}
             rec.event(ev)
