@@ -49,6 +49,7 @@ MODES: tuple[str, ...] = ("peer", "client", "router")
 RUNTIME_ENV = "ZENOH_RUNTIME"
 RUNTIME_POOLS: tuple[str, ...] = ("rx", "tx", "app", "net", "acc")
 RUNTIME_HOST_POOL = "app"  # with runtime_threads set, every other pool is handed over to it
+RX_BUFFER_BYTES = 1 << 20  # 16 of Zenoh's 64 kB link receive buffers (see BusConfig)
 
 HANDLER_ERROR = "handler_error"
 """Rejection reason: the user's callback raised."""
@@ -124,6 +125,25 @@ class BusConfig:
     against 1900-2200 without it on a 2-core VM. Measured on zenoh 1.10.2: a session with it
     and one without still connect and exchange messages, so a stock Zenoh tool can join a run.
     Zenoh's low-latency transport does not fragment: one message must fit in one batch (64 kB).
+
+    ``stamp_arrivals`` turns on Zenoh's timestamping (``timestamping/enabled``): this session's
+    hybrid logical clock stamps every sample that reaches it without a timestamp, as it arrives
+    from the network, before any handler runs. ``Inbox.drain_stamped`` turns the stamps into
+    arrival times on the monotonic clock, so a loop that drains once in a while still knows when
+    each message came, without a Python thread woken per message (measured on zenoh 1.10.2: a
+    router's stamp on a client's put is 0.4-0.6 ms after the put, i.e. the transport). A
+    sample that its sender stamped keeps the sender's stamp (its clock, not ours).
+
+    ``rx_buffer_bytes`` sets ``transport/link/rx/buffer_size``: Zenoh reads each link into
+    buffers of the link's batch size (64 kB) drawn from a pool of buffer_size / 64 kB of them,
+    and a buffer stays out of the pool while any sample read into it is alive (in a handler, a
+    ring channel, a Python object). Zenoh's default, 64 kB, is a pool of one: a second sample in
+    flight on a link allocates and zeroes a fresh 64 kB buffer, which is then freed again. The
+    plant, holding a tick's forces in a ring until its loop reads them, did that for most
+    messages at 64 agents (10-19 thousand page faults in 3 s, memset and page clearing among
+    its top costs in perf). 1 MiB (16 buffers, allocated only as needed) took that to a few
+    hundred, and the plant's CPU time in 3 s of a 64-agent real-time run from 1094 / 1275 /
+    1223 ms to 1000 / 1105 / 941 ms (zenoh 1.10.2, 2-core VM). None keeps Zenoh's default.
     """
 
     mode: str = "peer"
@@ -134,6 +154,8 @@ class BusConfig:
     connect_timeout_ms: int | None = None  # keep retrying `connect` this long on open
     runtime_threads: int | None = 1  # Zenoh on one runtime of this many workers (first Bus only)
     low_latency: bool = True  # Zenoh's low-latency unicast transport (no batching, no QoS)
+    stamp_arrivals: bool = False  # Zenoh timestamps every sample that arrives without one
+    rx_buffer_bytes: int | None = RX_BUFFER_BYTES  # per link: up to 16 receive buffers reused
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -142,6 +164,8 @@ class BusConfig:
         object.__setattr__(self, "connect", _endpoints(self.connect, "connect"))
         if not isinstance(self.low_latency, bool):
             raise ValueError(f"low_latency must be a bool, got {self.low_latency!r}")
+        if not isinstance(self.stamp_arrivals, bool):
+            raise ValueError(f"stamp_arrivals must be a bool, got {self.stamp_arrivals!r}")
         if not isinstance(self.multicast_scouting, bool):
             raise ValueError(f"multicast_scouting must be a bool, got {self.multicast_scouting!r}")
         lease = self.lease_ms
@@ -149,6 +173,9 @@ class BusConfig:
             isinstance(lease, bool) or not isinstance(lease, int) or lease <= 0
         ):
             raise ValueError(f"lease_ms must be a positive int or None, got {self.lease_ms!r}")
+        rx = self.rx_buffer_bytes
+        if rx is not None and (isinstance(rx, bool) or not isinstance(rx, int) or rx <= 0):
+            raise ValueError(f"rx_buffer_bytes must be a positive int or None, got {rx!r}")
         threads = self.runtime_threads
         if threads is not None and (
             isinstance(threads, bool) or not isinstance(threads, int) or threads <= 0
@@ -181,6 +208,11 @@ class BusConfig:
         if self.low_latency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
+        if self.rx_buffer_bytes is not None:
+            conf.insert_json5("transport/link/rx/buffer_size", json.dumps(self.rx_buffer_bytes))
+        if self.stamp_arrivals:
+            on = {"router": True, "peer": True, "client": True}
+            conf.insert_json5("timestamping/enabled", json.dumps(on))
         if self.lease_ms is not None:
             conf.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
         if self.connect_timeout_ms is not None:
@@ -206,6 +238,8 @@ class BusConfig:
             "connect_timeout_ms": self.connect_timeout_ms,
             "runtime_threads": self.runtime_threads,
             "low_latency": self.low_latency,
+            "stamp_arrivals": self.stamp_arrivals,
+            "rx_buffer_bytes": self.rx_buffer_bytes,
         }
 
     @classmethod
@@ -220,6 +254,8 @@ class BusConfig:
             "connect_timeout_ms",
             "runtime_threads",
             "low_latency",
+            "stamp_arrivals",
+            "rx_buffer_bytes",
         }
         unknown = set(d) - known
         if unknown:
@@ -472,6 +508,33 @@ class Inbox(Generic[M]):
         accept, msg_type = self._bus._accept, self._msg_type
         samples = _pending_samples(self._zsub, self._bus)
         return [m for m in (accept(sample, msg_type) for sample in samples) if m is not None]
+
+    def drain_stamped(self) -> list[tuple[str, M, float | None]]:
+        """(key, message, arrival) for every valid sample since the last drain, in order.
+
+        ``arrival`` is the sample's Zenoh timestamp on this process's monotonic clock (the
+        session stamps arriving samples with ``BusConfig.stamp_arrivals``), or None for a sample
+        without one. The wall-to-monotonic offset is read once per drain.
+        """
+        assert self._zsub is not None
+        accept, msg_type = self._bus._accept, self._msg_type
+        samples = _pending_samples(self._zsub, self._bus)
+        if not samples:
+            return []
+        wall_minus_monotonic = time.time() - time.monotonic()
+        out = []
+        for sample in samples:
+            accepted = accept(sample, msg_type)
+            if accepted is None:
+                continue
+            stamp = sample.timestamp  # a hybrid logical clock time: UNIX epoch, 32.32 bits
+            arrival = (
+                None
+                if stamp is None
+                else stamp.get_time_as_ntp64().as_secs_f64() - wall_minus_monotonic
+            )
+            out.append((accepted[0], accepted[1], arrival))
+        return out
 
 
 class LivelinessInbox:

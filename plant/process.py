@@ -1,9 +1,10 @@
 """The plant process: integrates the carried object, publishes its state, aggregates the forces.
 
 Real time: physics steps at a fixed rate on the monotonic clock (late wake-ups catch up, so sim
-time follows wall time), each agent's latest force held and applied at its true contact point;
-every tick period the state is published. A force older than the staleness timeout stops acting;
-presence comes from the agents' liveliness tokens.
+time follows wall time), each agent's latest force held and applied at its true contact point
+from the physics step after it arrived (Zenoh stamps each on arrival; the loop reads them once a
+tick); every tick period the state is published. A force older than the staleness timeout
+stops acting; presence comes from the agents' liveliness tokens.
 
 Lockstep: the plant publishes tick k and waits until every live agent has answered with a force
 tagged k, or until the per-tick wall-clock deadline; only answers tagged k, received while tick k
@@ -28,7 +29,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +37,7 @@ import numpy as np
 
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentTelemetry, PlantEvent, PlantState
-from bus.session import Bus, BusConfig
+from bus.session import Bus, BusConfig, Inbox
 from plant.core import ForceSlot, PlantConfig, PlantCore
 from plant.model import ObjectParams
 from plant.record import RunRecorder
@@ -54,6 +55,7 @@ RECORD_BATCH = 25  # lockstep ticks recorded together
 PROGRESS_PERIOD = 0.05  # [s] wall: the state goes to plant/progress at most this often
 BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a lockstep barrier waiting longer flushes the record
 REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
+FORCE_INBOX_TICKS = 32  # real time: forces kept per agent between two drains (a stalled plant)
 
 
 @dataclass(frozen=True)
@@ -112,9 +114,9 @@ class PlantProcess:
         self.cond = threading.Condition()
         # Shared with the Zenoh callbacks, guarded by self.cond:
         self.live: set[str] = set()
-        # Real time: every force that arrived since the loop last looked, in arrival order, so
-        # each can act from the physics step at which it arrived (the loop wakes once a tick).
-        self.arrivals: list[tuple[float, AgentForce]] = []
+        # Real time: the forces wait in a Zenoh ring channel, stamped by Zenoh on arrival, until
+        # the loop drains them once a tick (see _run_realtime); set by run().
+        self.force_inbox: Inbox[AgentForce] | None = None
         self.presence: list[tuple[str, bool, float]] = []
         self.telemetry: dict[str, AgentTelemetry] = {}
         self.sent_at: dict[int, float] = {}
@@ -145,17 +147,21 @@ class PlantProcess:
         self.stalls = 0
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
+    def _note_latency(self, msg: AgentForce, received: float) -> None:
+        """Control delay and plant -> agent -> plant latency of one answer (cond held)."""
+        sent = self.sent_at.get(msg.seq)
+        if sent is not None and msg.dwell > 0:
+            self.control_delay.append(received - sent)
+            self.latency.append(max(0.0, received - sent - msg.dwell))
+
     def _on_force(self, _key: str, msg: AgentForce) -> None:
+        """Lockstep: an answer (on Zenoh's callback thread); the one that completes the tick
+        runs it."""
         now = time.monotonic()
         agent_id = msg.agent_id
         with self.cond:
-            sent = self.sent_at.get(msg.seq)
-            if sent is not None and msg.dwell > 0:
-                self.control_delay.append(now - sent)
-                self.latency.append(max(0.0, now - sent - msg.dwell))
-            if not self.lockstep:
-                self.arrivals.append((now, msg))
-            elif msg.seq == self.open_tick:
+            self._note_latency(msg, now)
+            if msg.seq == self.open_tick:
                 if agent_id in self.answers:  # the first answer to a tick is the one that acts
                     self.duplicate_answers += 1
                     return
@@ -225,8 +231,18 @@ class PlantProcess:
                 self._event("leave", agent_id, "liveliness token withdrawn")
 
     def _take_arrivals(self) -> tuple[list[tuple[float, AgentForce]], set[str]]:
+        """Real time: every force that arrived since the last call, with its arrival time."""
+        assert self.force_inbox is not None
+        drained = self.force_inbox.drain_stamped()
+        now = time.monotonic()
+        arrivals = []
         with self.cond:
-            arrivals, self.arrivals = self.arrivals, []
+            for _key, msg, arrived in drained:
+                # Zenoh's stamp (None only if the sender stamped nothing and we did not either;
+                # never later than now, whoever's clock stamped it)
+                received = now if arrived is None else min(arrived, now)
+                self._note_latency(msg, received)
+                arrivals.append((received, msg))
             return arrivals, set(self.live)
 
     def _apply(self, received: float, msg: AgentForce) -> None:
@@ -354,8 +370,11 @@ class PlantProcess:
         Sim time t corresponds to wall time t0 + t. At each tick boundary the loop integrates
         the tick just past in physics steps, and a force that arrived during it acts from the
         first step that starts after its arrival: the same as waking every physics step, at a
-        tenth of the wake-ups. Staleness is judged at each tick's nominal wall time, so a late
-        wake-up of the plant itself does not make every agent look stale.
+        tenth of the wake-ups. The forces wait in a Zenoh ring channel until then, each stamped
+        by Zenoh as it arrived (BusConfig.stamp_arrivals), so no Python thread wakes per force:
+        at 64 agents that was 6400 thread wake-ups a second. Staleness is judged at each tick's
+        nominal wall time, so a late wake-up of the plant itself does not make every agent look
+        stale.
         """
         core, cfg = self.core, self.config.plant
         dt, substeps, period = cfg.physics_dt, cfg.substeps, cfg.tick_period
@@ -521,13 +540,18 @@ class PlantProcess:
         writer = WriterProcess if cfg.record_writer == "process" else None
         with (
             RunRecorder(cfg.record_path, cfg.scenario, writer=writer) as recorder,
-            Bus(cfg.bus) as bus,
+            # Real time: Zenoh stamps each force as it arrives (see _run_realtime).
+            Bus(cfg.bus if self.lockstep else replace(cfg.bus, stamp_arrivals=True)) as bus,
         ):
             self.recorder = recorder
             self.state_pub = bus.publisher(self.keys.state)
             self.progress_pub = bus.publisher(self.keys.progress)
             self.events_pub = bus.publisher(self.keys.events)
-            bus.subscribe(self.keys.all_forces, AgentForce, self._on_force)
+            if self.lockstep:
+                bus.subscribe(self.keys.all_forces, AgentForce, self._on_force)
+            else:
+                capacity = max(FORCE_INBOX_TICKS * cfg.expected_agents, 1024)
+                self.force_inbox = bus.inbox(self.keys.all_forces, AgentForce, capacity=capacity)
             bus.subscribe(self.keys.all_telemetry, AgentTelemetry, self._on_telemetry)
             bus.watch_liveliness(self.keys.all_alive, self._on_alive)
             bus.declare_token(self.keys.plant_alive)

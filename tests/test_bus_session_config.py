@@ -47,6 +47,28 @@ def test_low_latency_transport_is_on_by_default_and_can_be_turned_off() -> None:
     assert json.loads(z.get_json("transport/unicast/qos/enabled")) is True
 
 
+def test_link_receive_buffers_default_to_a_pool_of_16_and_can_be_left_to_zenoh() -> None:
+    z = BusConfig().to_zenoh()
+    assert json.loads(z.get_json("transport/link/rx/buffer_size")) == 16 * 65536
+    zenoh_default = json.loads(BusConfig(rx_buffer_bytes=None).to_zenoh().get_json(
+        "transport/link/rx/buffer_size"))  # fmt: skip
+    assert zenoh_default == 65535
+
+
+def test_stamp_arrivals_turns_on_zenoh_timestamping_in_every_mode() -> None:
+    key = "timestamping/enabled"
+    assert json.loads(BusConfig(stamp_arrivals=True).to_zenoh().get_json(key)) == {
+        "router": True,
+        "peer": True,
+        "client": True,
+    }
+    assert json.loads(BusConfig().to_zenoh().get_json(key)) != {
+        "router": True,
+        "peer": True,
+        "client": True,
+    }
+
+
 def test_empty_listen_is_written_as_listen_nowhere() -> None:
     z = BusConfig().to_zenoh()
     assert json.loads(z.get_json("listen/endpoints")) == []
@@ -65,6 +87,7 @@ def test_scouting_can_be_turned_on() -> None:
         BusConfig(mode="router", listen=("tcp/127.0.0.1:7447",)),
         BusConfig(connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"), lease_ms=500),
         BusConfig(low_latency=False),
+        BusConfig(stamp_arrivals=True, rx_buffer_bytes=None),
     ],
 )
 def test_dict_round_trip_through_json(config: BusConfig) -> None:
@@ -96,6 +119,9 @@ def test_from_dict_rejects_unknown_keys_and_uses_defaults() -> None:
         ({"lease_ms": 1.5}, "lease_ms"),
         ({"lease_ms": True}, "lease_ms"),
         ({"multicast_scouting": 1}, "multicast_scouting"),
+        ({"stamp_arrivals": 1}, "stamp_arrivals"),
+        ({"rx_buffer_bytes": 0}, "rx_buffer_bytes"),
+        ({"rx_buffer_bytes": 2.5}, "rx_buffer_bytes"),
     ],
 )
 def test_invalid_configs_are_rejected(kwargs: dict[str, object], match: str) -> None:

@@ -614,6 +614,39 @@ def test_an_inbox_holds_what_arrived_on_the_link_before_the_message_in_hand(
         plant.inbox(K.state, dict)  # type: ignore[type-var]
 
 
+@pytest.mark.parametrize("stamp_arrivals", [True, False])
+def test_a_stamped_inbox_gives_each_message_its_arrival_time(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus], stamp_arrivals: bool
+) -> None:
+    """With stamp_arrivals, Zenoh stamps each sample as it arrives: drained later, every message
+    still has a time between its put and the drain, on this process's monotonic clock."""
+    plant = open_buses(BusConfig(listen=(endpoint,), stamp_arrivals=stamp_arrivals))
+    agent = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    inbox = plant.inbox(K.all_forces, AgentForce)
+    done: Inbox[float] = Inbox()
+    plant.subscribe(K.state, PlantState, lambda _k, _s: done.put(time.monotonic()))
+    force_pub, state_pub = agent.publisher(K.force("a1")), agent.publisher(K.state)
+    assert force_pub.wait_for_subscribers(WAIT) and state_pub.wait_for_subscribers(WAIT)
+    put_at = []
+    for seq in range(20):
+        put_at.append(time.monotonic())
+        force_pub.put(force(seq))
+    state_pub.put(state(0))  # after the forces on the same link: they are in when it is
+    assert done.wait_for(lambda items: len(items) == 1)
+    drained = inbox.drain_stamped()
+    drained_at = time.monotonic()
+    assert [m.seq for _, m, _ in drained] == list(range(20))
+    arrivals = [arrival for _, _, arrival in drained]
+    if not stamp_arrivals:
+        assert arrivals == [None] * 20
+        return
+    assert all(a is not None for a in arrivals)
+    for put, arrival in zip(put_at, arrivals, strict=True):
+        assert put - 1e-3 <= arrival <= drained_at, (put, arrival, drained_at)
+    assert arrivals == sorted(arrivals)
+    assert arrivals[-1] <= done.items[0]  # stamped before the state that came after it
+
+
 def test_a_liveliness_inbox_reports_appearance_and_withdrawal_in_order(
     pair: tuple[Bus, Bus],
 ) -> None:
