@@ -41,7 +41,7 @@ from bus.session import Bus, BusConfig, Inbox
 from plant.core import ForceSlot, PlantConfig, PlantCore
 from plant.model import ObjectParams
 from plant.record import RunRecorder
-from plant.record_writer import WriterProcess
+from plant.record_writer import RecordWriterError, WriterProcess
 
 logger = logging.getLogger(__name__)
 
@@ -753,7 +753,11 @@ def run_from_args(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    summary = plant.run()
+    try:
+        summary = plant.run()
+    except RecordWriterError as exc:  # the record is not whole: the run failed
+        print(f"plant: error: {exc}", file=sys.stderr)
+        return 1
     text = json.dumps(summary)
     if args.summary_out:
         args.summary_out.write_text(text)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import multiprocessing
 import os
-import select
 import signal
 from multiprocessing.connection import Connection
 from multiprocessing.synchronize import Event as EventType
@@ -23,22 +22,10 @@ from plant.record_writer import (
     WriterProcess,
     write_frames,
 )
+from tests.processes import await_exit
 from tests.test_record import SCENARIO, _state, _write_run
 
 EXIT_TIMEOUT = 30.0
-
-
-def _await_exit(pid: int, timeout: float) -> bool:
-    """True once process ``pid`` (not our child) has exited, at most ``timeout`` s."""
-    try:
-        fd = os.pidfd_open(pid)
-    except ProcessLookupError:
-        return True
-    try:
-        readable, _, _ = select.select([fd], [], [], timeout)
-        return bool(readable)
-    finally:
-        os.close(fd)
 
 
 class ListSink:
@@ -132,12 +119,12 @@ def test_a_sigkilled_plant_still_leaves_a_complete_record(tmp_path: Path) -> Non
         child.join(10.0)
         assert child.exitcode == -signal.SIGKILL
         # The pipe ended with the plant: the writer finishes the file and exits on its own.
-        assert _await_exit(writer_pid, EXIT_TIMEOUT), "the writer outlived the plant"
+        assert await_exit(writer_pid, EXIT_TIMEOUT), "the writer outlived the plant"
     finally:
         if child.is_alive():
             child.kill()
         child.join(10.0)
-        if writer_pid is not None and not _await_exit(writer_pid, 0):
+        if writer_pid is not None and not await_exit(writer_pid, 0):
             os.kill(writer_pid, signal.SIGKILL)
     record = read_record(path)
     assert record.complete  # footer written: the writer closed the file

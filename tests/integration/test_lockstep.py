@@ -15,7 +15,6 @@ left); every wait is bounded.
 from __future__ import annotations
 
 import os
-import select
 import signal
 import threading
 from collections.abc import Callable
@@ -34,6 +33,7 @@ from deploy.launcher import Fault, Launcher
 from plant.model import ObjectParams
 from plant.record import RunRecord, read_record
 from plant.reference import Scenario, simulate
+from tests.processes import await_exit, children
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -269,28 +269,6 @@ def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
     assert all(f["state_seq"] == f["seq"] for f in record.forces)
 
 
-def _children(pid: int) -> list[int]:
-    """The PIDs of a process's children (Linux: /proc/<pid>/task/*/children)."""
-    out: list[int] = []
-    for task in os.listdir(f"/proc/{pid}/task"):
-        with open(f"/proc/{pid}/task/{task}/children") as f:
-            out += [int(c) for c in f.read().split()]
-    return out
-
-
-def _await_exit(pid: int, timeout: float) -> bool:
-    """True once process ``pid`` (not our child) has exited, at most ``timeout`` s."""
-    try:
-        fd = os.pidfd_open(pid)
-    except ProcessLookupError:
-        return True
-    try:
-        readable, _, _ = select.select([fd], [], [], timeout)
-        return bool(readable)
-    finally:
-        os.close(fd)
-
-
 def test_a_sigkilled_plant_leaves_a_complete_record_and_no_writer(make_spec, launch):
     """The record writer process outlives the plant only to finish the file."""
     spec = lockstep_spec(make_spec, "ls-plant-kill", end_on_settle=False, duration=600.0)
@@ -298,10 +276,10 @@ def test_a_sigkilled_plant_leaves_a_complete_record_and_no_writer(make_spec, lau
     assert launcher.plant is not None
     with watching(launcher) as watch:
         assert watch.sim_time(1.0).wait(60), "the run did not get to t = 1 s"
-    (writer,) = _children(launcher.plant.pid)
+    (writer,) = children(launcher.plant.pid)
     os.kill(launcher.plant.pid, signal.SIGKILL)
     assert launcher.plant.wait(10) == -signal.SIGKILL
-    assert _await_exit(writer, 30), "the record writer outlived the plant"
+    assert await_exit(writer, 30), "the record writer outlived the plant"
     record = read_record(spec.record_path)
     assert record.complete and record.summary is None
     seqs = [s["seq"] for s in record.states]
