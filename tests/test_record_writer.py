@@ -11,9 +11,11 @@ from multiprocessing.synchronize import Event as EventType
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from plant.process import PlantRunConfig
-from plant.record import RunRecorder, read_record
+from plant.record import TOPICS, RunRecorder, read_record
 from plant.record_writer import (
     FRAME_HEADER,
     OP_FLUSH,
@@ -63,6 +65,38 @@ def test_frames_are_applied_in_order_across_reads() -> None:
         ("flush",),
         ("add", "/forces", -5, 8, b"x" * 3000),
     ]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    messages=st.lists(
+        st.tuples(
+            st.integers(0, len(TOPICS) - 1),
+            st.integers(0, 2**32 - 1),
+            st.integers(-(2**63), 2**63 - 1),
+            st.binary(max_size=300),
+            st.booleans(),  # a flush after it
+        ),
+        max_size=30,
+    ),
+    cuts=st.lists(st.integers(1, 64), min_size=1, max_size=50),
+)
+def test_any_frames_read_in_any_pieces_come_out_as_sent(messages: list, cuts: list[int]) -> None:
+    stream, expected = b"", []
+    for topic, sequence, log_ns, data, flush in messages:
+        stream += _frame(OP_MESSAGE, topic, sequence, log_ns, data)
+        expected.append(("add", TOPICS[topic], log_ns, sequence, data))
+        if flush:
+            stream += _frame(OP_FLUSH)
+            expected.append(("flush",))
+    pieces, pos, i = [], 0, 0
+    while pos < len(stream):
+        pieces.append(stream[pos : pos + cuts[i % len(cuts)]])
+        pos, i = pos + cuts[i % len(cuts)], i + 1
+    reads = iter([*pieces, b""])
+    sink = ListSink()
+    assert write_frames(lambda _n: next(reads), sink) == 0
+    assert sink.calls == expected
 
 
 def test_a_frame_cut_off_by_the_end_is_dropped_and_counted() -> None:

@@ -275,7 +275,7 @@ def test_a_sigkilled_plant_leaves_a_complete_record_and_no_writer(make_spec, lau
     launcher = launch(spec)
     assert launcher.plant is not None
     with watching(launcher) as watch:
-        assert watch.sim_time(1.0).wait(60), "the run did not get to t = 1 s"
+        assert watch.sim_time(2.0).wait(60), "the run did not get to t = 2 s"
     (writer,) = children(launcher.plant.pid)
     os.kill(launcher.plant.pid, signal.SIGKILL)
     assert launcher.plant.wait(10) == -signal.SIGKILL
@@ -283,4 +283,5 @@ def test_a_sigkilled_plant_leaves_a_complete_record_and_no_writer(make_spec, lau
     record = read_record(spec.record_path)
     assert record.complete and record.summary is None
     seqs = [s["seq"] for s in record.states]
-    assert seqs == list(range(len(seqs))) and len(seqs) >= 50, seqs[-3:]
+    # 200 ticks were out; unsent at the kill: at most one record batch and 16 KiB of frames
+    assert seqs == list(range(len(seqs))) and len(seqs) >= 100, seqs[-3:]
