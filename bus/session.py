@@ -132,7 +132,11 @@ class BusConfig:
     arrival times on the monotonic clock, so a loop that drains once in a while still knows when
     each message came, without a Python thread woken per message (measured on zenoh 1.10.2: a
     router's stamp on a client's put is 0.4-0.6 ms after the put, i.e. the transport). A
-    sample that its sender stamped keeps the sender's stamp (its clock, not ours).
+    sample stamped before it got here (its sender or a router on the way stamped it) keeps that
+    stamp, another node's clock: ``drain_stamped`` gives no arrival for it. Zenoh routers stamp
+    by default; Eciton sessions do so only with ``stamp_arrivals`` (it is written as false for
+    every mode otherwise), so a router started by Eciton between the agents and the plant
+    leaves the stamping to the plant.
 
     ``rx_buffer_bytes`` sets ``transport/link/rx/buffer_size``: Zenoh reads each link into
     buffers of the link's batch size (64 kB) drawn from a pool of buffer_size / 64 kB of them,
@@ -210,9 +214,10 @@ class BusConfig:
             conf.insert_json5("transport/unicast/qos/enabled", "false")
         if self.rx_buffer_bytes is not None:
             conf.insert_json5("transport/link/rx/buffer_size", json.dumps(self.rx_buffer_bytes))
-        if self.stamp_arrivals:
-            on = {"router": True, "peer": True, "client": True}
-            conf.insert_json5("timestamping/enabled", json.dumps(on))
+        # Written in every case: a Zenoh router stamps by default, and a router between the
+        # agents and the plant would then stamp forces with its own clock, on its own arrival.
+        stamping = dict.fromkeys(("router", "peer", "client"), self.stamp_arrivals)
+        conf.insert_json5("timestamping/enabled", json.dumps(stamping))
         if self.lease_ms is not None:
             conf.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
         if self.connect_timeout_ms is not None:
@@ -501,6 +506,7 @@ class Inbox(Generic[M]):
         self._bus = bus
         self._msg_type = msg_type
         self._zsub: zenoh.Subscriber[Any] | None = None
+        self.foreign_stamps = 0  # drain_stamped: samples stamped by another node (no arrival)
 
     def drain(self) -> list[tuple[str, M]]:
         """(key, message) for every valid sample that arrived since the last drain."""
@@ -512,15 +518,18 @@ class Inbox(Generic[M]):
     def drain_stamped(self) -> list[tuple[str, M, float | None]]:
         """(key, message, arrival) for every valid sample since the last drain, in order.
 
-        ``arrival`` is the sample's Zenoh timestamp on this process's monotonic clock (the
-        session stamps arriving samples with ``BusConfig.stamp_arrivals``), or None for a sample
-        without one. The wall-to-monotonic offset is read once per drain.
+        ``arrival`` is when the sample reached this session, on this process's monotonic clock,
+        from the Zenoh timestamp this session put on it (``BusConfig.stamp_arrivals``); None for
+        a sample without one, or with a stamp from another node (its sender, a router on the
+        way: another clock, another place), counted in ``foreign_stamps``. The
+        wall-to-monotonic offset is read once per drain.
         """
         assert self._zsub is not None
         accept, msg_type = self._bus._accept, self._msg_type
         samples = _pending_samples(self._zsub, self._bus)
         if not samples:
             return []
+        own_id = self._bus.zid
         wall_minus_monotonic = time.time() - time.monotonic()
         out = []
         for sample in samples:
@@ -528,11 +537,12 @@ class Inbox(Generic[M]):
             if accepted is None:
                 continue
             stamp = sample.timestamp  # a hybrid logical clock time: UNIX epoch, 32.32 bits
-            arrival = (
-                None
-                if stamp is None
-                else stamp.get_time_as_ntp64().as_secs_f64() - wall_minus_monotonic
-            )
+            arrival = None
+            if stamp is not None:
+                if str(stamp.get_id()) == own_id:
+                    arrival = stamp.get_time_as_ntp64().as_secs_f64() - wall_minus_monotonic
+                else:
+                    self.foreign_stamps += 1
             out.append((accepted[0], accepted[1], arrival))
         return out
 
@@ -589,6 +599,7 @@ class Bus:
             self._session = zenoh.open(config.to_zenoh())
         except zenoh.ZError as exc:
             raise BusError(f"cannot open a Zenoh session with {config}: {exc}") from exc
+        self.zid = str(self._session.zid())  # this session's Zenoh id (its timestamps carry it)
 
     # -- context manager ---------------------------------------------------------------------
 

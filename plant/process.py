@@ -117,6 +117,7 @@ class PlantProcess:
         # Real time: the forces wait in a Zenoh ring channel, stamped by Zenoh on arrival, until
         # the loop drains them once a tick (see _run_realtime); set by run().
         self.force_inbox: Inbox[AgentForce] | None = None
+        self.warned_foreign_stamps = False
         self.presence: list[tuple[str, bool, float]] = []
         self.telemetry: dict[str, AgentTelemetry] = {}
         self.sent_at: dict[int, float] = {}
@@ -232,14 +233,21 @@ class PlantProcess:
 
     def _take_arrivals(self) -> tuple[list[tuple[float, AgentForce]], set[str]]:
         """Real time: every force that arrived since the last call, with its arrival time."""
-        assert self.force_inbox is not None
-        drained = self.force_inbox.drain_stamped()
+        inbox = self.force_inbox
+        assert inbox is not None
+        drained = inbox.drain_stamped()
         now = time.monotonic()
+        if inbox.foreign_stamps and not self.warned_foreign_stamps:
+            self.warned_foreign_stamps = True
+            logger.warning(
+                "forces stamped by another Zenoh node (a router between the agents and the plant "
+                "that timestamps, Zenoh's default for routers): their arrival is taken when the "
+                "plant reads them, up to one tick late; turn timestamping off on that router"
+            )
         arrivals = []
         with self.cond:
             for _key, msg, arrived in drained:
-                # Zenoh's stamp (None only if the sender stamped nothing and we did not either;
-                # never later than now, whoever's clock stamped it)
+                # our session's stamp on arrival (None: stamped elsewhere, see the warning)
                 received = now if arrived is None else min(arrived, now)
                 self._note_latency(msg, received)
                 arrivals.append((received, msg))

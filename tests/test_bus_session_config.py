@@ -55,18 +55,16 @@ def test_link_receive_buffers_default_to_a_pool_of_16_and_can_be_left_to_zenoh()
     assert zenoh_default == 65535
 
 
-def test_stamp_arrivals_turns_on_zenoh_timestamping_in_every_mode() -> None:
+def test_stamp_arrivals_turns_zenoh_timestamping_on_or_off_in_every_mode() -> None:
     key = "timestamping/enabled"
     assert json.loads(BusConfig(stamp_arrivals=True).to_zenoh().get_json(key)) == {
         "router": True,
         "peer": True,
         "client": True,
     }
-    assert json.loads(BusConfig().to_zenoh().get_json(key)) != {
-        "router": True,
-        "peer": True,
-        "client": True,
-    }
+    off = {"router": False, "peer": False, "client": False}  # even a router: Zenoh's default
+    assert json.loads(BusConfig().to_zenoh().get_json(key)) == off
+    assert json.loads(BusConfig(mode="router").to_zenoh().get_json(key)) == off
 
 
 def test_empty_listen_is_written_as_listen_nowhere() -> None:

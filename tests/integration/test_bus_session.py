@@ -647,6 +647,39 @@ def test_a_stamped_inbox_gives_each_message_its_arrival_time(
     assert arrivals[-1] <= done.items[0]  # stamped before the state that came after it
 
 
+@pytest.mark.parametrize("router_stamps", [False, True])
+def test_a_stamp_put_on_by_a_router_on_the_way_gives_no_arrival_time(
+    open_buses: Callable[[BusConfig], Bus], router_stamps: bool
+) -> None:
+    """agent -> router -> plant: a router that stamps (Zenoh's default for routers) stamps with
+    its clock, on its arrival; the plant then knows no arrival for those samples. An Eciton
+    router does not stamp, so the plant does."""
+    plant_ep, router_ep = (loopback_endpoint(free_loopback_port()) for _ in range(2))
+    plant = open_buses(BusConfig(mode="router", listen=(plant_ep,), stamp_arrivals=True))
+    open_buses(
+        BusConfig(
+            mode="router", listen=(router_ep,), connect=(plant_ep,), stamp_arrivals=router_stamps
+        )
+    )
+    agent = open_buses(BusConfig(mode="client", connect=(router_ep,), connect_timeout_ms=5000))
+    inbox = plant.inbox(K.all_forces, AgentForce)
+    done: Inbox[int] = Inbox()
+    plant.subscribe(K.state, PlantState, lambda _k, s: done.put(s.seq))
+    force_pub, state_pub = agent.publisher(K.force("a1")), agent.publisher(K.state)
+    assert force_pub.wait_for_subscribers(WAIT) and state_pub.wait_for_subscribers(WAIT)
+    for seq in range(5):
+        force_pub.put(force(seq))
+    state_pub.put(state(0))
+    assert done.wait_for(lambda items: len(items) == 1)
+    drained = inbox.drain_stamped()
+    assert [m.seq for _, m, _ in drained] == list(range(5))
+    arrivals = [arrival for _, _, arrival in drained]
+    if router_stamps:
+        assert arrivals == [None] * 5 and inbox.foreign_stamps == 5
+    else:
+        assert None not in arrivals and inbox.foreign_stamps == 0
+
+
 def test_a_liveliness_inbox_reports_appearance_and_withdrawal_in_order(
     pair: tuple[Bus, Bus],
 ) -> None:
