@@ -35,9 +35,10 @@ import os
 import struct
 import subprocess
 import sys
+from collections.abc import Callable
 from typing import BinaryIO
 
-from plant.record import TOPICS, McapFile
+from plant.record import TOPICS, McapFile, RecordSink
 
 logger = logging.getLogger(__name__)
 
@@ -136,7 +137,7 @@ class WriterProcess:
             raise RecordWriterError(f"the record writer (pid {self._proc.pid}) exited {code}")
 
 
-def write_frames(read, sink: McapFile) -> int:
+def write_frames(read: Callable[[int], bytes], sink: RecordSink) -> int:
     """Apply every frame from ``read(n) -> bytes`` (b"" at the end) to ``sink``; bytes dropped.
 
     Returns how many bytes of a last, incomplete frame were dropped (0 normally).
