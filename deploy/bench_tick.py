@@ -1,14 +1,14 @@
 """`eciton bench tick`: the Python work of one lockstep tick, timed in this process.
 
 The plant's side of a tick of N agents: decode N answers, close the barrier, integrate, record
-(the plant's half: JSON and frames to a record writer process, plant/record_writer.py, which
-writes the MCAP file in a temporary directory beside this process, as it does beside the
-plant), encode and "publish" the next state. One agent's
-side: decode the state, step the firmware, encode its force. Both run the code the processes
-run (PlantProcess's and AgentProcess's message handlers), with publishers that encode each
-message and drop it instead of handing it to Zenoh. No process, thread or socket is involved,
-so these are the hot-cache costs; `eciton bench lockstep` measures the same work in place, where
-the transport, process switches and cold caches come on top.
+(the plant's half: JSON and frames down a pipe to a record writer process, plant/record_writer.py,
+which writes the MCAP file in a temporary directory, as it does beside the plant), encode and
+"publish" the next state. One agent's side: decode the state, step the firmware, encode its
+force. Both run the code the processes run (PlantProcess's and AgentProcess's message handlers),
+with publishers that encode each message and drop it instead of handing it to Zenoh. No bus,
+thread or socket is on the timed path (the writer works beside it), so these are the hot-cache
+costs; `eciton bench lockstep` measures the same work in place, where the transport, process
+switches and cold caches come on top.
 
 Measures and reports; it asserts nothing.
 """
