@@ -12,6 +12,7 @@ message, set an Event) and do the work in your own loop.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -440,8 +441,9 @@ class Latest(Generic[M]):
     """The newest ``msg_type`` message on a key expression, polled with ``take()``.
 
     Backed by a Zenoh ring channel of one sample (the Zenoh thread only stores the newest
-    sample: no Python code runs for it), or with ``stamp_arrival`` by a one-slot callback that
-    also notes the sample's arrival on the monotonic clock (``last_arrival``). Either way no
+    sample: no Python code runs for it), or with ``stamp_arrival`` by a one-slot callback on
+    Zenoh's own thread that also notes the sample's arrival on the monotonic clock
+    (``last_arrival``). Either way no
     Python thread is woken and the polling thread decodes on ``take()``. Rejections are counted
     in the Bus's ``rejections`` as for ``Bus.subscribe``. Made by ``Bus.latest``; poll it from
     one thread.
@@ -579,6 +581,25 @@ def _pending_samples(zsub: zenoh.Subscriber[Any], bus: Bus) -> list[zenoh.Sample
         out.append(sample)
 
 
+def keep_python_thread_state() -> None:
+    """Keep the calling thread's Python thread state alive until the process exits.
+
+    A Zenoh network thread is not a Python thread: each time it calls Python, pyo3 takes the GIL
+    with ``PyGILState_Ensure`` and gives it back with ``PyGILState_Release``, which creates the
+    thread's Python thread state and deletes it again, every message. One extra
+    ``PyGILState_Ensure`` on that thread, never released, keeps its thread state: the C API
+    allows nested calls, and pyo3's Release then finds the state still in use and only drops
+    the GIL, at the end of every callback as before. A Bus is closed before the interpreter
+    exits, so no callback comes after finalization clears the kept state. `eciton bench
+    callbacks` (a subscriber taking 500 states/s on a 2-core VM, zenoh 1.10.2): 84.7-90.3 us
+    of CPU and 1.03 thread wake-ups per message on Zenoh's thread with the state kept, 129.5
+    us with this function made a no-op, 88.5-99.3 us and 2.01 wake-ups on zenoh-python's
+    hand-off thread.
+    Call it with the GIL held, from the thread concerned (``Bus`` does, once per thread).
+    """
+    ctypes.pythonapi.PyGILState_Ensure()
+
+
 class Bus:
     """One Zenoh session and everything declared on it. Use as a context manager.
 
@@ -591,6 +612,7 @@ class Bus:
         self._log = _RateLimitedLog(log_interval_s)
         self._lock = threading.Lock()
         self._declared: list[Any] = []
+        self._threads_kept: set[int] = set()  # Zenoh threads whose thread state is kept
         self._tokens: dict[str, Any] = {}
         self._closing = False
         self._close_thread: threading.Thread | None = None
@@ -701,8 +723,31 @@ class Bus:
 
     # -- subscribe ---------------------------------------------------------------------------
 
+    def _handler(
+        self, call: Callable[[zenoh.Sample], None], on_zenoh_thread: bool
+    ) -> Callable[[zenoh.Sample], None] | zenoh.handlers.Callback:
+        """``call`` as a Zenoh handler: on a Python thread Zenoh hands each sample to, or on
+        Zenoh's network thread itself (one thread wake-up less per message; that thread is
+        blocked while ``call`` runs, so it must be short and never wait on the bus)."""
+        if not on_zenoh_thread:
+            return call
+        kept, get_ident = self._threads_kept, threading.get_ident
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if get_ident() not in kept:
+                keep_python_thread_state()
+                kept.add(get_ident())
+            call(sample)
+
+        return zenoh.handlers.Callback(on_sample, indirect=False)
+
     def subscribe(
-        self, key_expr: str, msg_type: type[M], on_message: Callable[[str, M], None]
+        self,
+        key_expr: str,
+        msg_type: type[M],
+        on_message: Callable[[str, M], None],
+        *,
+        on_zenoh_thread: bool = False,
     ) -> None:
         """Call ``on_message(key, msg)`` for every valid ``msg_type`` published on ``key_expr``.
 
@@ -711,6 +756,13 @@ class Bus:
         ``<id>`` of the per-agent key it came on is counted as ``key_mismatch``; an exception
         raised by ``on_message`` is counted as ``handler_error``. All are logged (rate-limited)
         and none is raised.
+
+        ``on_zenoh_thread``: decode and call ``on_message`` on Zenoh's network thread itself
+        rather than on the Python thread Zenoh hands each sample to (one thread wake-up less
+        per message). That thread reads every link of the session, so ``on_message`` must be
+        short and must not put on the bus: a put from Zenoh's worker makes Zenoh hand the
+        worker to another thread (measured: a lockstep agent answering from there woke three
+        threads per tick instead of two).
         """
         if msg_type not in MESSAGE_TYPES:
             raise TypeError(f"not an Eciton message type: {msg_type!r}")
@@ -731,7 +783,9 @@ class Bus:
                 reject(HANDLER_ERROR, key, f"{type(exc).__name__}: {exc}", exc_info=True)
 
         try:
-            sub = self._session.declare_subscriber(key_expr, on_sample)
+            sub = self._session.declare_subscriber(
+                key_expr, self._handler(on_sample, on_zenoh_thread)
+            )
         except zenoh.ZError as exc:
             raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
         self._track(sub)
@@ -752,7 +806,11 @@ class Bus:
             raise TypeError(f"not an Eciton message type: {msg_type!r}")
         self._check_open()
         latest = Latest(self, msg_type, stamp_arrival)
-        handler = latest._on_sample if stamp_arrival else zenoh.handlers.RingChannel(1)
+        handler = (
+            self._handler(latest._on_sample, on_zenoh_thread=True)
+            if stamp_arrival
+            else zenoh.handlers.RingChannel(1)
+        )
         try:
             sub = self._session.declare_subscriber(key_expr, handler)
         except zenoh.ZError as exc:

@@ -16,6 +16,7 @@ _SUB_BENCHES = (
     ("deploy.bench_runtime", False),
     ("deploy.bench_lockstep", False),
     ("deploy.bench_tick", False),
+    ("deploy.bench_callbacks", False),
 )
 
 

@@ -225,6 +225,32 @@ def test_latest_keeps_only_the_newest_and_counts_a_bad_one(
         agent.latest(K.state, dict)  # type: ignore[type-var]
 
 
+def test_a_callback_on_zenohs_thread_keeps_its_python_thread_state(pair: tuple[Bus, Bus]) -> None:
+    """on_zenoh_thread: the handler runs on Zenoh's own network thread (not a Python thread,
+    not this one), and that thread keeps one Python thread state for all its calls; a
+    threading.local survives from one message to the next only then (pyo3 would otherwise
+    create and delete a thread state per call)."""
+    plant, agent = pair
+    local = threading.local()
+    calls: Inbox[tuple[int, int]] = Inbox()
+
+    def on_state(_key: str, _msg: PlantState) -> None:
+        local.calls = getattr(local, "calls", 0) + 1
+        calls.put((threading.get_ident(), local.calls))
+
+    python_threads = {t.ident for t in threading.enumerate()}
+    agent.subscribe(K.state, PlantState, on_state, on_zenoh_thread=True)
+    pub = plant.publisher(K.state)
+    assert pub.wait_for_subscribers(WAIT)
+    for seq in range(20):
+        pub.put(state(seq))
+    assert calls.wait_for(lambda xs: len(xs) == 20)
+    idents = {ident for ident, _ in calls.items}
+    assert len(idents) == 1 and not idents & python_threads, (idents, python_threads)
+    assert [n for _, n in calls.items] == list(range(1, 21))
+    assert agent.rejections.total == 0
+
+
 def test_subscribe_to_a_non_message_type_is_a_type_error(pair: tuple[Bus, Bus]) -> None:
     with pytest.raises(TypeError):
         pair[0].subscribe(K.state, dict, lambda _k, _m: None)  # type: ignore[type-var]
