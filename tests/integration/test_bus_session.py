@@ -514,10 +514,10 @@ def test_close_while_callbacks_publish(pair: tuple[Bus, Bus]) -> None:
     stop = threading.Event()
     errors: list[BaseException] = []
 
-    def flood() -> None:
+    def flood() -> None:  # a state every 0.5 ms: 20x a tick rate, not an unbounded backlog
         seq = 0
         try:
-            while not stop.is_set():
+            while not stop.wait(0.0005):
                 state_pub.put(state(seq))
                 seq += 1
         except BaseException as exc:  # surfaced by the assertion below
