@@ -443,10 +443,9 @@ class Latest(Generic[M]):
     Backed by a Zenoh ring channel of one sample (the Zenoh thread only stores the newest
     sample: no Python code runs for it), or with ``stamp_arrival`` by a one-slot callback on
     Zenoh's own thread that also notes the sample's arrival on the monotonic clock
-    (``last_arrival``). Either way no
-    Python thread is woken and the polling thread decodes on ``take()``. Rejections are counted
-    in the Bus's ``rejections`` as for ``Bus.subscribe``. Made by ``Bus.latest``; poll it from
-    one thread.
+    (``last_arrival``). Either way no Python thread is woken and the polling thread decodes on
+    ``take()``. Rejections are counted in the Bus's ``rejections`` as for ``Bus.subscribe``.
+    Made by ``Bus.latest``; poll it from one thread.
     """
 
     def __init__(self, bus: Bus, msg_type: type[M], stamp_arrival: bool) -> None:
@@ -594,8 +593,8 @@ def keep_python_thread_state() -> None:
     callbacks` (a subscriber taking 500 states/s on a 2-core VM, zenoh 1.10.2): 84.7-90.3 us
     of CPU and 1.03 thread wake-ups per message on Zenoh's thread with the state kept, 129.5
     us with this function made a no-op, 88.5-99.3 us and 2.01 wake-ups on zenoh-python's
-    hand-off thread.
-    Call it with the GIL held, from the thread concerned (``Bus`` does, once per thread).
+    hand-off thread. Call it with the GIL held, from the thread concerned (``Bus`` does, once
+    per thread).
     """
     ctypes.pythonapi.PyGILState_Ensure()
 
