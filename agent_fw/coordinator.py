@@ -25,6 +25,7 @@ import numpy as np
 from agent_fw.control_law import DegenerateFormationError, Gains, centralized_pinv, phi
 from bus.keys import RunKeys
 from bus.messages import AgentAttachment, ForceCommand, PlantEvent, PlantState
+from bus.scheduling import check_priority, set_realtime_priority
 from bus.session import Bus, BusConfig
 
 logger = logging.getLogger(__name__)
@@ -155,8 +156,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
     p.add_argument("--kp", type=float, default=Gains().K_p)
     p.add_argument("--kd", type=float, default=Gains().K_d)
+    p.add_argument(
+        "--rt-priority", type=int, default=0, metavar="P", help="SCHED_FIFO at P (0: time-sharing)"
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    try:
+        set_realtime_priority(check_priority(args.rt_priority))  # before any thread starts
+    except ValueError as exc:
+        print(f"coordinator: error: {exc}", file=sys.stderr)
+        return 2
     coordinator = CoordinatorProcess(
         args.run,
         BusConfig(mode="client", connect=tuple(args.connect), connect_timeout_ms=20000),

@@ -58,6 +58,7 @@ from bus.messages import (
     PlantEvent,
     PlantState,
 )
+from bus.scheduling import check_priority, set_realtime_priority
 from bus.session import Bus, BusConfig, Latest
 
 logger = logging.getLogger(__name__)
@@ -492,6 +493,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="keep trying to reach the plant this long at boot [s] (20)",
     )
     p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="P",
+        help="run this firmware SCHED_FIFO at real-time priority P (1-98), as firmware runs "
+        "its loop; needs root, CAP_SYS_NICE or `ulimit -r` >= P (0: time-sharing, default)",
+    )
+    p.add_argument(
         "--exit-with-parent",
         action="store_true",
         help="shut down if the launching process dies (used by `eciton run`)",
@@ -556,6 +565,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             lease_ms=args.lease_ms,
             connect_timeout_ms=int(args.connect_timeout * 1000),
         )
+        set_realtime_priority(check_priority(args.rt_priority))  # before any thread starts
     except ValueError as exc:
         print(f"eciton agent: error: {exc}", file=sys.stderr)
         return 2

@@ -65,6 +65,13 @@ from typing import Any
 
 import numpy as np
 
+from bus.scheduling import (
+    SchedulingError,
+    check_priority,
+    not_permitted_message,
+    realtime_permitted,
+    set_realtime_priority,
+)
 from deploy import scenario_args
 
 RATE = 100.0  # [Hz] control rate of the agents and tick rate of the plant
@@ -76,6 +83,7 @@ GAINS_REFERENCE_N = 4  # --gains scaled keeps the closed loop of this N at every
 WALL_LIMIT_FACTOR = 4  # a run is stopped after this many times its sim seconds (+30 s) of wall
 PROBE_STOP_TIMEOUT = 5.0  # [s] for the floor helper to write its result after SIGTERM
 SAMPLE_POLL = 0.05  # [s] the sampler's poll of the plant's sim time
+AUTO_RT_PRIORITY = 10  # --rt-priority auto: agents and floors SCHED_FIFO 10, the plant 11
 BUSY_MACHINE_PCT = 5.0  # [% of all CPUs] used by other processes: the table says so
 
 
@@ -154,9 +162,15 @@ def floor_from_lateness(
     )
 
 
-def measure_floor(seconds: float, rate: float = RATE) -> Floor:
-    """The bare loop in this process for `seconds`, and its on-time share."""
-    start, lateness = bare_loop(rate, threading.Event(), seconds)
+def measure_floor(seconds: float, rate: float = RATE, rt_priority: int = 0) -> Floor:
+    """The bare loop in this thread for `seconds` (SCHED_FIFO at rt_priority if > 0, as the
+    agents run), and its on-time share."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    set_realtime_priority(rt_priority)
+    try:
+        start, lateness = bare_loop(rate, threading.Event(), seconds)
+    finally:
+        os.sched_setscheduler(0, policy, param)
     return floor_from_lateness(start, 1.0 / rate, lateness)
 
 
@@ -166,7 +180,9 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--probe-out", type=Path, required=True, metavar="FILE")
     p.add_argument("--rate", type=float, default=RATE)
     p.add_argument("--max-seconds", type=float, default=600.0)
+    p.add_argument("--rt-priority", type=int, default=0)
     args = p.parse_args(argv)
+    set_realtime_priority(check_priority(args.rt_priority))  # as the agents run
     stop = threading.Event()
     parent = os.getppid()
 
@@ -408,6 +424,7 @@ def bench_one(
     per_process: int = 1,
     echo_agents: bool = False,
     keep_cpus_awake: bool = False,
+    rt_priority: int = 0,
 ) -> dict[str, Any]:
     """One swarm run of n agents for `seconds` of sim time, with its floors; returns a flat dict.
 
@@ -420,7 +437,7 @@ def bench_one(
     idle = None
     if idle_floor:
         log(f"N={n}: idle floor, bare loop for {seconds:g} s")
-        idle = measure_floor(seconds)
+        idle = measure_floor(seconds, rt_priority=rt_priority)
     spec = RunSpec(
         run=run,
         agents=rim_agents(list(np.arange(n) * 360.0 / n), RADIUS),
@@ -435,6 +452,7 @@ def bench_one(
         agents_per_process=per_process,
         agent_program="deploy.echo_agent" if echo_agents else "agent_fw",
         keep_cpus_awake=keep_cpus_awake,
+        rt_priority=rt_priority,
     )
     probe_file = spec.run_dir / "floor-probe.json"
     log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
@@ -447,6 +465,7 @@ def bench_one(
                 "--probe-out", str(probe_file),
                 "--rate", repr(RATE),
                 "--max-seconds", repr(seconds * 20 + 120),
+                "--rt-priority", str(rt_priority),
             ],
         )  # fmt: skip
         with _Sampler(launcher, seconds, RATE, probe.pid) as sampler:
@@ -487,6 +506,7 @@ def bench_one(
         "agents_per_process": per_process,
         "echo_agents": echo_agents,
         "keep_cpus_awake": keep_cpus_awake,
+        "rt_priority": rt_priority,
         "run": spec.run,
         "seconds": seconds,
         "gains": gains,
@@ -763,10 +783,35 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run with every CPU kept awake by a SCHED_IDLE busy loop (eciton run "
         "--keep-cpus-awake; the concurrent floor runs beside them); targets are not judged",
     )
+    p.add_argument(
+        "--rt-priority",
+        default="auto",
+        metavar="P",
+        help="run the agents and both floor loops SCHED_FIFO at real-time priority P and the "
+        f"plant at P+1 (eciton run --rt-priority); 0: Linux's time-sharing; auto (default): "
+        f"{AUTO_RT_PRIORITY} where this process may set it (root, CAP_SYS_NICE or `ulimit -r`), "
+        "else 0. The table's header says which ran",
+    )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
+
+
+def resolve_rt_priority(text: str, log: Callable[[str], None]) -> int:
+    """--rt-priority: "auto" -> AUTO_RT_PRIORITY where permitted, else 0; or an int checked."""
+    if text == "auto":
+        if realtime_permitted(AUTO_RT_PRIORITY + 1):
+            return AUTO_RT_PRIORITY
+        log("real-time priority not permitted here: every process time-shared (--rt-priority 0)")
+        return 0
+    try:
+        priority = check_priority(int(text))
+    except ValueError:
+        raise SchedulingError(f"--rt-priority must be auto or an integer, got {text!r}") from None
+    if priority and not realtime_permitted(priority + 1):
+        raise SchedulingError(not_permitted_message(priority + 1))
+    return priority
 
 
 def run(args: argparse.Namespace) -> int:
@@ -779,6 +824,12 @@ def run(args: argparse.Namespace) -> int:
     def log(msg: str) -> None:
         if not args.no_progress:
             print(f"bench runtime: {msg}", file=sys.stderr, flush=True)
+
+    try:
+        rt_priority = resolve_rt_priority(args.rt_priority, log)
+    except SchedulingError as exc:
+        print(f"eciton bench runtime: error: {exc}", file=sys.stderr)
+        return 2
 
     results: list[dict] = []
     for n in args.agents:
@@ -795,6 +846,7 @@ def run(args: argparse.Namespace) -> int:
                 per_process=args.agents_per_process,
                 echo_agents=args.echo_agents,
                 keep_cpus_awake=args.keep_cpus_awake,
+                rt_priority=rt_priority,
             )
         except (RuntimeError, TimeoutError, OSError) as exc:
             log(f"N={n}: run failed: {exc}")
@@ -821,7 +873,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({
             "rate": RATE, "seconds": args.seconds, "cpus": os.cpu_count(), "gains": args.gains,
-            "results": results, "targets": targets,
+            "rt_priority": rt_priority, "results": results, "targets": targets,
         }))  # fmt: skip
     else:
         header = (
@@ -830,6 +882,11 @@ def run(args: argparse.Namespace) -> int:
             + (f", {per} agents per process" if per != 1 else ", one process per agent")
             + (", echo agents (deploy/echo_agent.py)" if args.echo_agents else "")
             + (", CPUs kept awake" if args.keep_cpus_awake else "")
+            + (
+                f", SCHED_FIFO: agents and floors {rt_priority}, plant {rt_priority + 1}"
+                if rt_priority
+                else ", time-sharing (SCHED_OTHER)"
+            )
             + (" (K_p, K_d = 10, 5 times 4/N)" if args.gains == "scaled" else " (K_p=10, K_d=5)")
         )
         print(format_table(results, targets, header))

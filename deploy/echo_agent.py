@@ -21,6 +21,7 @@ from agent_fw.clock import FixedRateLoop
 from agent_fw.main import add_arguments, config_from_args, connect_endpoints
 from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
+from bus.scheduling import check_priority, set_realtime_priority
 from bus.session import Bus, BusConfig
 
 
@@ -31,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     keys = RunKeys(args.run)
     agent = config_from_args(args)  # the firmware's reading of --id, --r / --angle, --rate
+    set_realtime_priority(check_priority(args.rt_priority))  # as the firmware does
     agent_id, r_i = agent.agent_id, agent.r_i
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

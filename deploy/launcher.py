@@ -36,6 +36,12 @@ import numpy as np
 
 from bus.keys import RunKeys
 from bus.messages import PlantEvent, PlantState
+from bus.scheduling import (
+    SchedulingError,
+    check_priority,
+    not_permitted_message,
+    realtime_permitted,
+)
 from bus.session import Bus, BusConfig, BusError, free_loopback_port, loopback_endpoint
 
 logger = logging.getLogger(__name__)
@@ -110,8 +116,12 @@ class RunSpec:
     # One SCHED_IDLE busy loop per CPU while the run lasts (deploy/keep_awake.py): faster small
     # lockstep runs on VMs that halt idle vCPUs, at the cost of every idle CPU cycle.
     keep_cpus_awake: bool = False
+    # > 0: every agent process (and the coordinator) runs SCHED_FIFO at this priority and the
+    # plant at one above it (bus/scheduling.py); 0: Linux's time-sharing, the default.
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
+        check_priority(self.rt_priority)
         k = self.agents_per_process
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
@@ -416,6 +426,10 @@ class Launcher:
         self.launched_at = 0.0
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
         self._logs: list[Any] = []
+        # OpenBLAS would start a worker thread per CPU at numpy's (and scipy's) import, before a
+        # child can set its real-time priority: time-shared threads in a SCHED_FIFO process.
+        # Eciton's 2x2 and 3xN products never use them (the agent host sets the same).
+        self.child_env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
 
     # --- starting -------------------------------------------------------------------------
     def __enter__(self) -> Launcher:
@@ -431,6 +445,8 @@ class Launcher:
 
     def start(self) -> None:
         spec = self.spec
+        if spec.rt_priority and not realtime_permitted(spec.rt_priority + 1):
+            raise SchedulingError(not_permitted_message(spec.rt_priority + 1))
         spec.run_dir.mkdir(parents=True, exist_ok=True)
         (spec.run_dir / "run.json").write_text(
             json.dumps({"run": spec.run, "connect": [self.endpoint], "pid": os.getpid()})
@@ -509,6 +525,8 @@ class Launcher:
             cmd += ["--stale-timeout", repr(s.stale_timeout)]
         if not s.end_on_settle:
             cmd.append("--no-end-on-settle")
+        if s.rt_priority:
+            cmd += ["--rt-priority", str(s.rt_priority + 1)]  # above the agents
         return cmd + list(s.extra_plant_args)
 
     def agent_command(self, agents: AgentSpec | list[AgentSpec]) -> list[str]:
@@ -540,6 +558,8 @@ class Launcher:
             cmd += ["--rate-limit", repr(s.rate_limit)]
         if s.watchdog is not None:
             cmd += ["--watchdog", repr(s.watchdog)]
+        if s.rt_priority:
+            cmd += ["--rt-priority", str(s.rt_priority)]
         return cmd
 
     def start_plant(self) -> None:
@@ -549,6 +569,7 @@ class Launcher:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             process_group=0,  # a new group, led by the plant; agents join it
+            env=self.child_env,
         )
 
     def start_coordinator(self) -> None:
@@ -557,16 +578,20 @@ class Launcher:
         s = self.spec
         self.coordinator = subprocess.Popen(
             [self.python, "-m", "agent_fw.coordinator", "--run", s.run,
-             "--connect", self.endpoint, "--kp", repr(s.kp), "--kd", repr(s.kd)],
+             "--connect", self.endpoint, "--kp", repr(s.kp), "--kd", repr(s.kd),
+             "--rt-priority", str(s.rt_priority)],
             stdout=self._log_file("coordinator"),
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             process_group=self.plant.pid,
+            env=self.child_env,
         )  # fmt: skip
 
     def start_agent_host(self) -> None:
         assert self.plant is not None
-        self.host = AgentHost(self.python, self._log_file("agent-host"), self.plant.pid)
+        self.host = AgentHost(
+            self.python, self._log_file("agent-host"), self.plant.pid, env=self.child_env
+        )
 
     def start_agent(self, agent: AgentSpec) -> subprocess.Popen | HostedAgent:
         return self.start_agents([agent])[0]
@@ -614,6 +639,7 @@ class Launcher:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             process_group=self.plant.pid,
+            env=self.child_env,
         )
 
     def agent_processes(self) -> list[subprocess.Popen | HostedAgent]:
@@ -629,6 +655,7 @@ class Launcher:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             process_group=self.plant.pid,
+            env=self.child_env,
         )
         self.helpers[name] = proc
         return proc

@@ -18,6 +18,7 @@ from agent_fw.control_law import (
     resultant_map,
     stability,
 )
+from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
 from deploy import scenario_args
 from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
 
@@ -129,6 +130,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "CPU; see deploy/keep_awake.py",
     )
     p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="P",
+        help="run every agent process SCHED_FIFO at real-time priority P (1-98) and the plant "
+        "at P+1, as firmware runs its loop: a woken agent no longer waits behind the others, "
+        "so far fewer late ticks on a loaded machine. Needs root, CAP_SYS_NICE or `ulimit -r` "
+        ">= P+1 (0: Linux's time-sharing, default); see bus/scheduling.py",
+    )
+    p.add_argument(
         "--run-name",
         default=None,
         metavar="NAME",
@@ -198,6 +209,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         extra_plant_args=physics_args,
         agents_per_process=args.agents_per_process,
         keep_cpus_awake=args.keep_cpus_awake,
+        rt_priority=args.rt_priority,
     )
 
 
@@ -315,6 +327,8 @@ def behind_note(spec: RunSpec, summary: dict) -> str | None:
 def run(args: argparse.Namespace) -> int:
     try:
         spec = spec_from_args(args)
+        if spec.rt_priority and not realtime_permitted(spec.rt_priority + 1):
+            raise SchedulingError(not_permitted_message(spec.rt_priority + 1))
     except ValueError as exc:
         print(f"eciton run: error: {exc}", file=sys.stderr)
         return 2
@@ -331,6 +345,11 @@ def run(args: argparse.Namespace) -> int:
             + (f", {per} per process" if per > 1 else "")
             + f" at {spec.rate:g} Hz ({spec.clock}, {spec.controller}"
             + (", CPUs kept awake" if spec.keep_cpus_awake else "")
+            + (
+                f", SCHED_FIFO agents {spec.rt_priority} / plant {spec.rt_priority + 1}"
+                if spec.rt_priority
+                else ""
+            )
             + "); "
             f"join it with: eciton agent --run {spec.run} --angle DEG --runs-dir {args.out}",
             file=sys.stderr,

@@ -37,6 +37,7 @@ import numpy as np
 
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentTelemetry, PlantEvent, PlantState
+from bus.scheduling import set_realtime_priority
 from bus.session import Bus, BusConfig, Inbox
 from plant.core import ForceSlot, PlantConfig, PlantCore
 from plant.model import ObjectParams
@@ -699,6 +700,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario-json", default="{}", help="scenario to record (JSON)")
     p.add_argument("--summary-out", type=Path, default=None, help="also write the summary here")
     p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="P",
+        help="run the plant SCHED_FIFO at real-time priority P (1-99; `eciton run --rt-priority` "
+        "gives it one above the agents); its record writer inherits it (0: time-sharing, default)",
+    )
+    p.add_argument(
         "--record-writer",
         choices=RECORD_WRITERS,
         default="process",
@@ -751,6 +760,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     """Run the plant from parsed options (`python -m plant` and `eciton plant`)."""
     try:
         config = config_from_args(args)
+        set_realtime_priority(args.rt_priority)  # before any thread starts
     except ValueError as exc:
         print(f"plant: error: {exc}", file=sys.stderr)
         return 2

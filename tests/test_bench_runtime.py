@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bus.scheduling import realtime_permitted
 from deploy.bench_runtime import (
+    AUTO_RT_PRIORITY,
     _CpuSample,
     bare_loop,
     bench_gains,
@@ -101,6 +103,9 @@ def test_tiny_run_through_the_cli(tmp_path, capsys, awake):
     (r,) = out["results"]
     assert r["error"] is None and r["n"] == 2 and r["agents_seen"] == 2
     assert r["keep_cpus_awake"] is awake
+    # --rt-priority auto: SCHED_FIFO where this process may set it, else time-sharing.
+    auto = AUTO_RT_PRIORITY if realtime_permitted(AUTO_RT_PRIORITY + 1) else 0
+    assert r["rt_priority"] == out["rt_priority"] == auto
     judged = [t["target"] for t in out["targets"] if t["status"] != "n/a"]
     assert bool(judged) is not awake, out["targets"]  # e.g. RSS is judged on any run, not awake
     assert r["floor"]["ticks"] > 0 and r["rss_agents_sampled"] == 2

@@ -6,6 +6,8 @@ wrote. Waits are bounded (the launcher's wait has a timeout; the fixture reaps e
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 import subprocess
 import sys
@@ -18,6 +20,7 @@ import pytest
 
 from bus.keys import RunKeys
 from bus.messages import AgentForce, encode
+from bus.scheduling import realtime_permitted
 from bus.session import Bus, BusConfig
 from deploy.launcher import AgentSpec, Fault, Join
 from plant.model import ObjectParams, rim_points
@@ -257,3 +260,39 @@ def test_a_run_past_its_wall_limit_fails_or_is_stopped_with_its_summary(make_spe
     assert summary["end_reason"] == "SIGTERM" and 0 < summary["sim_time"] < 60.0, summary
     record = read_record(summary["record"])
     assert record.complete and len(record.states) == summary["ticks"]
+
+
+def _threads_scheduling(pid: int) -> set[tuple[str, int]]:
+    """(policy, priority) of every thread of a process."""
+    from bus.scheduling import current_scheduling
+
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(ProcessLookupError):  # a thread may end meanwhile
+            out.add(current_scheduling(int(tid)))
+    return out
+
+
+@pytest.mark.skipif(
+    not realtime_permitted(11), reason="real-time priorities are not permitted here"
+)
+def test_rt_priority_runs_every_agent_thread_fifo_and_the_plant_one_above(make_spec, launch):
+    spec = make_spec(FIG3, prefix="rt", rt_priority=10)
+    launcher = launch(spec)
+    keys = RunKeys(spec.run)
+    with Bus(BusConfig(mode="client", connect=(launcher.endpoint,))) as bus:
+        for agent in spec.agents:  # each agent's session (and its Zenoh threads) is up
+            assert bus.wait_for_liveliness(keys.alive(agent.agent_id), timeout=30)
+        assert launcher.plant is not None
+        plant = _threads_scheduling(launcher.plant.pid)
+        with open(f"/proc/{launcher.plant.pid}/task/{launcher.plant.pid}/children") as f:
+            writers = [int(pid) for pid in f.read().split()]  # the record writer
+        agents = [_threads_scheduling(p.pid) for p in launcher.agent_processes()]
+        # Zenoh's threads are among them: an agent process has more than its main thread.
+        assert all(len(os.listdir(f"/proc/{p.pid}/task")) > 1 for p in launcher.agent_processes())
+        bus.close(timeout=2.0)
+    assert plant == {("SCHED_FIFO", 11)}, plant
+    assert writers and all(_threads_scheduling(w) == {("SCHED_FIFO", 11)} for w in writers)
+    assert len(agents) == 4 and all(a == {("SCHED_FIFO", 10)} for a in agents), agents
+    summary = launcher.wait(timeout=120)
+    assert summary["converged"], summary
