@@ -39,6 +39,11 @@ the object diverges, the plant's state goes non-finite, the bus rejects it, and 
 share then measures that, not the runtime. By default (--gains scaled) each run uses
 K_p, K_d times 4 / N, the N = 4 closed loop at every N; --gains paper keeps 10 and 5.
 
+Scheduling. With --rt-priority P (auto, the default: 10 where this process may set real-time
+priorities) the agents run SCHED_FIFO at P and the plant at P + 1 (`eciton run --rt-priority`),
+and both floor loops at P + 1 too, so that the floor stays what the machine itself takes away;
+--rt-priority 0 runs everything time-shared. The header of the table says which ran.
+
 Targets (2-core machine): at N = 32 the fresh share within 1 pp of the floor and latency p50
 <= 3 ms; at N = 64 within 3 pp; cold start for 32 agents <= 3 s; RSS per agent <= 60 MiB.
 PASS / MISS lines follow the table; a MISS is a measurement, not an error (exit code 0; 1 if a
@@ -163,8 +168,8 @@ def floor_from_lateness(
 
 
 def measure_floor(seconds: float, rate: float = RATE, rt_priority: int = 0) -> Floor:
-    """The bare loop in this thread for `seconds` (SCHED_FIFO at rt_priority if > 0, as the
-    agents run), and its on-time share."""
+    """The bare loop in this thread for `seconds` (SCHED_FIFO at rt_priority if > 0), and its
+    on-time share."""
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     set_realtime_priority(rt_priority)
     try:
@@ -182,7 +187,7 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-seconds", type=float, default=600.0)
     p.add_argument("--rt-priority", type=int, default=0)
     args = p.parse_args(argv)
-    set_realtime_priority(check_priority(args.rt_priority))  # as the agents run
+    set_realtime_priority(args.rt_priority)  # the plant's: above the agents (see bench_one)
     stop = threading.Event()
     parent = os.getppid()
 
@@ -433,11 +438,16 @@ def bench_one(
     from deploy.launcher import Launcher, RunSpec, rim_agents
 
     kp, kd = bench_gains(n, gains)
+    # Under SCHED_FIFO the floor loops run at the plant's priority, one above the agents: the
+    # floor stays what the machine itself takes away (VM stalls, the kernel), as under
+    # time-sharing, where a light loop is woken ahead of busy processes. At the agents' own
+    # priority it would queue behind them and sink with their load, and the gap with it.
+    floor_priority = rt_priority + 1 if rt_priority else 0
 
     idle = None
     if idle_floor:
         log(f"N={n}: idle floor, bare loop for {seconds:g} s")
-        idle = measure_floor(seconds, rt_priority=rt_priority)
+        idle = measure_floor(seconds, rt_priority=floor_priority)
     spec = RunSpec(
         run=run,
         agents=rim_agents(list(np.arange(n) * 360.0 / n), RADIUS),
@@ -465,7 +475,7 @@ def bench_one(
                 "--probe-out", str(probe_file),
                 "--rate", repr(RATE),
                 "--max-seconds", repr(seconds * 20 + 120),
-                "--rt-priority", str(rt_priority),
+                "--rt-priority", str(floor_priority),
             ],
         )  # fmt: skip
         with _Sampler(launcher, seconds, RATE, probe.pid) as sampler:
@@ -787,8 +797,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--rt-priority",
         default="auto",
         metavar="P",
-        help="run the agents and both floor loops SCHED_FIFO at real-time priority P and the "
-        f"plant at P+1 (eciton run --rt-priority); 0: Linux's time-sharing; auto (default): "
+        help="run the agents SCHED_FIFO at real-time priority P, the plant and both floor "
+        f"loops at P+1 (eciton run --rt-priority); 0: Linux's time-sharing; auto (default): "
         f"{AUTO_RT_PRIORITY} where this process may set it (root, CAP_SYS_NICE or `ulimit -r`), "
         "else 0. The table's header says which ran",
     )
@@ -883,7 +893,7 @@ def run(args: argparse.Namespace) -> int:
             + (", echo agents (deploy/echo_agent.py)" if args.echo_agents else "")
             + (", CPUs kept awake" if args.keep_cpus_awake else "")
             + (
-                f", SCHED_FIFO: agents and floors {rt_priority}, plant {rt_priority + 1}"
+                f", SCHED_FIFO: agents {rt_priority}, plant and floor loops {rt_priority + 1}"
                 if rt_priority
                 else ", time-sharing (SCHED_OTHER)"
             )
