@@ -1,8 +1,10 @@
 """Eciton's bus: the only package that talks Zenoh and msgpack.
 
 ``bus.keys`` names the key expressions of a run, ``bus.messages`` defines the message types and
-their strict encoding, ``bus.session`` wraps one Zenoh session (``Bus``). The wire protocol is
-documented in ``bus/PROTOCOL.md``. Nothing here knows any physics.
+their strict encoding, ``bus.session`` wraps one Zenoh session (``Bus``), and
+``bus.scheduling`` sets a process's real-time priority at boot (the one OS setting every Eciton
+process shares besides its session). The wire protocol is documented in ``bus/PROTOCOL.md``.
+Nothing here knows any physics.
 """
 
 from bus.keys import RunKeys, validate_agent_id

@@ -39,10 +39,11 @@ the object diverges, the plant's state goes non-finite, the bus rejects it, and 
 share then measures that, not the runtime. By default (--gains scaled) each run uses
 K_p, K_d times 4 / N, the N = 4 closed loop at every N; --gains paper keeps 10 and 5.
 
-Scheduling. With --rt-priority P (auto, the default: 10 where this process may set real-time
-priorities) the agents run SCHED_FIFO at P and the plant at P + 1 (`eciton run --rt-priority`),
-and both floor loops at P + 1 too, so that the floor stays what the machine itself takes away;
---rt-priority 0 runs everything time-shared. The header of the table says which ran.
+Scheduling. By default everything runs time-shared, as `eciton run` does. With --rt-priority P
+(auto: 10 where this process may set real-time priorities, else 0) the agents run SCHED_FIFO at
+P and the plant at P + 1 (`eciton run --rt-priority`), and both floor loops at P + 1 too, so
+that the floor stays what the machine itself takes away. The header of the table says which
+ran.
 
 Targets (2-core machine): at N = 32 the fresh share within 1 pp of the floor and latency p50
 <= 3 ms; at N = 64 within 3 pp; cold start for 32 agents <= 3 s; RSS per agent <= 60 MiB.
@@ -795,12 +796,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--rt-priority",
-        default="auto",
+        default="0",
         metavar="P",
         help="run the agents SCHED_FIFO at real-time priority P, the plant and both floor "
-        f"loops at P+1 (eciton run --rt-priority); 0: Linux's time-sharing; auto (default): "
-        f"{AUTO_RT_PRIORITY} where this process may set it (root, CAP_SYS_NICE or `ulimit -r`), "
-        "else 0. The table's header says which ran",
+        "loops at P+1 (eciton run --rt-priority); 0 (default): Linux's time-sharing, as "
+        f"eciton run; auto: {AUTO_RT_PRIORITY} where this process may set it (root, "
+        "CAP_SYS_NICE or `ulimit -r`), else 0. The table's header says which ran",
     )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

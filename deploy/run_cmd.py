@@ -269,10 +269,16 @@ def crowding_note(spec: RunSpec, cpus: int) -> str | None:
     n = len(spec.agents)
     if spec.clock != "realtime" or spec.agents_per_process != 1 or n <= PROCESSES_PER_CPU * cpus:
         return None
+    rt = (
+        ""
+        if spec.rt_priority
+        else "; --rt-priority 10 (root or `ulimit -r 11`) runs them as real-time tasks: "
+        "on time more often, but a harder collapse when the CPUs run out"
+    )
     return (
         f"note: {n} agent processes on {cpus} CPUs: in real time expect late ticks (each "
-        f"process costs ~0.3 ms of CPU a tick to wake); --agents-per-process 8 runs them 8 "
-        f"to a process"
+        f"process costs ~0.2-0.3 ms of CPU a tick to wake); --agents-per-process 8 runs them 8 "
+        f"to a process{rt}"
     )
 
 

@@ -91,21 +91,25 @@ def test_table_and_targets_with_missing_and_failed_runs():
     assert "N=4 was stopped" not in table
 
 
-@pytest.mark.parametrize("awake", [False, True], ids=["plain", "keep-cpus-awake"])
-def test_tiny_run_through_the_cli(tmp_path, capsys, awake):
+@pytest.mark.parametrize(
+    ("awake", "rt"), [(False, None), (True, None), (False, "auto")],
+    ids=["plain", "keep-cpus-awake", "rt-priority-auto"],
+)  # fmt: skip
+def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt):
     rc = main(
         ["bench", "runtime", "--agents", "2", "--seconds", "2", "--no-idle-floor",
          "--no-progress", "--json", "--out", str(tmp_path / "runs")]
         + (["--keep-cpus-awake"] if awake else [])
+        + (["--rt-priority", rt] if rt else [])
     )  # fmt: skip
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
     (r,) = out["results"]
     assert r["error"] is None and r["n"] == 2 and r["agents_seen"] == 2
     assert r["keep_cpus_awake"] is awake
-    # --rt-priority auto: SCHED_FIFO where this process may set it, else time-sharing.
+    # Time-shared by default; auto: SCHED_FIFO where this process may set it.
     auto = AUTO_RT_PRIORITY if realtime_permitted(AUTO_RT_PRIORITY + 1) else 0
-    assert r["rt_priority"] == out["rt_priority"] == auto
+    assert r["rt_priority"] == out["rt_priority"] == (auto if rt else 0)
     judged = [t["target"] for t in out["targets"] if t["status"] != "n/a"]
     assert bool(judged) is not awake, out["targets"]  # e.g. RSS is judged on any run, not awake
     assert r["floor"]["ticks"] > 0 and r["rss_agents_sampled"] == 2

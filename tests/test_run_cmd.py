@@ -36,7 +36,9 @@ def test_a_crowded_real_time_run_suggests_sharing_processes() -> None:
     crowded = run_cmd.spec_from_args(parse("--agents", "64"))
     note = run_cmd.crowding_note(crowded, cpus=2)
     assert note is not None and "64 agent processes on 2 CPUs" in note
-    assert "--agents-per-process" in note
+    assert "--agents-per-process" in note and "--rt-priority 10" in note
+    already = run_cmd.crowding_note(replace(crowded, rt_priority=10), cpus=2)
+    assert already is not None and "--rt-priority" not in already
     assert run_cmd.crowding_note(crowded, cpus=8) is None
     assert run_cmd.crowding_note(replace(crowded, clock="lockstep"), cpus=2) is None
     assert run_cmd.crowding_note(replace(crowded, agents_per_process=8), cpus=2) is None
