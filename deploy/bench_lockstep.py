@@ -45,6 +45,7 @@ from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 from deploy import scenario_args
+from deploy.bench_tick import machine_speed_us, speed_line
 from deploy.launcher import Launcher, RunSpec, rim_agents
 
 DEFAULT_AGENTS = (1, 4, 16, 64)
@@ -336,6 +337,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     results: list[Result] = []
     ticks = max(1, round(args.seconds * RATE))
+    speed_before = machine_speed_us()
     with tempfile.TemporaryDirectory(prefix="eciton-bench-lockstep-") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
         for n in args.agents:
@@ -358,11 +360,13 @@ def run(args: argparse.Namespace) -> int:
                     print(f"eciton bench lockstep: N = {n}, K = {k} failed: {exc}", file=sys.stderr)
                     return 1
                 results.append(result)
+    speed = (speed_before, machine_speed_us())
     if args.json:
-        print(json.dumps({"seconds": args.seconds, "rate": RATE,
+        print(json.dumps({"seconds": args.seconds, "rate": RATE, "hot_agent_tick_us": speed,
                           "results": [r.as_dict() for r in results]}))  # fmt: skip
     else:
         print_table(results, args.seconds)
+        print(speed_line(*speed))
     return 0
 
 

@@ -842,7 +842,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"eciton bench runtime: error: {exc}", file=sys.stderr)
         return 2
 
+    # Here, not at the top: the floor loops run this module, and need none of the firmware.
+    from deploy.bench_tick import machine_speed_us, speed_line
+
     results: list[dict] = []
+    speed_before = machine_speed_us()
     for n in args.agents:
         try:
             r = bench_one(
@@ -869,6 +873,7 @@ def run(args: argparse.Namespace) -> int:
                 f"p50 {_f(r['latency_p50_ms'])} ms, cold start {_f(r['cold_start_s'])} s"
             )
         results.append(r)
+    speed = (speed_before, machine_speed_us())
     per = args.agents_per_process
     targets = evaluate_targets(results)
     why = None
@@ -884,7 +889,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({
             "rate": RATE, "seconds": args.seconds, "cpus": os.cpu_count(), "gains": args.gains,
-            "rt_priority": rt_priority, "results": results, "targets": targets,
+            "rt_priority": rt_priority, "hot_agent_tick_us": speed, "results": results,
+            "targets": targets,
         }))  # fmt: skip
     else:
         header = (
@@ -900,7 +906,7 @@ def run(args: argparse.Namespace) -> int:
             )
             + (" (K_p, K_d = 10, 5 times 4/N)" if args.gains == "scaled" else " (K_p=10, K_d=5)")
         )
-        print(format_table(results, targets, header))
+        print(format_table(results, targets, header + "\n" + speed_line(*speed)))
     return 1 if failed else 0
 
 

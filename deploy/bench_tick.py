@@ -104,6 +104,27 @@ def agent_tick_us(ticks: int) -> float:
     return 1e6 * statistics.median(passes)
 
 
+SPEED_PROBE_TICKS = 1000
+
+
+def machine_speed_us() -> float:
+    """This machine's Python speed as the benches read it: one agent's hot tick, in us.
+
+    The VM's speed moves from hour to hour (the same code has read 8.7 us here one day and
+    over 40 the next), and every real-time and lockstep figure moves with it. `eciton bench
+    runtime` and `eciton bench lockstep` print it before and after their runs, so that a
+    slower machine can be told from slower code. About 0.1-0.3 s.
+    """
+    return agent_tick_us(SPEED_PROBE_TICKS)
+
+
+def speed_line(before: float, after: float) -> str:
+    return (
+        f"machine speed: one agent's hot tick in this process (eciton bench tick) {before:.1f} us "
+        f"before the runs, {after:.1f} us after"
+    )
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "tick",

@@ -26,6 +26,8 @@ def test_tiny_bench_through_the_cli_with_floor_and_cpus_kept_awake(tmp_path, cap
             assert r[key] is not None and r[key] > 0, (key, r)
     assert one["target"] is None and one["meets_target"] is None
     assert four["target"] == 20.0 and four["meets_target"] is (four["real_time_factor"] >= 20.0)
+    before, after = out["hot_agent_tick_us"]  # the machine's speed, read around the runs
+    assert 0 < before < 10_000 and 0 < after < 10_000
 
 
 def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):

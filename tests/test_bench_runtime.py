@@ -110,6 +110,8 @@ def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt):
     # Time-shared by default; auto: SCHED_FIFO where this process may set it.
     auto = AUTO_RT_PRIORITY if realtime_permitted(AUTO_RT_PRIORITY + 1) else 0
     assert r["rt_priority"] == out["rt_priority"] == (auto if rt else 0)
+    before, after = out["hot_agent_tick_us"]  # the machine's speed, read around the runs
+    assert 0 < before < 10_000 and 0 < after < 10_000
     judged = [t["target"] for t in out["targets"] if t["status"] != "n/a"]
     assert bool(judged) is not awake, out["targets"]  # e.g. RSS is judged on any run, not awake
     assert r["floor"]["ticks"] > 0 and r["rss_agents_sampled"] == 2
