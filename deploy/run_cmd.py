@@ -136,7 +136,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="P",
         help="run every agent process SCHED_FIFO at real-time priority P (1-98) and the plant "
         "at P+1, as firmware runs its loop: a woken agent no longer waits behind the others, "
-        "so far fewer late ticks on a loaded machine. Needs root, CAP_SYS_NICE or `ulimit -r` "
+        "so fewer late ticks while the CPUs keep up, a harder collapse once they do not "
+        "(README). Needs root, CAP_SYS_NICE or `ulimit -r` "
         ">= P+1 (0: Linux's time-sharing, default); see bus/scheduling.py",
     )
     p.add_argument(

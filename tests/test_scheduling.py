@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import subprocess
@@ -87,7 +88,7 @@ def test_threads_started_after_it_inherit_the_priority() -> None:
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     ).stdout
-    before, main_thread, started = (tuple(x) for x in __import__("json").loads(out))
+    before, main_thread, started = (tuple(x) for x in json.loads(out))
     assert before[0] != "SCHED_FIFO"
     assert main_thread == ("SCHED_FIFO", 7) and started == ("SCHED_FIFO", 7)
 

@@ -20,7 +20,7 @@ import pytest
 
 from bus.keys import RunKeys
 from bus.messages import AgentForce, encode
-from bus.scheduling import realtime_permitted
+from bus.scheduling import current_scheduling, realtime_permitted
 from bus.session import Bus, BusConfig
 from deploy.launcher import AgentSpec, Fault, Join
 from plant.model import ObjectParams, rim_points
@@ -264,8 +264,6 @@ def test_a_run_past_its_wall_limit_fails_or_is_stopped_with_its_summary(make_spe
 
 def _threads_scheduling(pid: int) -> set[tuple[str, int]]:
     """(policy, priority) of every thread of a process."""
-    from bus.scheduling import current_scheduling
-
     out = set()
     for tid in os.listdir(f"/proc/{pid}/task"):
         with contextlib.suppress(ProcessLookupError):  # a thread may end meanwhile
