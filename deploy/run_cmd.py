@@ -15,7 +15,9 @@ from agent_fw.control_law import (
     DegenerateFormationError,
     Gains,
     centralized_pinv,
+    delay_margin,
     resultant_map,
+    sampled_stability,
     stability,
 )
 from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
@@ -302,13 +304,72 @@ def formation_note(spec: RunSpec) -> str | None:
     except DegenerateFormationError as exc:
         return f"warning: the formation ({ids}) cannot be controlled: {exc}; {until}"
     if verdict.stable:
-        return None
+        return sampled_note(spec, resultant_map(r))
     eig = np.array2string(np.real_if_close(verdict.T_eigenvalues, tol=1e3), precision=3)
     return (
         f"warning: the formation ({ids}) is unstable under the decentralized law (eig(T) = "
         f"{eig}; closed-loop poles not all in the left half-plane), so it will not settle; "
         f"{until}"
     )
+
+
+# A real-time firmware's force acts up to two periods after the state it was computed from
+# while its ticks are fresh (the fresh-tick criterion), and later on a loaded machine.
+DELAY_BUDGET_PERIODS = 2.0
+GAIN_SCALES = tuple(2.0**-k for k in range(1, 9))  # what sampled_note tries: 1/2 .. 1/256
+
+
+def _tolerates(spec: RunSpec, T: np.ndarray, gains: Gains) -> tuple[bool, float | None]:
+    """Whether the sampled loop survives this run's clock with gains; and its delay margin."""
+    period = 1.0 / spec.rate
+    if spec.clock == "lockstep":  # the force tagged k acts on tick k: no delay
+        return sampled_stability(T, gains, spec.mass, spec.inertia, period).stable, None
+    margin = delay_margin(T, gains, spec.mass, spec.inertia, period)
+    return margin is not None and margin >= DELAY_BUDGET_PERIODS * period, margin
+
+
+def sampled_note(spec: RunSpec, T: np.ndarray) -> str | None:
+    """A warning when the firmware's rate (and in real time its control delay) would make a
+    formation that is stable in continuous time diverge, with gains that would not.
+
+    The more agents, the larger T and the stiffer the loop the same gains make: at 100 Hz the
+    paper's K_p = 10, K_d = 5 tolerate 33 ms of control delay with 16 agents on a circle, 15 ms
+    with 32 and 6 ms with 64 (``control_law.delay_margin``).
+    """
+    gains = Gains(spec.kp, spec.kd)
+    ok, margin = _tolerates(spec, T, gains)
+    if ok:
+        return None
+    period = 1.0 / spec.rate
+    n = len(spec.agents)
+    what = f"at {spec.rate:g} Hz with K_p = {spec.kp:g}, K_d = {spec.kd:g} the loop of {n} agents"
+    if spec.clock == "lockstep" or margin is None:
+        rho = sampled_stability(T, gains, spec.mass, spec.inertia, period).spectral_radius
+        problem = (
+            f"{what} is unstable as the firmware samples it (spectral radius {rho:.3f} per "
+            f"period): the object will diverge"
+        )
+    else:
+        problem = (
+            f"{what} stays stable only up to {1e3 * margin:.1f} ms of control delay "
+            f"({margin / period:.2f} periods); real-time firmware acts up to "
+            f"{DELAY_BUDGET_PERIODS:g} periods late, later on a loaded machine (control delay "
+            f"in the summary), so the object may diverge"
+        )
+    for scale in GAIN_SCALES:
+        scaled = Gains(spec.kp * scale, spec.kd * scale)
+        ok, scaled_margin = _tolerates(spec, T, scaled)
+        if ok:
+            keeps = (
+                "would keep it stable"
+                if scaled_margin is None
+                else f"would tolerate {1e3 * scaled_margin:.1f} ms"
+            )
+            return (
+                f"warning: {problem}; --kp {scaled.K_p:.4g} --kd {scaled.K_d:.4g} (the gains "
+                f"times {scale:g}) {keeps}"
+            )
+    return f"warning: {problem}; a higher --rate would help"
 
 
 BEHIND_RATE = 0.95  # a real-time plant below this sim/wall rate fell behind real time

@@ -12,9 +12,11 @@ from agent_fw.control_law import (
     DegenerateFormationError,
     centralized_pinv,
     decentralized_gains,
+    delay_margin,
     full_jacobian,
     mirrored_T,
     resultant_map,
+    sampled_stability,
     stability,
 )
 from deploy import scenario_args
@@ -134,6 +136,11 @@ def run(args: argparse.Namespace) -> int:
         T = full_jacobian(scenario.r) @ centralized_pinv(r_hat)  # = I without noise (eq. 12)
     out["T"] = _matrix(T)
     out.update(stability(T, scenario.gains, params.m, params.I).as_dict())
+    if args.rate is not None:  # the loop as the firmware samples it (control_law.sampled_loop_map)
+        period = 1.0 / args.rate
+        sampled = sampled_stability(T, scenario.gains, params.m, params.I, period)
+        margin = delay_margin(T, scenario.gains, params.m, params.I, period)
+        out["sampled"] = {**sampled.as_dict(), "delay_margin": margin}
     if args.json:
         print(json.dumps(out))
         return 0
@@ -145,7 +152,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"  settling time : {'never (within horizon)' if ts is None else f'{ts:.4f} s'}")
     print(
         f"  converged     : {out['converged']}   final ||e|| = {out['final_error']:.3g} "
-        f"after {out['horizon']:.0f} s"
+        + (
+            f"(diverged: stopped at t = {out['horizon']:.2f} s)"
+            if out["diverged"]
+            else f"after {out['horizon']:.0f} s"
+        )
     )
     if scenario.controller == "decentralized":
         print(
@@ -156,5 +167,17 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"  stable        : {out['stable']} (paper's condition eig(T) > 0: "
             f"{out['paper_condition']})"
+        )
+    if "sampled" in out:
+        sampled, margin = out["sampled"], out["sampled"]["delay_margin"]
+        tolerates = (
+            "unstable even without control delay"
+            if margin is None
+            else f"tolerates a control delay of {1e3 * margin:.1f} ms"
+            + (" or more" if margin >= 10 * sampled["period"] else "")
+        )
+        print(
+            f"  sampled       : stable {sampled['stable']} at {args.rate:g} Hz (spectral radius "
+            f"{sampled['spectral_radius']:.4f}); {tolerates}"
         )
     return 0

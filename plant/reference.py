@@ -45,6 +45,10 @@ from plant.model import (
 )
 
 SETTLE_THRESHOLD = 0.01  # ||e|| band of the paper's settling time (Section 4)
+# |(e, e_dot)| past which sampled control stops integrating: the run has diverged, and with the
+# object spinning ever faster an adaptive step would only crawl on (the plant process ends a
+# run at ||e|| > 1e6; its fixed step does not crawl).
+DIVERGED_DEVIATION = 1e3
 CONTROLLERS = ("decentralized", "centralized")
 INTEGRATORS = ("RK45", "DOP853", "rk4")
 
@@ -117,6 +121,7 @@ class SimResult:
     converged: bool  # settled and the state reached the target to 1e-3 of the band
     final_error: float  # ||e|| at the end of the horizon
     horizon: float  # [s] how long was integrated
+    diverged: bool  # ended early: |(e, e_dot)| > DIVERGED_DEVIATION (sampled control)
     dense: Callable[[np.ndarray], np.ndarray] = field(repr=False)  # t -> (len(t), 6)
 
     def summary(self) -> dict[str, object]:
@@ -125,6 +130,7 @@ class SimResult:
             "converged": self.converged,
             "final_error": self.final_error,
             "horizon": self.horizon,
+            "diverged": self.diverged,
         }
 
 
@@ -176,7 +182,7 @@ def settling_time(
     ||e(t)|| - threshold), so the value does not depend on the grid. None if the run ends outside
     the band. Intervals are sub-sampled (8 points) to catch excursions between grid points.
     """
-    if error_norm[-1] > threshold:
+    if not np.all(np.isfinite(error_norm)) or error_norm[-1] > threshold:
         return None
     outside = np.flatnonzero(error_norm > threshold)
     if outside.size == 0:
@@ -202,6 +208,13 @@ def settling_time(
     return float(brentq(g, lo, hi, xtol=1e-12, rtol=1e-14, maxiter=200))
 
 
+def _diverged(y: np.ndarray, target: tuple[float, float, float]) -> bool:
+    """The state is a thousand times the formation's own scale away (or not a number)."""
+    e, e_dot = object_error(y, target), object_error_rate(y)
+    deviation = float(np.sqrt(e @ e + e_dot @ e_dot))
+    return not np.isfinite(deviation) or deviation > DIVERGED_DEVIATION
+
+
 def simulate(
     scenario: Scenario,
     *,
@@ -216,7 +229,9 @@ def simulate(
     """Integrate the closed loop of `scenario`.
 
     t_end fixes the horizon; without it the horizon grows (20 s, then doubling) until the state
-    is within SETTLE_THRESHOLD * 1e-3 of the target or max_horizon is reached.
+    is within SETTLE_THRESHOLD * 1e-3 of the target or max_horizon is reached. Sampled control
+    also ends early when ||e|| passes DIVERGED (as the plant ends such a run): the horizon is
+    then where it did.
     method: "RK45" (default, the paper's Dormand-Prince), "DOP853", or "rk4" (fixed step of
     physics_dt with forces held; sampled control only; what the plant process integrates with).
     """
@@ -314,11 +329,14 @@ def simulate(
                     pieces.append(_Piece(t0, t1, lambda tt, s=sol: s.sol(tt).T))
                     y = sol.y[:, -1]
                 sample_index += 1
+                if _diverged(y, target):
+                    break
             t_stop = sample_index * period
         t_now = t_stop
         e, e_dot = object_error(y, target), object_error_rate(y)
         deviation = float(np.sqrt(e @ e + e_dot @ e_dot))
-        if t_end is not None or deviation <= stop_tol or t_now >= max_horizon - 1e-9:
+        done = t_end is not None or deviation <= stop_tol or t_now >= max_horizon - 1e-9
+        if done or _diverged(y, target):
             break
         chunk *= 2.0
 
@@ -339,6 +357,7 @@ def simulate(
         converged=bool(deviation <= stop_tol and ts_value is not None),
         final_error=final_error,
         horizon=t_now,
+        diverged=_diverged(y, target),
         dense=dense,
     )
 

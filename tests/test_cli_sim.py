@@ -134,3 +134,23 @@ def test_an_unstable_formation_can_still_be_simulated_for_a_fixed_horizon(capsys
     assert rc == 0
     assert out["stable"] is False
     assert out["settling_time"] is None and out["converged"] is False
+
+
+def test_sampled_verdict_says_what_the_sampled_simulation_does(capsys):
+    # 16 agents on a circle with stiff gains: stable in continuous time, yet sampled at 100 Hz
+    # the reference simulator diverges, as the sampled verdict says; at 1 kHz both settle.
+    circle = ",".join(f"{22.5 * i:g}" for i in range(16))
+    stiff = ("--angles", circle, "--kp", "100", "--kd", "30", "--duration", "5")
+    rc, slow = run_json(capsys, *stiff, "--rate", "100")
+    assert rc == 0 and slow["stable"] is True
+    assert slow["sampled"]["stable"] is False and slow["sampled"]["spectral_radius"] > 1
+    assert slow["sampled"]["delay_margin"] is None
+    assert slow["diverged"] is True and not slow["converged"] and slow["horizon"] < 1.0
+    rc, fast = run_json(capsys, *stiff, "--rate", "1000", "--method", "rk4")
+    assert rc == 0 and fast["sampled"]["stable"] is True and fast["converged"] is True
+    assert fast["diverged"] is False and fast["sampled"]["delay_margin"] > 0
+    rc, continuous = run_json(capsys, *stiff)
+    assert rc == 0 and "sampled" not in continuous and continuous["converged"] is True
+    assert main(["sim", *stiff, "--rate", "100"]) == 0
+    text = capsys.readouterr().out
+    assert "diverged: stopped at t =" in text and "unstable even without control delay" in text

@@ -214,6 +214,9 @@ def test_settling_time_none_when_ending_outside_and_start_when_always_inside():
     # The threshold is a parameter.
     g = lambda t: np.exp(-t)  # noqa: E731
     assert settling_time(t, g(t), dense_of(g), ORIGIN, threshold=0.5) == pytest.approx(np.log(2))
+    # A run that overflowed to NaN never settled (NaN compares False with the band).
+    nan_end = lambda t: np.where(t < 4.5, 0.001, np.nan)  # noqa: E731
+    assert run_settling(nan_end, t) is None
 
 
 # --- saturation in the closed loop ------------------------------------------------------------

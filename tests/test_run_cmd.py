@@ -98,6 +98,24 @@ def test_a_formation_that_cannot_settle_is_warned_about_before_the_run() -> None
     )
 
 
+def test_gains_the_firmware_rate_cannot_hold_are_warned_about_with_gains_that_can() -> None:
+    # 32 agents on a circle: stable in continuous time and in lockstep (no delay), but the
+    # paper's gains tolerate less control delay than real-time firmware has (2 periods).
+    realtime = run_cmd.spec_from_args(parse("--agents", "32"))
+    note = run_cmd.formation_note(realtime)
+    assert note is not None and "stays stable only up to" in note and "32 agents" in note
+    words = note.split()
+    kp, kd = float(words[words.index("--kp") + 1]), float(words[words.index("--kd") + 1])
+    assert kd / kp == pytest.approx(0.5) and kp < 10.0
+    suggested = replace(realtime, kp=kp, kd=kd)
+    assert run_cmd.formation_note(suggested) is None
+    assert run_cmd.formation_note(replace(realtime, clock="lockstep")) is None
+    stiff = replace(realtime, clock="lockstep", kd=40.0)
+    note = run_cmd.formation_note(stiff)
+    assert note is not None and "unstable as the firmware samples it" in note
+    assert run_cmd.formation_note(replace(realtime, rate=1000.0)) is None  # a faster firmware
+
+
 def summary_of(clock: str) -> dict:
     return {
         "run": "r", "clock": clock, "end_reason": "settled", "sim_time": 3.3, "wall_time": 0.2,
