@@ -121,7 +121,7 @@ class SimResult:
     converged: bool  # settled and the state reached the target to 1e-3 of the band
     final_error: float  # ||e|| at the end of the horizon
     horizon: float  # [s] how long was integrated
-    diverged: bool  # ended early: |(e, e_dot)| > DIVERGED_DEVIATION (sampled control)
+    diverged: bool  # ended past DIVERGED_DEVIATION (where sampled control stops early)
     dense: Callable[[np.ndarray], np.ndarray] = field(repr=False)  # t -> (len(t), 6)
 
     def summary(self) -> dict[str, object]:
@@ -230,8 +230,8 @@ def simulate(
 
     t_end fixes the horizon; without it the horizon grows (20 s, then doubling) until the state
     is within SETTLE_THRESHOLD * 1e-3 of the target or max_horizon is reached. Sampled control
-    also ends early when ||e|| passes DIVERGED (as the plant ends such a run): the horizon is
-    then where it did.
+    also ends early when |(e, e_dot)| passes DIVERGED_DEVIATION: the horizon is then where it
+    did.
     method: "RK45" (default, the paper's Dormand-Prince), "DOP853", or "rk4" (fixed step of
     physics_dt with forces held; sampled control only; what the plant process integrates with).
     """
