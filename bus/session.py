@@ -415,7 +415,8 @@ class Publisher:
         """Block until a matching subscriber is known, at most ``timeout`` s; True if one is.
 
         Zenoh drops a put for which no subscriber is known yet, so a sender that must not lose
-        its first message waits here first.
+        its first message waits here first. A subscriber in this same session counts too (it is
+        Zenoh's matching status): it says nothing of a remote one on a key both match.
         """
         self._bus._check_open()
         matched = threading.Event()

@@ -571,12 +571,15 @@ def test_a_client_and_a_peer_reach_each_other_through_the_plant_session(
     assert pub.wait_for_subscribers(WAIT)
     pub.put(force(4))
     assert got.wait_for(lambda xs: xs == [force(4)])
-    back: Inbox[AgentForce] = Inbox()
-    agent.subscribe(K.force("a2"), AgentForce, lambda _k, m: back.put(m))
-    pub2 = launcher.publisher(K.force("a2"))
+    # Back on a key the launcher's own subscription does not match: a publisher's matching
+    # status counts subscribers in its own session too, so on a force key it would be true
+    # before the agent's subscription had reached the plant.
+    back: Inbox[PlantState] = Inbox()
+    agent.subscribe(K.state, PlantState, lambda _k, m: back.put(m))
+    pub2 = launcher.publisher(K.state)
     assert pub2.wait_for_subscribers(WAIT)
-    pub2.put(force(5, agent_id="a2"))
-    assert back.wait_for(lambda xs: xs == [force(5, agent_id="a2")])
+    pub2.put(state(5))
+    assert back.wait_for(lambda xs: xs == [state(5)])
 
 
 def test_peers_listening_nowhere_do_not_reach_each_other(
