@@ -379,11 +379,10 @@ def delay_margin(
             lo, hi = stable_at, delay
             while hi - lo > 1e-4 * period:
                 mid = (lo + hi) / 2
-                lo, hi = (
-                    (mid, hi)
-                    if sampled_stability(T, gains, m, I, period, mid).stable
-                    else (lo, mid)
-                )
+                if sampled_stability(T, gains, m, I, period, mid).stable:
+                    lo = mid
+                else:
+                    hi = mid
             return lo
         stable_at = delay
     return max_periods * period
