@@ -392,6 +392,27 @@ def behind_note(spec: RunSpec, summary: dict) -> str | None:
     )
 
 
+def diverged_note(spec: RunSpec, summary: dict) -> str | None:
+    """Why a decentralized real-time run diverged, when its control delay says why."""
+    p99 = summary.get("control_delay_p99_ms")
+    if summary.get("end_reason") != "diverged" or spec.clock != "realtime" or p99 is None:
+        return None
+    if spec.controller != "decentralized":
+        return None
+    try:
+        T = resultant_map(np.array([a.r_i for a in spec.agents], dtype=float))
+    except DegenerateFormationError:
+        return None
+    margin = delay_margin(T, Gains(spec.kp, spec.kd), spec.mass, spec.inertia, 1.0 / spec.rate)
+    if margin is None or 1e3 * margin >= p99:
+        return None
+    return (
+        f"note: the loop of these gains tolerates {1e3 * margin:.1f} ms of control delay and "
+        f"this run's p99 was {p99:.1f} ms: lower gains or a higher rate hold it "
+        f"(see the warning before the run)"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         spec = spec_from_args(args)
@@ -438,7 +459,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print_summary(summary)
-        note = behind_note(spec, summary)
-        if note:
-            print(note, file=sys.stderr)
+        for note in (behind_note(spec, summary), diverged_note(spec, summary)):
+            if note:
+                print(note, file=sys.stderr)
     return 0 if summary["converged"] or not spec.end_on_settle else 1

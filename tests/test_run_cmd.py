@@ -116,6 +116,20 @@ def test_gains_the_firmware_rate_cannot_hold_are_warned_about_with_gains_that_ca
     assert run_cmd.formation_note(replace(realtime, rate=1000.0)) is None  # a faster firmware
 
 
+def test_a_diverged_real_time_run_is_explained_by_its_control_delay() -> None:
+    spec = run_cmd.spec_from_args(parse("--agents", "32"))  # tolerates 15.3 ms at 100 Hz
+    diverged = {**summary_of("realtime"), "end_reason": "diverged", "converged": False}
+    note = run_cmd.diverged_note(spec, {**diverged, "control_delay_p99_ms": 26.75})
+    assert note is not None and "tolerates 15.3 ms" in note and "p99 was 26.8 ms" in note
+    assert run_cmd.diverged_note(spec, {**diverged, "control_delay_p99_ms": 9.0}) is None
+    assert (
+        run_cmd.diverged_note(spec, {**summary_of("realtime"), "control_delay_p99_ms": 26.75})
+        is None
+    )
+    lockstep = replace(spec, clock="lockstep")
+    assert run_cmd.diverged_note(lockstep, {**diverged, "control_delay_p99_ms": 26.75}) is None
+
+
 def summary_of(clock: str) -> dict:
     return {
         "run": "r", "clock": clock, "end_reason": "settled", "sim_time": 3.3, "wall_time": 0.2,
