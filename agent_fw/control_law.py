@@ -15,7 +15,7 @@ Conventions (object frame {O}, planar):
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -290,12 +290,7 @@ class SampledVerdict:
     stable: bool
 
     def as_dict(self) -> dict[str, object]:
-        return {
-            "period": self.period,
-            "delay": self.delay,
-            "spectral_radius": self.spectral_radius,
-            "stable": self.stable,
-        }
+        return asdict(self)
 
 
 def sampled_loop_map(

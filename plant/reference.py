@@ -208,10 +208,14 @@ def settling_time(
     return float(brentq(g, lo, hi, xtol=1e-12, rtol=1e-14, maxiter=200))
 
 
-def _diverged(y: np.ndarray, target: tuple[float, float, float]) -> bool:
-    """The state is a thousand times the formation's own scale away (or not a number)."""
+def _deviation(y: np.ndarray, target: tuple[float, float, float]) -> float:
+    """|(e, e_dot)|: how far the state is from resting at the target."""
     e, e_dot = object_error(y, target), object_error_rate(y)
-    deviation = float(np.sqrt(e @ e + e_dot @ e_dot))
+    return float(np.sqrt(e @ e + e_dot @ e_dot))
+
+
+def _diverged(deviation: float) -> bool:
+    """The state is a thousand times the formation's own scale away (or not a number)."""
     return not np.isfinite(deviation) or deviation > DIVERGED_DEVIATION
 
 
@@ -329,14 +333,13 @@ def simulate(
                     pieces.append(_Piece(t0, t1, lambda tt, s=sol: s.sol(tt).T))
                     y = sol.y[:, -1]
                 sample_index += 1
-                if _diverged(y, target):
+                if _diverged(_deviation(y, target)):
                     break
             t_stop = sample_index * period
         t_now = t_stop
-        e, e_dot = object_error(y, target), object_error_rate(y)
-        deviation = float(np.sqrt(e @ e + e_dot @ e_dot))
+        deviation = _deviation(y, target)
         done = t_end is not None or deviation <= stop_tol or t_now >= max_horizon - 1e-9
-        if done or _diverged(y, target):
+        if done or _diverged(deviation):
             break
         chunk *= 2.0
 
@@ -357,7 +360,7 @@ def simulate(
         converged=bool(deviation <= stop_tol and ts_value is not None),
         final_error=final_error,
         horizon=t_now,
-        diverged=_diverged(y, target),
+        diverged=_diverged(deviation),  # of the final state, as converged
         dense=dense,
     )
 
