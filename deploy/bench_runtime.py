@@ -58,6 +58,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import select
 import signal
 import statistics
 import subprocess
@@ -65,7 +66,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -88,9 +89,12 @@ PAPER_GAINS = (10.0, 5.0)  # (K_p, K_d) of the paper's Table 1
 GAINS_REFERENCE_N = 4  # --gains scaled keeps the closed loop of this N at every N
 WALL_LIMIT_FACTOR = 4  # a run is stopped after this many times its sim seconds (+30 s) of wall
 PROBE_STOP_TIMEOUT = 5.0  # [s] for the floor helper to write its result after SIGTERM
+PROBE_START_TIMEOUT = 60.0  # [s] for the floor helper to start its loop
+PROBE_READY = "floor probe: loop started"
 SAMPLE_POLL = 0.05  # [s] the sampler's poll of the plant's sim time
 AUTO_RT_PRIORITY = 10  # --rt-priority auto: agents and floors SCHED_FIFO 10, the plant 11
 BUSY_MACHINE_PCT = 5.0  # [% of all CPUs] used by other processes: the table says so
+STOLEN_MACHINE_PCT = 5.0  # [% of all CPUs] taken by the hypervisor (steal): the table says so
 
 
 # --- the floor: a bare fixed-rate loop -------------------------------------------------------
@@ -201,6 +205,7 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    print(PROBE_READY, flush=True)  # the bench starts the run on this line
     start, lateness = bare_loop(args.rate, stop, args.max_seconds, every=check_parent)
     tmp = args.probe_out.with_suffix(".tmp")
     tmp.write_text(
@@ -208,6 +213,56 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     )
     tmp.replace(args.probe_out)
     return 0
+
+
+def start_probe(probe_file: Path, seconds: float, rt_priority: int) -> subprocess.Popen:
+    """Start the floor helper and wait until its loop runs, so that its deadlines cover the
+    whole counting window of the run started after it (started with the run, a probe slow to
+    import on a loaded VM once began after a 2 s run had ended and counted no deadline).
+    Its output goes to floor-probe.log beside probe_file. Raises RuntimeError if it is not
+    running within PROBE_START_TIMEOUT; the caller stops it (stop_probe) in every case."""
+    with open(probe_file.with_name("floor-probe.log"), "wb") as log:
+        probe = subprocess.Popen(
+            [sys.executable, "-m", "deploy.bench_runtime",
+             "--probe-out", str(probe_file),
+             "--rate", repr(RATE),
+             "--max-seconds", repr(seconds * 20 + 120),
+             "--rt-priority", str(rt_priority)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=log,
+            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},  # as the launcher's children
+        )  # fmt: skip
+    assert probe.stdout is not None
+    ready, _, _ = select.select([probe.stdout], [], [], PROBE_START_TIMEOUT)
+    line = probe.stdout.readline().decode(errors="replace").strip() if ready else ""
+    if line != PROBE_READY:
+        exited = probe.poll()
+        stop_probe(probe)
+        why = (
+            f"did not start its loop within {PROBE_START_TIMEOUT:g} s"
+            if exited is None
+            else f"exited with code {exited} before its loop started"
+        )
+        raise RuntimeError(f"the floor probe {why}; see {probe_file.with_name('floor-probe.log')}")
+    return probe
+
+
+def stop_probe(probe: subprocess.Popen) -> bool:
+    """SIGTERM the floor helper and reap it (SIGKILL past PROBE_STOP_TIMEOUT); True if it
+    stopped on SIGTERM, and so wrote its file."""
+    stopped = True
+    if probe.poll() is None:
+        probe.terminate()
+        try:
+            probe.wait(timeout=PROBE_STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            stopped = False
+            probe.kill()
+            probe.wait(timeout=PROBE_STOP_TIMEOUT)
+    if probe.stdout is not None:
+        probe.stdout.close()
+    return stopped
 
 
 # --- /proc sampling --------------------------------------------------------------------------
@@ -245,6 +300,27 @@ def sched_ns(pid: int) -> tuple[int, int] | None:
     return cpu, wait
 
 
+def descendants(pid: int) -> list[int]:
+    """The pids of every live process below ``pid`` (children, theirs, ...), from /proc."""
+    found: list[int] = []
+    todo = [pid]
+    while todo:
+        parent = todo.pop()
+        try:
+            tids = os.listdir(f"/proc/{parent}/task")
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        for tid in tids:
+            try:
+                with open(f"/proc/{parent}/task/{tid}/children") as f:
+                    kids = [int(v) for v in f.read().split()]
+            except (FileNotFoundError, ProcessLookupError):
+                continue  # a thread that just ended
+            found += kids
+            todo += kids
+    return found
+
+
 def system_cpu() -> tuple[float, float, float | None]:
     """(idle, steal) CPU-seconds summed over all CPUs since boot, from /proc/stat, and the CPU
     pressure total [s] from /proc/pressure/cpu ("some": time in which at least one runnable
@@ -274,14 +350,23 @@ class _CpuSample:
     plant: tuple[int, int] | None
     agents: dict[int, tuple[int, int]]
     bench: dict[int, tuple[int, int]]  # this process and the floor probe
+    # The run's other processes: the plant's record writer, the agent host, a coordinator.
+    helpers: dict[int, tuple[int, int]] = field(default_factory=dict)
 
 
-def _cpu_sample(plant_pid: int, agent_pids: list[int], bench_pids: list[int]) -> _CpuSample:
+def _cpu_sample(
+    plant_pid: int, agent_pids: list[int], bench_pids: list[int], helper_pids: list[int]
+) -> _CpuSample:
     def sample(pids: list[int]) -> dict[int, tuple[int, int]]:
         return {pid: s for pid in pids if (s := sched_ns(pid)) is not None}
 
     return _CpuSample(
-        time.monotonic(), system_cpu(), sched_ns(plant_pid), sample(agent_pids), sample(bench_pids)
+        time.monotonic(),
+        system_cpu(),
+        sched_ns(plant_pid),
+        sample(agent_pids),
+        sample(bench_pids),
+        sample(helper_pids),
     )
 
 
@@ -291,7 +376,11 @@ def cpu_figures(
     """CPU use between two samples: system busy/steal [% of all CPUs], CPU pressure [% of wall
     time], plant [% of a core], agents in total [% of a core], per agent tick [us] of CPU and of
     run-queue wait, and what processes outside the run used [% of all CPUs]: busy time less the
-    plant's, the agents', this process's and the probe's (other sessions on a shared machine).
+    steal, the plant's, the agents', the run's helpers', this process's and the probe's (other
+    sessions on a shared machine, kernel threads). The steal comes off because the kernel
+    counts the time the hypervisor took as busy in /proc/stat but not in any task's run time
+    (CONFIG_PARAVIRT_TIME_ACCOUNTING, as on this VM): left in, a VM losing 20 % of its CPUs
+    to its host read as 11 % used by other processes when nothing else ran.
     Per agent tick: the agent processes' total over n_agents (default: one agent per process)."""
     wall = b.wall - a.wall
     capacity = wall * (os.cpu_count() or 1)
@@ -306,10 +395,11 @@ def cpu_figures(
     if a.plant is not None and b.plant is not None and wall > 0:
         plant = 100.0 * (b.plant[0] - a.plant[0]) * 1e-9 / wall
     bench = sum((b.bench[p][0] - a.bench[p][0]) * 1e-9 for p in b.bench if p in a.bench)
-    ours = sum(agent_cpu) + bench + (0.0 if plant is None else plant / 100.0 * wall)
+    helpers = sum((b.helpers[p][0] - a.helpers[p][0]) * 1e-9 for p in b.helpers if p in a.helpers)
+    ours = sum(agent_cpu) + bench + helpers + (0.0 if plant is None else plant / 100.0 * wall)
     other = None
     if capacity > 0:
-        other = 100.0 * max(0.0, (capacity - idle) - ours) / capacity
+        other = 100.0 * max(0.0, (capacity - idle - steal) - ours) / capacity
     return {
         "window_s": wall,
         "system_busy_pct": 100.0 * max(0.0, 1.0 - idle / capacity) if capacity > 0 else None,
@@ -317,6 +407,7 @@ def cpu_figures(
         "cpu_pressure_pct": 100.0 * psi / wall if psi is not None and wall > 0 else None,
         "other_processes_pct": other,
         "bench_core_pct": 100.0 * bench / wall if wall > 0 else None,
+        "helpers_core_pct": 100.0 * helpers / wall if wall > 0 else None,
         "plant_core_pct": plant,
         "agents_core_pct": 100.0 * sum(agent_cpu) / wall if wall > 0 and both else None,
         "agent_cpu_us_per_tick": 1e6 * sum(agent_cpu) / per_agent_ticks
@@ -362,25 +453,34 @@ class _Sampler:
         """Wait until t [s] of wall time after the sim started; False if stopped first."""
         return not self.stop.wait(max(0.0, self.started + t - time.monotonic()))
 
+    def _helper_pids(self, plant_pid: int, agent_pids: list[int]) -> list[int]:
+        """The run's processes that are neither the plant nor an agent: the plant's record
+        writer (its child), the agent host, a coordinator."""
+        launcher = self.launcher
+        extra = [p.pid for p in (launcher.host.proc if launcher.host else None,
+                                 launcher.coordinator) if p is not None]  # fmt: skip
+        return sorted(set(descendants(plant_pid) + extra) - set(agent_pids) - {plant_pid})
+
     def _run(self) -> None:
         plant_pid = self.launcher.plant.pid
         # One entry per agent process (agents sharing a process share its pid).
         pids = [p.pid for p in self.launcher.agent_processes()]
         n_agents = len(self.launcher.agents)
+        helpers = self._helper_pids(plant_pid, pids)
         while self._sim_time() <= 0.0:
             if self.stop.wait(SAMPLE_POLL):
                 return
         self.started = time.monotonic()
         if not self._wait_until(0.25 * self.seconds):
             return
-        first = _cpu_sample(plant_pid, pids, self.bench_pids)
+        first = _cpu_sample(plant_pid, pids, self.bench_pids, helpers)
         if not self._wait_until(0.5 * self.seconds):
             return
         self.rss = {pid: rss_kib(pid) for pid in pids}
         self.plant_rss = rss_kib(plant_pid)
         if not self._wait_until(0.75 * self.seconds):
             return
-        last = _cpu_sample(plant_pid, pids, self.bench_pids)
+        last = _cpu_sample(plant_pid, pids, self.bench_pids, helpers)
         self.cpu = cpu_figures(first, last, self.rate, n_agents)
 
 
@@ -466,31 +566,24 @@ def bench_one(
         rt_priority=rt_priority,
     )
     probe_file = spec.run_dir / "floor-probe.json"
-    log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
-    with Launcher(spec) as launcher:
-        launcher.start()
-        probe = launcher.start_helper(
-            "floor-probe",
-            [
-                launcher.python, "-m", "deploy.bench_runtime",
-                "--probe-out", str(probe_file),
-                "--rate", repr(RATE),
-                "--max-seconds", repr(seconds * 20 + 120),
-                "--rt-priority", str(floor_priority),
-            ],
-        )  # fmt: skip
-        with _Sampler(launcher, seconds, RATE, probe.pid) as sampler:
-            # A plant this far behind real time has collapsed: stop the run and report what ran.
-            summary = launcher.wait(
-                progress=progress, timeout=seconds * WALL_LIMIT_FACTOR + 30, stop_at_timeout=True
-            )
-        ended = time.monotonic()
-        probe.terminate()
-        try:
-            probe.wait(timeout=PROBE_STOP_TIMEOUT)
-        except subprocess.TimeoutExpired:  # close() kills and reaps it
+    spec.run_dir.mkdir(parents=True, exist_ok=True)
+    probe = start_probe(probe_file, seconds, floor_priority)
+    try:
+        log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
+        with Launcher(spec) as launcher:
+            launcher.start()
+            with _Sampler(launcher, seconds, RATE, probe.pid) as sampler:
+                # A plant this far behind real time has collapsed: stop the run, report what ran.
+                summary = launcher.wait(
+                    progress=progress,
+                    timeout=seconds * WALL_LIMIT_FACTOR + 30,
+                    stop_at_timeout=True,
+                )
+            ended = time.monotonic()
+    finally:
+        if not stop_probe(probe):
             log(f"N={n}: the floor probe did not stop within {PROBE_STOP_TIMEOUT:g} s")
-    # The launcher has reaped every child here.
+    # The launcher has reaped every child here, and the probe is stopped.
     concurrent = None
     start_mono = summary.get("all_forces_monotonic")
     # The plant counts fresh ticks from its first tick with all N forces; if it never had all
@@ -710,6 +803,19 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
         lines.append(
             "note: processes outside the bench used CPU during the runs ("
             + ", ".join(busy)
+            + " of all CPUs): the figures for those runs are pessimistic"
+        )
+    stolen = [
+        f"N={r.get('n')}: {steal:.0f} %"
+        for r in results
+        if (steal := (r.get("cpu") or {}).get("steal_pct")) is not None
+        and steal > STOLEN_MACHINE_PCT
+    ]
+    if stolen:
+        lines.append("")
+        lines.append(
+            "note: the VM's host took CPU time from it during the runs (steal: "
+            + ", ".join(stolen)
             + " of all CPUs): the figures for those runs are pessimistic"
         )
     for r in results:

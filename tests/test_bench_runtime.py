@@ -7,7 +7,12 @@ run (2 agents, 2 s) starts real processes through the launcher and checks none i
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +25,13 @@ from deploy.bench_runtime import (
     bare_loop,
     bench_gains,
     cpu_figures,
+    descendants,
     evaluate_targets,
     floor_from_lateness,
     format_table,
     measure_floor,
+    start_probe,
+    stop_probe,
 )
 from deploy.cli import main
 
@@ -150,6 +158,76 @@ def test_cpu_per_agent_tick_counts_agents_not_processes() -> None:
     assert grouped["agent_cpu_us_per_tick"] == pytest.approx(1000.0)
     assert grouped["agents_core_pct"] == pytest.approx(80.0)
     assert cpu_figures(a, b, rate=100.0)["agent_cpu_us_per_tick"] == pytest.approx(4000.0)
+
+
+def test_the_floor_probe_runs_before_it_returns_and_a_failed_one_says_why(tmp_path) -> None:
+    before = time.monotonic()
+    probe = start_probe(tmp_path / "floor-probe.json", 1.0, 0)
+    assert probe.poll() is None  # its loop runs: the run may start
+    assert stop_probe(probe) and probe.returncode == 0
+    data = json.loads((tmp_path / "floor-probe.json").read_text())
+    # Its loop began after it was started, before it was stopped (one monotonic clock).
+    assert data["period"] == PERIOD and before < data["start"] < time.monotonic()
+    with pytest.raises(RuntimeError, match=r"exited with code 1 before its loop started; see "):
+        start_probe(tmp_path / "floor-probe.json", 1.0, 1000)  # not a priority: exits at once
+    assert "0..99" in (tmp_path / "floor-probe.log").read_text()
+
+
+def test_steal_and_the_runs_helpers_are_not_counted_as_other_processes(monkeypatch) -> None:
+    """2 CPUs over 2 s: 1 s idle, 0.8 s stolen by the host, 1.6 s of agents, 0.3 s of plant and
+    0.3 s of the plant's record writer: nothing else ran (busy 3 s = steal + ours), so other
+    processes used 0 %; 0.2 s more busy time is 5 % of all CPUs."""
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    s = 1_000_000_000
+    a = _CpuSample(10.0, (0.0, 0.0, None), (0, 0), {1: (0, 0)}, {}, {7: (0, 0)})
+    b = _CpuSample(12.0, (1.0, 0.8, None), (3 * s // 10, 0), {1: (16 * s // 10, 0)}, {},
+                   {7: (3 * s // 10, 0)})  # fmt: skip
+    figures = cpu_figures(a, b, rate=100.0)
+    assert figures["steal_pct"] == pytest.approx(20.0)
+    assert figures["other_processes_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert figures["helpers_core_pct"] == pytest.approx(15.0)
+    b_busier = _CpuSample(12.0, (0.8, 0.8, None), b.plant, b.agents, b.bench, b.helpers)
+    assert cpu_figures(a, b_busier, rate=100.0)["other_processes_pct"] == pytest.approx(5.0)
+
+
+def test_descendants_finds_children_and_grandchildren() -> None:
+    """A child that starts a grandchild: both are found below this process, and the
+    grandchild below the child."""
+    code = (
+        "import subprocess, sys\n"
+        "g = subprocess.Popen([sys.executable, '-c', 'import sys; sys.stdin.read()'],"
+        " stdin=subprocess.PIPE)\n"
+        "print(g.pid, flush=True)\n"
+        "sys.stdin.read()\n"
+        "g.stdin.close(); g.wait(10)\n"
+    )
+    child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    try:
+        grandchild = int(child.stdout.readline())
+        assert set(descendants(child.pid)) == {grandchild}
+        assert {child.pid, grandchild} <= set(descendants(os.getpid()))
+        assert descendants(grandchild) == []
+    finally:
+        child.stdin.close()
+        try:
+            child.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait(5)
+
+
+def test_table_notes_a_host_that_stole_cpu_time() -> None:
+    results = [
+        {"n": 4, "fresh_tick_share": 1.0, "floor_share": 1.0, "gap_pp": 0.0,
+         "cpu": {"steal_pct": 20.0, "other_processes_pct": 0.0}},
+        {"n": 16, "fresh_tick_share": 1.0, "floor_share": 1.0, "gap_pp": 0.0,
+         "cpu": {"steal_pct": 1.0, "other_processes_pct": 0.0}},
+    ]  # fmt: skip
+    table = format_table(results, evaluate_targets(results))
+    assert "steal: N=4: 20 % of all CPUs" in table
+    assert "N=16: 1 %" not in table
+    assert "processes outside the bench" not in table
 
 
 def test_bench_tick_times_the_plant_and_an_agent(capsys: pytest.CaptureFixture[str]) -> None:
