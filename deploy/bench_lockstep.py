@@ -45,6 +45,7 @@ from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 from deploy import scenario_args
+from deploy.bench_runtime import system_cpu
 from deploy.bench_tick import machine_speed_us, speed_line
 from deploy.launcher import Launcher, RunSpec, rim_agents
 
@@ -130,6 +131,7 @@ class Result:
     floor_real_time_factor: float | None = None  # the bare barrier's, with --floor
     agents_per_process: int = 1
     awake_real_time_factor: float | None = None  # with every CPU kept awake, --keep-cpus-awake
+    steal_pct: float | None = None  # [% of all CPUs] the VM's host took during the run (steal)
 
     @property
     def meets_target(self) -> bool | None:
@@ -143,6 +145,12 @@ class Result:
 
 def _run_name(kind: str, n: int) -> str:
     return f"bench-{kind}-{n}-{os.getpid()}-{time.monotonic_ns() % 1_000_000}"
+
+
+def steal_share(steal_s: float, window_s: float) -> float | None:
+    """Steal [CPU-seconds over all CPUs] in a window as a % of all the CPUs' time in it."""
+    capacity = window_s * (os.cpu_count() or 1)
+    return 100.0 * steal_s / capacity if capacity > 0 else None
 
 
 def measure(
@@ -170,7 +178,9 @@ def measure(
     )
     with Launcher(spec) as launcher:
         launcher.start()
+        began, (_, steal_before, _) = time.monotonic(), system_cpu()
         s = launcher.wait(timeout=seconds * 20 + 120)
+        window, (_, steal_after, _) = time.monotonic() - began, system_cpu()
     rtf = s.get("real_time_factor")
     wall = float(s["wall_time"])
     return Result(
@@ -183,6 +193,7 @@ def measure(
         cold_start_s=s.get("cold_start_s"),
         target=TARGETS.get(n) if per_process == 1 else None,
         agents_per_process=per_process,
+        steal_pct=steal_share(steal_after - steal_before, window),
     )
 
 
@@ -308,7 +319,7 @@ def print_table(results: list[Result], seconds: float) -> None:
     print(f"lockstep real-time factor, {RATE:g} Hz control, {seconds:g} sim s per run, "
           f"{os.cpu_count()} CPUs")  # fmt: skip
     print(f"{'N':>4} {'K':>3} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
-          f"{'cold start s':>13}" + (f" {'bare bus RTF':>13}" if floor else "")
+          f"{'cold start s':>13} {'steal %':>8}" + (f" {'bare bus RTF':>13}" if floor else "")
           + (f" {'RTF awake':>10}" if awake else "") + f" {'target':>12}")  # fmt: skip
     for r in results:
         verdict = "" if r.target is None else (
@@ -317,12 +328,14 @@ def print_table(results: list[Result], seconds: float) -> None:
         print(
             f"{r.agents:>4} {r.agents_per_process:>3} {_fmt(r.real_time_factor, '8.2f')} "
             f"{_fmt(r.ticks_per_s, '9.0f')} "
-            f"{r.wall_time:8.2f} {r.barrier_timeouts:9d} {_fmt(r.cold_start_s, '13.2f')}"
+            f"{r.wall_time:8.2f} {r.barrier_timeouts:9d} {_fmt(r.cold_start_s, '13.2f')} "
+            f"{_fmt(r.steal_pct, '8.1f')}"
             + (f" {_fmt(r.floor_real_time_factor, '13.2f')}" if floor else "")
             + (f" {_fmt(r.awake_real_time_factor, '10.2f')}" if awake else "")
             + f" {verdict:>12}"
         )
     print("K: agents per process (the targets are for K = 1, one process per agent)")
+    print("steal %: the share of this VM's CPU time its host took during the run (/proc/stat)")
     if floor:
         print("bare bus RTF: the same barrier over bus.Bus with echo processes and no physics, "
               "firmware, record or launcher monitor (the transport's ceiling here)")  # fmt: skip

@@ -24,6 +24,7 @@ def test_tiny_bench_through_the_cli_with_floor_and_cpus_kept_awake(tmp_path, cap
         assert r["barrier_timeouts"] == 0, r
         for key in ("real_time_factor", "floor_real_time_factor", "awake_real_time_factor"):
             assert r[key] is not None and r[key] > 0, (key, r)
+        assert 0.0 <= r["steal_pct"] <= 100.0, r
     assert one["target"] is None and one["meets_target"] is None
     assert four["target"] == 20.0 and four["meets_target"] is (four["real_time_factor"] >= 20.0)
     before, after = out["hot_agent_tick_us"]  # the machine's speed, read around the runs
@@ -31,17 +32,18 @@ def test_tiny_bench_through_the_cli_with_floor_and_cpus_kept_awake(tmp_path, cap
 
 
 def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):
-    def result(floor: float | None, awake: float | None) -> Result:
-        return Result(4, 12.5, 1250.0, 10.0, 0.8, 0, 1.1, 20.0, floor, 1, awake)
+    def result(floor: float | None, awake: float | None, steal: float | None) -> Result:
+        return Result(4, 12.5, 1250.0, 10.0, 0.8, 0, 1.1, 20.0, floor, 1, awake, steal)
 
-    print_table([result(18.0, 16.0), result(None, None)], seconds=10.0)
+    print_table([result(18.0, 16.0, 21.5), result(None, None, None)], seconds=10.0)
     lines = capsys.readouterr().out.splitlines()
     header = next(line for line in lines if line.lstrip().startswith("N "))
     rows = [line for line in lines if line.lstrip().startswith("4 ")]
     assert len(rows) == 2
-    assert "bare bus RTF" in header and "RTF awake" in header
+    assert "bare bus RTF" in header and "RTF awake" in header and "steal %" in header
     assert [len(row) for row in rows] == [len(header)] * 2, "\n".join([header, *rows])
-    assert rows[1].count("n/a") == 2
+    assert "21.5" in rows[0] and "n/a" not in rows[0]
+    assert rows[1].count("n/a") == 3
 
 
 def test_seconds_must_be_positive(capsys):
