@@ -45,7 +45,6 @@ from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 from deploy import scenario_args
-from deploy.bench_runtime import system_cpu
 from deploy.bench_tick import machine_speed_us, speed_line
 from deploy.launcher import Launcher, RunSpec, rim_agents
 
@@ -147,12 +146,6 @@ def _run_name(kind: str, n: int) -> str:
     return f"bench-{kind}-{n}-{os.getpid()}-{time.monotonic_ns() % 1_000_000}"
 
 
-def steal_share(steal_s: float, window_s: float) -> float | None:
-    """Steal [CPU-seconds over all CPUs] in a window as a % of all the CPUs' time in it."""
-    capacity = window_s * (os.cpu_count() or 1)
-    return 100.0 * steal_s / capacity if capacity > 0 else None
-
-
 def measure(
     n: int,
     seconds: float,
@@ -178,9 +171,7 @@ def measure(
     )
     with Launcher(spec) as launcher:
         launcher.start()
-        began, (_, steal_before, _) = time.monotonic(), system_cpu()
         s = launcher.wait(timeout=seconds * 20 + 120)
-        window, (_, steal_after, _) = time.monotonic() - began, system_cpu()
     rtf = s.get("real_time_factor")
     wall = float(s["wall_time"])
     return Result(
@@ -193,7 +184,7 @@ def measure(
         cold_start_s=s.get("cold_start_s"),
         target=TARGETS.get(n) if per_process == 1 else None,
         agents_per_process=per_process,
-        steal_pct=steal_share(steal_after - steal_before, window),
+        steal_pct=s.get("host_steal_pct"),
     )
 
 

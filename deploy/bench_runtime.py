@@ -80,6 +80,7 @@ from bus.scheduling import (
     set_realtime_priority,
 )
 from deploy import scenario_args
+from deploy.host_cpu import STEAL_NOTE_PCT, system_cpu
 
 RATE = 100.0  # [Hz] control rate of the agents and tick rate of the plant
 DEFAULT_NS = (4, 16, 32, 64)
@@ -94,7 +95,6 @@ PROBE_READY = "floor probe: loop started"
 SAMPLE_POLL = 0.05  # [s] the sampler's poll of the plant's sim time
 AUTO_RT_PRIORITY = 10  # --rt-priority auto: agents and floors SCHED_FIFO 10, the plant 11
 BUSY_MACHINE_PCT = 5.0  # [% of all CPUs] used by other processes: the table says so
-STOLEN_MACHINE_PCT = 5.0  # [% of all CPUs] taken by the hypervisor (steal): the table says so
 
 
 # --- the floor: a bare fixed-rate loop -------------------------------------------------------
@@ -319,28 +319,6 @@ def descendants(pid: int) -> list[int]:
             found += kids
             todo += kids
     return found
-
-
-def system_cpu() -> tuple[float, float, float | None]:
-    """(idle, steal) CPU-seconds summed over all CPUs since boot, from /proc/stat, and the CPU
-    pressure total [s] from /proc/pressure/cpu ("some": time in which at least one runnable
-    task waited for a CPU), or None without PSI. Busy time is taken as wall time x CPUs less
-    idle: user/system in /proc/stat are sampled at timer ticks, which a workload that wakes on
-    a 1 kHz / 100 Hz grid fools (measured here: 10 % busy where schedstat showed 24 %)."""
-    hz = os.sysconf("SC_CLK_TCK")
-    with open("/proc/stat") as f:
-        fields = [int(v) for v in f.readline().split()[1:9]]
-    idle = (fields[3] + fields[4]) / hz
-    steal = fields[7] / hz
-    psi = None
-    try:
-        with open("/proc/pressure/cpu") as f:
-            for line in f:
-                if line.startswith("some"):
-                    psi = int(line.rsplit("total=", 1)[1]) * 1e-6
-    except (FileNotFoundError, OSError, ValueError, IndexError):
-        psi = None
-    return idle, steal, psi
 
 
 @dataclass
@@ -808,8 +786,7 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
     stolen = [
         f"N={r.get('n')}: {steal:.0f} %"
         for r in results
-        if (steal := (r.get("cpu") or {}).get("steal_pct")) is not None
-        and steal > STOLEN_MACHINE_PCT
+        if (steal := (r.get("cpu") or {}).get("steal_pct")) is not None and steal > STEAL_NOTE_PCT
     ]
     if stolen:
         lines.append("")

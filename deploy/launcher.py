@@ -43,6 +43,7 @@ from bus.scheduling import (
     realtime_permitted,
 )
 from bus.session import Bus, BusConfig, BusError, free_loopback_port, loopback_endpoint
+from deploy.host_cpu import StealWindow
 
 logger = logging.getLogger(__name__)
 
@@ -685,6 +686,7 @@ class Launcher:
         limit = timeout if timeout is not None else spec.duration * 20 + 60
         deadline = time.monotonic() + limit
         stopped_at: float | None = None
+        steal = StealWindow.begin()
         bar = None
         if progress:
             from tqdm import tqdm
@@ -732,6 +734,7 @@ class Launcher:
         summary["record"] = str(spec.record_path)
         summary["agents_failed"] = dict(self.failed)
         summary["stopped_at_timeout_s"] = stopped_at
+        summary["host_steal_pct"] = steal.share()  # the VM's host's share of the CPUs meanwhile
         if self.monitor.traffic is not None:
             messages, size = self.monitor.traffic.snapshot()
             ticks = max(1, summary.get("ticks") or 1)

@@ -22,6 +22,7 @@ from agent_fw.control_law import (
 )
 from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
 from deploy import scenario_args
+from deploy.host_cpu import STEAL_NOTE_PCT
 from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
 
 # Real time, one process per agent: beyond this many per CPU the machine is mostly waking
@@ -285,6 +286,17 @@ def crowding_note(spec: RunSpec, cpus: int) -> str | None:
     )
 
 
+def steal_note(summary: dict) -> str | None:
+    """A note when the VM's host took a share of its CPUs during the run (steal)."""
+    steal = summary.get("host_steal_pct")
+    if steal is None or steal <= STEAL_NOTE_PCT:
+        return None
+    return (
+        f"note: this VM's host took {steal:.0f} % of its CPU time during the run (steal in "
+        f"/proc/stat): late ticks and delays above are partly the host's, not the swarm's"
+    )
+
+
 def formation_note(spec: RunSpec) -> str | None:
     """A warning when the starting formation can never settle under the run's controller.
 
@@ -459,7 +471,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print_summary(summary)
-        for note in (behind_note(spec, summary), diverged_note(spec, summary)):
+        for note in (
+            behind_note(spec, summary),
+            diverged_note(spec, summary),
+            steal_note(summary),
+        ):
             if note:
                 print(note, file=sys.stderr)
     return 0 if summary["converged"] or not spec.end_on_settle else 1

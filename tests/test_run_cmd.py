@@ -81,6 +81,14 @@ def test_a_real_time_plant_that_fell_behind_is_reported() -> None:
     assert "--agents-per-process" not in run_cmd.behind_note(grouped, {"real_time_factor": 0.5})
 
 
+def test_a_run_that_lost_cpu_time_to_the_vms_host_says_so() -> None:
+    note = run_cmd.steal_note({"host_steal_pct": 21.4})
+    assert note is not None and "took 21 % of its CPU time" in note
+    assert run_cmd.steal_note({"host_steal_pct": 2.0}) is None  # the usual few percent: quiet
+    assert run_cmd.steal_note({"host_steal_pct": None}) is None  # no /proc/stat figure
+    assert run_cmd.steal_note({}) is None
+
+
 def test_a_formation_that_cannot_settle_is_warned_about_before_the_run() -> None:
     assert run_cmd.formation_note(run_cmd.spec_from_args(parse())) is None  # Fig. 3
     assert run_cmd.formation_note(run_cmd.spec_from_args(parse("--agents", "3"))) is None
