@@ -94,6 +94,9 @@ class _TickRecord:
     forces: dict[str, ForceSlot]  # the forces that acted on this tick (a copy)
     live: set[str]
     wall: float  # monotonic time when the tick's forces were complete
+    # Real time: the plant-clock time this tick's staleness was judged at, against which each
+    # held force's time since arrival is recorded; None in lockstep (forces act on their tick).
+    judged_at: float | None = None
 
 
 def _percentiles_ms(values: list[float]) -> tuple[float | None, float | None]:
@@ -289,19 +292,19 @@ class PlantProcess:
             self.progress_pub.put(state)
             self._next_progress = now + PROGRESS_PERIOD
 
-    def _tick_snapshot(self, live: set[str]) -> _TickRecord:
+    def _tick_snapshot(self, live: set[str], judged_at: float | None = None) -> _TickRecord:
         """What the record keeps of the current tick, taken before the state moves on."""
         core = self.core
         e, e_dot = core.error()
         return _TickRecord(
             core.seq, core.t, core.y, e, e_dot, core.error_norm(), dict(core.forces), live,
-            time.monotonic(),
+            time.monotonic(), judged_at,
         )  # fmt: skip
 
-    def _record_tick(self) -> None:
+    def _record_tick(self, judged_at: float) -> None:
         with self.cond:
             live = set(self.live)
-        self._write_tick(self._tick_snapshot(live))
+        self._write_tick(self._tick_snapshot(live, judged_at))
 
     def _write_unrecorded(self) -> None:
         """Record the lockstep ticks not recorded yet (in batches: warm caches, ~4x cheaper)."""
@@ -328,6 +331,7 @@ class PlantProcess:
         )
         if forces:
             period = self.config.plant.tick_period
+            judged_at = tick.judged_at
             self.recorder.forces(
                 {
                     "t": t,
@@ -338,6 +342,7 @@ class PlantProcess:
                             "r": slot.r,
                             "state_seq": slot.seq,
                             "age": (seq - slot.seq) * period,
+                            "held": 0.0 if judged_at is None else judged_at - slot.received_at,
                         }
                         for agent_id, slot in forces.items()
                     },
@@ -420,7 +425,7 @@ class PlantProcess:
                 return "diverged"
             core.observe()
             self._expire(now=tick_start + period)
-            self._record_tick()
+            self._record_tick(judged_at=tick_start + period)
             self._publish_state(lockstep=False)
             reason = core.finished()
             if reason:

@@ -11,7 +11,8 @@ Channels (one schema each, see ``_channel_schemas``):
   agents_alive.
 - ``/forces``    one per plant tick: t, seq (plant tick) and ``forces``, keyed by agent_id, for
   each agent whose force acted on that tick: f (object frame, N), r (true contact point, m),
-  state_seq (the state it was computed from), age (s). One message per tick, not one per agent: the
+  state_seq (the state it was computed from), age (s), held (s: since the force arrived, as the
+  staleness timeout judges it; 0 in lockstep). One message per tick, not one per agent: the
   MCAP writer's work per message is pure Python (9.5 us a force message on this 2-core VM), and
   64 agents' forces cost 131 us as one message against 608 us as 64. Foxglove and PlotJuggler
   show them as ``/forces`` ``forces.<id>.f[0]``.
@@ -151,6 +152,10 @@ def _channel_schemas() -> dict[str, tuple[str, dict[str, Any]]]:
                                     "description": "state it was computed from",
                                 },
                                 "age": _num("sim-time age of that state [s]"),
+                                "held": _num(
+                                    "time since the force arrived, at this tick's staleness "
+                                    "check (real time; 0 in lockstep) [s]"
+                                ),
                             },
                             "required": ["f", "r"],
                         },
@@ -424,8 +429,9 @@ class RunRecord:
     """One run as read back. Messages are the dicts that were written, in file order.
 
     ``forces`` has one dict per agent per tick it acted, {"t", "seq", "agent_id", "f", "r",
-    "state_seq", "age"}: each ``/forces`` message unrolled in its agents' order (records from
-    before ``/forces``, with one ``/force`` message per agent, read back the same).
+    "state_seq", "age", "held"}: each ``/forces`` message unrolled in its agents' order
+    (records from before ``/forces``, with one ``/force`` message per agent, read back the
+    same; records from before ``held`` have none).
     """
 
     scenario: dict

@@ -215,7 +215,8 @@ def test_sigkilled_agent_is_released_by_liveliness_and_run_converges(make_spec, 
     assert after, "the run did not go on after the kill"
     assert all(s["agents_alive"] == 3 for s in after)
     assert all(f["seq"] <= last_a1 for f in record.forces if f["agent_id"] == "a1")
-    assert all(f["state_seq"] == f["seq"] for f in record.forces)
+    # Only answers tagged k act on tick k, never held over to another tick.
+    assert all(f["state_seq"] == f["seq"] and f["held"] == 0.0 for f in record.forces)
 
 
 def test_sigstopped_agent_is_released_by_the_deadline_and_its_late_answer_dropped(

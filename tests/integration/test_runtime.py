@@ -70,6 +70,9 @@ def test_fig3_over_the_bus_matches_the_sampled_reference(make_spec, launch):
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "a tick is missing in /state"
     assert len(record.states) == summary["ticks"]
     assert {f["agent_id"] for f in record.forces} == {"a0", "a1", "a2", "a3"}
+    # Each force acted from its arrival until the staleness timeout at most (or a newer one).
+    stale = 5.0 / RATE  # the plant's default staleness timeout: five ticks
+    assert all(0.0 <= f["held"] <= stale + 1e-9 for f in record.forces)
     assert [e["kind"] for e in record.events][-1] == "end"
     assert record.scenario["run"] == spec.run
 
@@ -88,9 +91,10 @@ def test_sigkilled_agent_stops_acting_within_staleness_and_run_converges(make_sp
     leave = events_of(record, "leave", "a1") + events_of(record, "stale", "a1")
     assert leave, record.events
     last = forces_by_agent(record)["a1"][-1]
-    # The last tick a1's force acted vs the state its last force came from (its last sign of
-    # life): no longer than the staleness timeout, plus one tick of bookkeeping.
-    assert last["t"] - last["state_seq"] / RATE <= stale + 1.0 / RATE + 1e-9, last
+    # The last tick a1's force acted: held no longer than the staleness timeout since it
+    # arrived (a1's last sign of life). Measured from the state it was computed from instead,
+    # this bound failed under load, where that force could itself be 20-30 ms late.
+    assert last["held"] <= stale + 1e-9, last
     assert all(f["t"] <= leave[0]["t"] for f in forces_by_agent(record)["a1"])
     # The three survivors went on and settled.
     assert max(s["t"] for s in record.states) > last["t"] + 1.0
@@ -109,8 +113,11 @@ def test_frozen_agent_is_dropped_by_the_staleness_timeout(make_spec, launch):
     record = read_record(summary["record"])
     stale_events = events_of(record, "stale", "a2")
     assert stale_events, record.events
-    last = forces_by_agent(record)["a2"][-1]
-    assert last["t"] - last["state_seq"] / RATE <= stale + 1.0 / RATE + 1e-9, last
+    # Its force stopped acting once held for the staleness timeout since it arrived (the
+    # frozen agent's last sign of life), however late that force was on a loaded machine.
+    a2_forces = forces_by_agent(record)["a2"]
+    assert a2_forces[-1]["held"] <= stale + 1e-9, a2_forces[-1]
+    assert all(f["t"] <= stale_events[0]["t"] for f in a2_forces)
     assert summary["converged"], summary
 
 
