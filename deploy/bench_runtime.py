@@ -444,11 +444,11 @@ class _Sampler:
         # One entry per agent process (agents sharing a process share its pid).
         pids = [p.pid for p in self.launcher.agent_processes()]
         n_agents = len(self.launcher.agents)
-        helpers = self._helper_pids(plant_pid, pids)
         while self._sim_time() <= 0.0:
             if self.stop.wait(SAMPLE_POLL):
                 return
         self.started = time.monotonic()
+        helpers = self._helper_pids(plant_pid, pids)  # the plant's writer is up by now
         if not self._wait_until(0.25 * self.seconds):
             return
         first = _cpu_sample(plant_pid, pids, self.bench_pids, helpers)
