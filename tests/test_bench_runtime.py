@@ -215,6 +215,7 @@ def test_descendants_finds_children_and_grandchildren() -> None:
         except subprocess.TimeoutExpired:
             os.killpg(child.pid, signal.SIGKILL)
             child.wait(5)
+        child.stdout.close()
 
 
 def test_table_notes_a_host_that_stole_cpu_time() -> None:
