@@ -119,20 +119,17 @@ def bare_loop(
     stop: threading.Event,
     max_seconds: float,
     clock: Callable[[], float] = time.monotonic,
-    every: Callable[[], None] | None = None,
 ) -> tuple[float, np.ndarray]:
     """Wait to absolute deadlines start + k / rate until stop or max_seconds; no work per tick.
 
     Returns (start, lateness): lateness[k] is the time [s] from deadline k to the first wake-up
     at or after it (no deadline is skipped: after a stall the passed ones are stamped in turn).
-    `every`, if given, is called about once a second, right after a deadline is stamped.
     """
     period = 1.0 / rate
     start = clock()
     end = start + max_seconds
     n_max = int(max_seconds * rate) + 1
     lateness = np.empty(n_max)
-    per_second = max(1, round(rate))
     k = 0
     while k < n_max and not stop.is_set():
         deadline = start + k * period
@@ -145,8 +142,6 @@ def bare_loop(
             now = clock()
         lateness[k] = now - deadline
         k += 1
-        if every is not None and k % per_second == 0:
-            every()
     return start, lateness[:k]
 
 
@@ -195,18 +190,27 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     set_realtime_priority(args.rt_priority)  # the plant's: above the agents (see bench_one)
     stop = threading.Event()
     parent = os.getppid()
-
-    def on_signal(_signum: int, _frame: object) -> None:
-        stop.set()
-
-    def check_parent() -> None:
-        if os.getppid() != parent:
-            stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    # SIGTERM and SIGINT are taken by sigtimedwait in this thread, never by a handler: a
+    # handler that sets `stop` can run while the loop is inside stop.wait() holding the
+    # Event's lock, and deadlock on it (the likely cause of a probe that once never stopped
+    # and wrote no file). Blocked before the loop's thread starts, so it inherits the mask.
+    stop_signals = {signal.SIGTERM, signal.SIGINT}
+    signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
+    result: list[tuple[float, np.ndarray]] = []
+    loop = threading.Thread(
+        target=lambda: result.append(bare_loop(args.rate, stop, args.max_seconds)),
+        name="floor-loop",
+    )
+    loop.start()
     print(PROBE_READY, flush=True)  # the bench starts the run on this line
-    start, lateness = bare_loop(args.rate, stop, args.max_seconds, every=check_parent)
+    while loop.is_alive():
+        if signal.sigtimedwait(stop_signals, 1.0) is not None or os.getppid() != parent:
+            stop.set()  # a signal, or the bench is gone
+            break
+    loop.join(timeout=PROBE_STOP_TIMEOUT)
+    if not result:
+        return 1  # the loop did not end (or failed): nothing to write
+    start, lateness = result[0]
     tmp = args.probe_out.with_suffix(".tmp")
     tmp.write_text(
         json.dumps({"start": start, "period": 1.0 / args.rate, "lateness": lateness.tolist()})
