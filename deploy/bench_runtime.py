@@ -80,7 +80,7 @@ from bus.scheduling import (
     set_realtime_priority,
 )
 from deploy import scenario_args
-from deploy.host_cpu import STEAL_NOTE_PCT, system_cpu
+from deploy.host_cpu import STEAL_NOTE_PCT, steal_share, system_cpu
 
 RATE = 100.0  # [Hz] control rate of the agents and tick rate of the plant
 DEFAULT_NS = (4, 16, 32, 64)
@@ -225,6 +225,8 @@ def start_probe(probe_file: Path, seconds: float, rt_priority: int) -> subproces
     import on a loaded VM once began after a 2 s run had ended and counted no deadline).
     Its output goes to floor-probe.log beside probe_file. Raises RuntimeError if it is not
     running within PROBE_START_TIMEOUT; the caller stops it (stop_probe) in every case."""
+    from deploy.launcher import child_environment
+
     with open(probe_file.with_name("floor-probe.log"), "wb") as log:
         probe = subprocess.Popen(
             [sys.executable, "-m", "deploy.bench_runtime",
@@ -235,7 +237,7 @@ def start_probe(probe_file: Path, seconds: float, rt_priority: int) -> subproces
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=log,
-            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},  # as the launcher's children
+            env=child_environment(),  # as the launcher's children
         )  # fmt: skip
     assert probe.stdout is not None
     ready, _, _ = select.select([probe.stdout], [], [], PROBE_START_TIMEOUT)
@@ -385,7 +387,7 @@ def cpu_figures(
     return {
         "window_s": wall,
         "system_busy_pct": 100.0 * max(0.0, 1.0 - idle / capacity) if capacity > 0 else None,
-        "steal_pct": 100.0 * steal / capacity if capacity > 0 else None,
+        "steal_pct": steal_share(steal, wall),
         "cpu_pressure_pct": 100.0 * psi / wall if psi is not None and wall > 0 else None,
         "other_processes_pct": other,
         "bench_core_pct": 100.0 * bench / wall if wall > 0 else None,

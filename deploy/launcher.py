@@ -171,6 +171,16 @@ def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:
     return tuple(out)
 
 
+def child_environment() -> dict[str, str]:
+    """The environment of every process a run starts: this one's, with OpenBLAS single-threaded.
+
+    OpenBLAS would start a worker thread per CPU at numpy's (and scipy's) import, before a
+    child can set its real-time priority: time-shared threads in a SCHED_FIFO process.
+    Eciton's 2x2 and 3xN products never use them (the agent host sets the same).
+    """
+    return {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+
+
 def _pid_alive(pid: int) -> bool:
     """True if pid exists and is not a zombie."""
     try:
@@ -427,10 +437,7 @@ class Launcher:
         self.launched_at = 0.0
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
         self._logs: list[Any] = []
-        # OpenBLAS would start a worker thread per CPU at numpy's (and scipy's) import, before a
-        # child can set its real-time priority: time-shared threads in a SCHED_FIFO process.
-        # Eciton's 2x2 and 3xN products never use them (the agent host sets the same).
-        self.child_env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+        self.child_env = child_environment()
 
     # --- starting -------------------------------------------------------------------------
     def __enter__(self) -> Launcher:
