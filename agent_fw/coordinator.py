@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from bus.keys import RunKeys
 from bus.messages import AgentAttachment, ForceCommand, PlantEvent, PlantState
 from bus.scheduling import check_priority, set_realtime_priority
 from bus.session import Bus, BusConfig
+from bus.signals import StopSignals
 
 logger = logging.getLogger(__name__)
 
@@ -171,9 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         BusConfig(mode="client", connect=tuple(args.connect), connect_timeout_ms=20000),
         Gains(K_p=args.kp, K_d=args.kd),
     )
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: coordinator.stop.set())
-    print(json.dumps(coordinator.run()), flush=True)
+    with StopSignals(lambda _name: coordinator.stop.set()):
+        summary = coordinator.run()
+    print(json.dumps(summary), flush=True)
     return 0
 
 

@@ -28,7 +28,6 @@ import argparse
 import json
 import logging
 import os
-import signal
 import sys
 import threading
 import time
@@ -60,6 +59,7 @@ from bus.messages import (
 )
 from bus.scheduling import check_priority, set_realtime_priority
 from bus.session import Bus, BusConfig, Latest
+from bus.signals import StopSignals
 
 logger = logging.getLogger(__name__)
 
@@ -577,13 +577,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     else:
         agent = AgentGroup(configs, args.run, bus_config, args.clock)
     agent.exit_with_parent = args.exit_with_parent
-
-    def on_signal(signum: int, _frame: object) -> None:
-        agent.request_stop(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    return agent.run()
+    with StopSignals(agent.request_stop):  # SIGTERM / SIGINT stop it, off the main thread
+        return agent.run()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,6 @@ import argparse
 import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -44,6 +43,7 @@ import numpy as np
 from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
+from bus.signals import StopSignals
 from deploy import scenario_args
 from deploy.bench_tick import machine_speed_us, speed_line
 from deploy.launcher import Launcher, RunSpec, rim_agents
@@ -195,10 +195,8 @@ def echo_main(run: str, endpoint: str, agent_id: str) -> int:
     """An echo 'agent': answers every state with a constant force tagged with its seq."""
     keys = RunKeys(run)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
     config = BusConfig(mode="client", connect=(endpoint,), lease_ms=1000, connect_timeout_ms=20000)
-    with Bus(config) as bus:
+    with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
         pub = bus.publisher(keys.force(agent_id))
 
         def on_state(_key: str, msg: PlantState) -> None:

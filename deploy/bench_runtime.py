@@ -59,7 +59,6 @@ import argparse
 import json
 import os
 import select
-import signal
 import statistics
 import subprocess
 import sys
@@ -79,6 +78,7 @@ from bus.scheduling import (
     realtime_permitted,
     set_realtime_priority,
 )
+from bus.signals import StopSignals
 from deploy import scenario_args
 from deploy.host_cpu import STEAL_NOTE_PCT, steal_share, system_cpu
 
@@ -190,24 +190,20 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     set_realtime_priority(args.rt_priority)  # the plant's: above the agents (see bench_one)
     stop = threading.Event()
     parent = os.getppid()
-    # SIGTERM and SIGINT are taken by sigtimedwait in this thread, never by a handler: a
-    # handler that sets `stop` can run while the loop is inside stop.wait() holding the
-    # Event's lock, and deadlock on it (the likely cause of a probe that once never stopped
-    # and wrote no file). Blocked before the loop's thread starts, so it inherits the mask.
-    stop_signals = {signal.SIGTERM, signal.SIGINT}
-    signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     result: list[tuple[float, np.ndarray]] = []
     loop = threading.Thread(
         target=lambda: result.append(bare_loop(args.rate, stop, args.max_seconds)),
         name="floor-loop",
     )
-    loop.start()
-    print(PROBE_READY, flush=True)  # the bench starts the run on this line
-    while loop.is_alive():
-        if signal.sigtimedwait(stop_signals, 1.0) is not None or os.getppid() != parent:
-            stop.set()  # a signal, or the bench is gone
-            break
-    loop.join(timeout=PROBE_STOP_TIMEOUT)
+    # SIGTERM / SIGINT set `stop` through StopSignals (bus/signals.py): a handler that set it
+    # itself could deadlock on the lock of the stop.wait() it interrupted.
+    with StopSignals(lambda _name: stop.set()):
+        loop.start()
+        print(PROBE_READY, flush=True)  # the bench starts the run on this line
+        while loop.is_alive() and not stop.wait(1.0):
+            if os.getppid() != parent:
+                stop.set()  # the bench is gone
+        loop.join(timeout=PROBE_STOP_TIMEOUT)
     if not result:
         return 1  # the loop did not end (or failed): nothing to write
     start, lateness = result[0]

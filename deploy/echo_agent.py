@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import threading
 import time
@@ -23,6 +22,7 @@ from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantEvent, PlantState
 from bus.scheduling import check_priority, set_realtime_priority
 from bus.session import Bus, BusConfig
+from bus.signals import StopSignals
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,8 +35,6 @@ def run(args: argparse.Namespace) -> int:
     set_realtime_priority(check_priority(args.rt_priority))  # as the firmware does
     agent_id, r_i = agent.agent_id, agent.r_i
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
     config = BusConfig(
         mode="client",
         connect=connect_endpoints(args),
@@ -48,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         if msg.kind == "end":
             stop.set()
 
-    with Bus(config) as bus:
+    with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
         force_pub = bus.publisher(keys.force(agent_id))
         state_in = bus.latest(keys.state, PlantState)
         bus.subscribe(keys.events, PlantEvent, on_event)

@@ -9,11 +9,11 @@ the plant and listens on its own address; that host's agents connect to their lo
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 
 from bus.session import Bus, BusConfig
+from bus.signals import StopSignals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,15 +42,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     config = BusConfig(
         mode="router",
         listen=tuple(args.listen),
         connect=tuple(args.connect),
         connect_timeout_ms=20000 if args.connect else None,
     )
-    with Bus(config) as bus:
+    with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
         print(
             f"router up: listening on {', '.join(args.listen)}"
             + (f", connected to {', '.join(args.connect)}" if args.connect else ""),

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentTelemetry, PlantEvent, PlantState
 from bus.scheduling import set_realtime_priority
 from bus.session import Bus, BusConfig, Inbox
+from bus.signals import StopSignals
 from plant.core import ForceSlot, PlantConfig, PlantCore
 from plant.model import ObjectParams
 from plant.record import RunRecorder
@@ -770,14 +770,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"plant: error: {exc}", file=sys.stderr)
         return 2
     plant = PlantProcess(config)
-
-    def on_signal(signum: int, _frame: object) -> None:
-        plant.request_stop(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     try:
-        summary = plant.run()
+        with StopSignals(plant.request_stop):  # SIGTERM / SIGINT end the run early
+            summary = plant.run()
     except RecordWriterError as exc:  # the record is not whole: the run failed
         print(f"plant: error: {exc}", file=sys.stderr)
         return 1

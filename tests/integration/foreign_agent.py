@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import queue
 import re
 import signal
 import threading
@@ -62,9 +63,11 @@ def decode(payload: bytes, type_name: str) -> dict | None:
     return msg
 
 
-def run_agent(session: zenoh.Session, args: argparse.Namespace, stop: threading.Event) -> None:
-    """Join the run, answer every state until `stop` is set, then undeclare everything."""
+def run_agent(session: zenoh.Session, args: argparse.Namespace, leave: queue.SimpleQueue) -> None:
+    """Join the run, answer every state until a reason to leave is put in `leave` (the end
+    event here, a signal in main()), then undeclare everything."""
     base = f"eciton/{args.run}"
+    stop = threading.Event()  # set when leaving: no answer after it
     force_pub = session.declare_publisher(f"{base}/agent/{args.agent_id}/force")
     answering = threading.Lock()  # held while an answer is being sent
 
@@ -93,8 +96,7 @@ def run_agent(session: zenoh.Session, args: argparse.Namespace, stop: threading.
     def on_event(sample: zenoh.Sample) -> None:
         event = decode(sample.payload.to_bytes(), "PlantEvent")
         if event is not None and event.get("kind") == "end":
-            log.info("the plant ended the run: %s", event.get("detail", ""))
-            stop.set()
+            leave.put(f"the plant ended the run: {event.get('detail', '')}")
 
     # Subscribers first, token last: the first state that counts this agent in must find its
     # subscriber known. The plant's force subscriber needs no wait: it was declared before the
@@ -104,10 +106,16 @@ def run_agent(session: zenoh.Session, args: argparse.Namespace, stop: threading.
     token = session.liveliness().declare_token(f"{base}/agent/{args.agent_id}/alive")
     log.info("agent %s joined run %s", args.agent_id, args.run)
 
-    while not stop.wait(1.0):  # until the end event or a signal; a bounded wait each time
-        continue
+    reason = None
+    while reason is None:  # until the end event or a signal; a bounded wait each time
+        try:
+            reason = leave.get(timeout=1.0)
+        except queue.Empty:
+            continue
+    log.info("leaving: %s", reason)
 
     with answering:  # an answer in progress goes out before the token is withdrawn
+        stop.set()
         token.undeclare()
     for declared in (state_sub, events_sub, force_pub):  # before close (section 7)
         declared.undeclare()
@@ -133,18 +141,20 @@ def main() -> int:
         parser.error("the mounting point and the force must be finite")
     logging.basicConfig(level=logging.INFO, format="%(name)s %(levelname)s %(message)s")
 
-    stop = threading.Event()
+    # A signal handler runs between two bytecodes of the main thread: it takes no lock (an
+    # Event's could be held by the wait it interrupted), it only puts into a SimpleQueue,
+    # which is safe there.
+    leave: queue.SimpleQueue = queue.SimpleQueue()
 
     def on_signal(signum: int, _frame: object) -> None:
-        log.info("%s: leaving", signal.Signals(signum).name)
-        stop.set()
+        leave.put(signal.Signals(signum).name)
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
     session = zenoh.open(session_config(args.endpoint))
     try:
-        run_agent(session, args, stop)
+        run_agent(session, args, leave)
     finally:
         closer = threading.Thread(target=session.close, daemon=True)  # close() has no timeout
         closer.start()
