@@ -10,6 +10,12 @@ thread or socket is on the timed path (the writer works beside it), so these are
 costs; `eciton bench lockstep` measures the same work in place, where the transport, process
 switches and cold caches come on top.
 
+A firmware in a run sleeps between its ticks, so it is also timed that way: one agent's
+real-time tick (AgentProcess.tick: take the state, step, encode the force) after a sleep of one
+control period, as its fixed-rate loop does. On this VM that tick took 3-5x its hot time
+(about 200 against 40-60 us): while a process sleeps its caches go cold, and an idle vCPU is
+descheduled by the host. That cold tick, not the hot one, is what an agent process pays.
+
 Measures and reports; it asserts nothing.
 """
 
@@ -36,6 +42,8 @@ from plant.record_writer import WriterProcess
 DEFAULT_AGENTS = (1, 4, 16, 64)
 DEFAULT_TICKS = 2000
 REPEATS = 5  # the figure is the median of this many timed passes
+COLD_TICKS = 200  # real-time ticks timed after a sleep each (at most --ticks)
+COLD_SLEEP = 0.01  # [s] the sleep before each: one period at 100 Hz
 
 
 class _DroppingPublisher:
@@ -104,6 +112,26 @@ def agent_tick_us(ticks: int) -> float:
     return 1e6 * statistics.median(passes)
 
 
+def agent_tick_after_sleep_us(ticks: int, sleep: float = COLD_SLEEP) -> float:
+    """Median microseconds of one agent's real-time tick, each after ``sleep`` seconds idle."""
+    agent = AgentProcess(AgentConfig(agent_id="a0", r_i=(0.2, 0.0)), "bench-tick", BusConfig(),
+                         "realtime")  # fmt: skip
+    agent.boot()
+    agent.force_pub = agent.telemetry_pub = _DroppingPublisher()
+    z = (0.1, -0.2, 0.3)
+    payloads = [encode(PlantState(k, k / 100.0, z, z, z, z)) for k in range(ticks)]
+    times = []
+    for payload in payloads:
+        time.sleep(sleep)  # idle, as between two ticks of a fixed-rate loop
+        started = time.perf_counter()
+        agent.feed_state(decode(payload, PlantState), time.monotonic())
+        agent.tick(time.monotonic())
+        times.append(time.perf_counter() - started)
+    if agent.published != ticks:  # one force per tick
+        raise RuntimeError(f"the agent answered {agent.published} of {ticks} ticks")
+    return 1e6 * statistics.median(times)
+
+
 SPEED_PROBE_TICKS = 1000
 
 
@@ -154,12 +182,23 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="eciton-bench-tick-") as tmp:
         plant = {n: plant_tick_us(n, args.ticks, Path(tmp)) for n in args.agents}
     agent = agent_tick_us(args.ticks)
+    cold_ticks = min(args.ticks, COLD_TICKS)
+    agent_cold = agent_tick_after_sleep_us(cold_ticks)
     if args.json:
-        print(json.dumps({"ticks": args.ticks, "plant_tick_us": plant, "agent_tick_us": agent}))
+        print(json.dumps({
+            "ticks": args.ticks,
+            "plant_tick_us": plant,
+            "agent_tick_us": agent,
+            "agent_tick_after_sleep_us": agent_cold,
+        }))  # fmt: skip
         return 0
     print(f"one lockstep tick in this process, no bus (median of {REPEATS} x {args.ticks} ticks)")
     print(f"{'N':>4} {'plant us/tick':>14} {'per answer us':>14}")
     for n, us in plant.items():
         print(f"{n:>4} {us:14.1f} {us / n:14.1f}")
     print(f"one agent: {agent:.1f} us/tick (decode state, firmware step, encode force)")
+    print(
+        f"one agent, real-time tick after {COLD_SLEEP * 1e3:.0f} ms asleep as in a run: "
+        f"{agent_cold:.1f} us (median of {cold_ticks}; {agent_cold / agent:.1f}x the hot tick)"
+    )
     return 0

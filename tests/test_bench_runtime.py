@@ -236,3 +236,4 @@ def test_bench_tick_times_the_plant_and_an_agent(capsys: pytest.CaptureFixture[s
     out = json.loads(capsys.readouterr().out)
     assert set(out["plant_tick_us"]) == {"1", "3"}
     assert all(us > 0 for us in out["plant_tick_us"].values()) and out["agent_tick_us"] > 0
+    assert out["agent_tick_after_sleep_us"] > 0  # (AgentProcess.tick answered every tick)
