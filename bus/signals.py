@@ -45,25 +45,26 @@ class StopSignals:
     ) -> None:
         self.on_stop = on_stop
         self.signals = tuple(signal.Signals(s) for s in signals)
-        self._received: queue.SimpleQueue[signal.Signals | None] = queue.SimpleQueue()
+        self._received: queue.SimpleQueue[int | None] = queue.SimpleQueue()
         self._previous: dict[signal.Signals, object] = {}
         self._watcher: threading.Thread | None = None
 
     def _handler(self, signum: int, _frame: FrameType | None) -> None:
-        self._received.put(signal.Signals(signum))  # reentrant: safe in a signal handler
+        self._received.put(signum)  # SimpleQueue.put is reentrant: safe in a signal handler
 
     def _watch(self) -> None:
         while True:
             try:
-                sig = self._received.get(timeout=WATCH_POLL)
+                signum = self._received.get(timeout=WATCH_POLL)
             except queue.Empty:
                 continue
-            if sig is None:
+            if signum is None:
                 return  # closed
+            name = signal.Signals(signum).name
             try:
-                self.on_stop(sig.name)
+                self.on_stop(name)
             except Exception:  # the next signal must still be heard
-                logger.exception("stopping on %s failed", sig.name)
+                logger.exception("stopping on %s failed", name)
 
     def install(self) -> StopSignals:
         if self._watcher is not None:
