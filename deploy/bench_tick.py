@@ -12,8 +12,8 @@ switches and cold caches come on top.
 
 A firmware in a run sleeps between its ticks, so it is also timed that way: one agent's
 real-time tick (AgentProcess.tick: take the state, step, encode the force) after a sleep of one
-control period, as its fixed-rate loop does. On this VM that tick took 3-5x its hot time
-(about 200 against 40-60 us): while a process sleeps its caches go cold, and an idle vCPU is
+control period, as its fixed-rate loop does. On this VM that tick took 3-6x its hot time
+(about 200 against 33-60 us): while a process sleeps its caches go cold, and an idle vCPU is
 descheduled by the host. That cold tick, not the hot one, is what an agent process pays.
 
 Measures and reports; it asserts nothing.

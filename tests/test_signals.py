@@ -73,7 +73,7 @@ def test_installing_twice_is_an_error() -> None:
 # A main thread that waits on an Event in a tight loop, as the plant's real-time loop does
 # every tick, while signals arrive as fast as they can be sent. With the handler setting the
 # Event itself (HANDLER=1) a signal sooner or later lands while wait() holds the Event's lock
-# and the process hangs; with StopSignals it must always finish.
+# and the process hangs or dies; with StopSignals it must always finish.
 LOOPER = textwrap.dedent(
     """
     import os, signal, sys, threading, time
