@@ -744,8 +744,12 @@ with Bus(listening) as plant, Bus(connecting) as agent:
     pub.wait_for_subscribers(10.0)
     pub.put(PlantEvent("probe", 0.0))  # a message over a link: Zenoh's reader has run
     assert arrived.wait(10.0), "the probe message did not arrive"
-    tasks = os.listdir("/proc/self/task")
-    names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in tasks]
+    names = []
+    for task in os.listdir("/proc/self/task"):
+        try:
+            names.append(open(f"/proc/self/task/{task}/comm").read().strip())
+        except (FileNotFoundError, ProcessLookupError):
+            pass  # a thread that ended between the listing and the read
 print(json.dumps(names))
 """
 
