@@ -752,6 +752,23 @@ ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
 )  # fmt: skip
 
 
+def _crowded_note(results: Sequence[dict], key: str, threshold: float, opening: str) -> list[str]:
+    """A blank line and a note naming the runs whose cpu[key] [% of all CPUs] exceeded
+    threshold (something else took CPU time from them), or no lines."""
+    over = [
+        f"N={r.get('n')}: {v:.0f} %"
+        for r in results
+        if (v := (r.get("cpu") or {}).get(key)) is not None and v > threshold
+    ]
+    if not over:
+        return []
+    return [
+        "",
+        f"note: {opening}{', '.join(over)} of all CPUs): the figures for those runs are "
+        "pessimistic",
+    ]
+
+
 def format_table(results: Sequence[dict], targets: Sequence[dict], header: str = "") -> str:
     """The results as a table (one column per N) and one PASS/MISS line per target."""
     lines = [header] if header else []
@@ -772,31 +789,18 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
             cell.rjust(w) for cell, w in zip(row[1:], widths, strict=True)
         ]
         lines.append("  ".join(cells).rstrip())
-    others = [
-        (r.get("n"), (r.get("cpu") or {}).get("other_processes_pct"))
-        for r in results
-        if (r.get("cpu") or {}).get("other_processes_pct") is not None
-    ]
-    busy = [f"N={n}: {v:.0f} %" for n, v in others if v > BUSY_MACHINE_PCT]
-    if busy:
-        lines.append("")
-        lines.append(
-            "note: processes outside the bench used CPU during the runs ("
-            + ", ".join(busy)
-            + " of all CPUs): the figures for those runs are pessimistic"
-        )
-    stolen = [
-        f"N={r.get('n')}: {steal:.0f} %"
-        for r in results
-        if (steal := (r.get("cpu") or {}).get("steal_pct")) is not None and steal > STEAL_NOTE_PCT
-    ]
-    if stolen:
-        lines.append("")
-        lines.append(
-            "note: the VM's host took CPU time from it during the runs (steal: "
-            + ", ".join(stolen)
-            + " of all CPUs): the figures for those runs are pessimistic"
-        )
+    lines += _crowded_note(
+        results,
+        "other_processes_pct",
+        BUSY_MACHINE_PCT,
+        "processes outside the bench used CPU during the runs (",
+    )
+    lines += _crowded_note(
+        results,
+        "steal_pct",
+        STEAL_NOTE_PCT,
+        "the VM's host took CPU time from it during the runs (steal: ",
+    )
     for r in results:
         if r.get("stopped_at_timeout_s") is not None:
             lines.append("")
