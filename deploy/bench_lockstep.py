@@ -15,6 +15,9 @@ With --floor, each N is also measured without Eciton on top: a bare barrier over
 answer each state with a constant force, and no physics, firmware, record or launcher monitor.
 That is the transport's ceiling on this machine; the lockstep figure can only sit below it.
 
+The lines under the table then say, for each target, whether the bare barrier met it too:
+where it did not, no change to Eciton's own code could meet it on this machine.
+
 With --keep-cpus-awake, each N is also run with one SCHED_IDLE busy loop per CPU
 (deploy/keep_awake.py, `eciton run --keep-cpus-awake`), reported beside the plain figure. On a
 VM that halts idle vCPUs it shows how much of a tick is spent waking them. The targets are
@@ -138,8 +141,19 @@ class Result:
             return None
         return self.real_time_factor >= self.target
 
+    @property
+    def floor_meets_target(self) -> bool | None:
+        """Whether the bare barrier alone (--floor) reached this N's target."""
+        if self.target is None or self.floor_real_time_factor is None:
+            return None
+        return self.floor_real_time_factor >= self.target
+
     def as_dict(self) -> dict[str, Any]:
-        return {**self.__dict__, "meets_target": self.meets_target}
+        return {
+            **self.__dict__,
+            "meets_target": self.meets_target,
+            "floor_meets_target": self.floor_meets_target,
+        }
 
 
 def _run_name(kind: str, n: int) -> str:
@@ -331,6 +345,17 @@ def print_table(results: list[Result], seconds: float) -> None:
     if awake:
         print("RTF awake: the same run with every CPU kept awake by a SCHED_IDLE busy loop "
               "(--keep-cpus-awake); targets are judged on RTF")  # fmt: skip
+    judged = [r for r in results if r.floor_meets_target is not None]
+    if judged:
+        print("targets, beside the bare bus:")
+        for r in judged:
+            status = {True: "PASS", False: "MISS", None: "n/a"}
+            print(f"  {status[r.meets_target]:<4}  N={r.agents}: >= {r.target:g}x real time: "
+                  f"{_fmt(r.real_time_factor, '.2f')}x (bare bus: "
+                  f"{r.floor_real_time_factor:.2f}x, {status[r.floor_meets_target]})")  # fmt: skip
+        if not all(r.floor_meets_target for r in judged):
+            print("where the bare bus misses a target, the transport alone misses it on this "
+                  "machine, before any physics, firmware or record")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -39,6 +39,14 @@ the object diverges, the plant's state goes non-finite, the bus rejects it, and 
 share then measures that, not the runtime. By default (--gains scaled) each run uses
 K_p, K_d times 4 / N, the N = 4 closed loop at every N; --gains paper keeps 10 and 5.
 
+The echo floor. The bare loop shows what the machine takes from a process that only sleeps.
+With --echo-floor each N is run a second time, right after, with echo agents in place of the
+firmware (deploy/echo_agent.py: one process per agent on its own 100 Hz loop, answering the
+newest state with a zero force, and nothing else): what one process per agent costs here
+before any firmware runs. Its fresh-tick share and gap are reported beside the firmware's, and
+each gap target says whether the echo agents met it too: where they miss it, so would any
+firmware, on this machine.
+
 Scheduling. By default everything runs time-shared, as `eciton run` does. With --rt-priority P
 (auto: 10 where this process may set real-time priorities, else 0) the agents run SCHED_FIFO at
 P and the plant at P + 1 (`eciton run --rt-priority`), and both floor loops at P + 1 too, so
@@ -669,8 +677,29 @@ NO_VALUE_WHY = {
 }
 
 
+def _meets(t: Target, value: float) -> bool:
+    return value >= t.limit if t.at_least else value <= t.limit
+
+
+# Targets the echo agents are judged on too: not latency (they answer with no dwell, so the
+# plant measures none) and not RSS (another program's memory).
+ECHO_JUDGED = ("gap_pp", "cold_start_s")
+
+
+def _echo_verdict(t: Target, runs: Sequence[dict]) -> dict:
+    """With --echo-floor: the echo agents' value of a per-N target and whether it met it
+    (no value from a completed echo run, e.g. never all N forces at once, is a miss)."""
+    echoes = [_echo(r) for r in runs if _echo(r) and not _echo(r).get("error")]
+    if t.key not in ECHO_JUDGED or not echoes:
+        return {}
+    value = echoes[0].get(t.key)
+    ok = value is not None and _meets(t, value)
+    return {"echo_value": value, "echo_status": "PASS" if ok else "MISS"}
+
+
 def evaluate_targets(results: Sequence[dict]) -> list[dict]:
-    """One dict per target: text, value, limit, status (PASS, MISS or n/a) and why if n/a."""
+    """One dict per target: text, value, limit, status (PASS, MISS or n/a) and why if n/a;
+    with --echo-floor also echo_value and echo_status, the echo agents' figure and verdict."""
     out = []
     for t in TARGETS:
         runs = [r for r in results if t.n is None or r.get("n") == t.n]
@@ -688,11 +717,11 @@ def evaluate_targets(results: Sequence[dict]) -> list[dict]:
                 status = "n/a"
                 why = f"N={t.n} was not run" if not runs else "the run failed"
             out.append({"target": t.text, "value": None, "limit": t.limit, "status": status,
-                        "why": why, "unit": t.unit})  # fmt: skip
+                        "why": why, "unit": t.unit, **_echo_verdict(t, runs)})  # fmt: skip
             continue
-        ok = value >= t.limit if t.at_least else value <= t.limit
         out.append({"target": t.text, "value": value, "limit": t.limit,
-                    "status": "PASS" if ok else "MISS", "why": "", "unit": t.unit})  # fmt: skip
+                    "status": "PASS" if _meets(t, value) else "MISS", "why": "", "unit": t.unit,
+                    **_echo_verdict(t, runs)})  # fmt: skip
     return out
 
 
@@ -708,6 +737,11 @@ def _pct(v: float | None) -> str:
 
 def _pair(a: Any, b: Any, spec: str = ".2f") -> str:
     return f"{_f(a, spec)} / {_f(b, spec)}"
+
+
+def _echo(r: dict) -> dict:
+    """The echo-floor run beside result r (--echo-floor), or {}."""
+    return r.get("echo_floor") or {}
 
 
 def _cpu(r: dict, key: str, spec: str = ".1f") -> str:
@@ -752,6 +786,16 @@ ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
 )  # fmt: skip
 
 
+# --echo-floor: after the gap rows (ROWS[:ECHO_AFTER]), when any run has an echo floor
+ECHO_AFTER = 5
+ECHO_ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
+    ("echo agents instead: fresh [%]", lambda r: _pct(_echo(r).get("fresh_tick_share"))),
+    ("  gap echo - its floor [pp]", lambda r: _f(_echo(r).get("gap_pp"), ".2f", sign=True)),
+    ("  CPU per echo agent tick [us]",
+     lambda r: _f((_echo(r).get("cpu") or {}).get("agent_cpu_us_per_tick"), ".0f")),
+)  # fmt: skip
+
+
 def _crowded_note(results: Sequence[dict], key: str, threshold: float, opening: str) -> list[str]:
     """A blank line and a note naming the runs whose cpu[key] [% of all CPUs] exceeded
     threshold (something else took CPU time from them), or no lines."""
@@ -772,17 +816,20 @@ def _crowded_note(results: Sequence[dict], key: str, threshold: float, opening: 
 def format_table(results: Sequence[dict], targets: Sequence[dict], header: str = "") -> str:
     """The results as a table (one column per N) and one PASS/MISS line per target."""
     lines = [header] if header else []
-    label_w = max(len(label) for label, _ in ROWS)
+    spec = ROWS
+    if any(_echo(r) for r in results):
+        spec = ROWS[:ECHO_AFTER] + ECHO_ROWS + ROWS[ECHO_AFTER:]
+    label_w = max(len(label) for label, _ in spec)
     cols = []
     for r in results:
         if r.get("error"):
-            cells = [f"failed: {r['error']}"[:40]] + [""] * (len(ROWS) - 1)
+            cells = [f"failed: {r['error']}"[:40]] + [""] * (len(spec) - 1)
         else:
-            cells = [fn(r) for _, fn in ROWS]
+            cells = [fn(r) for _, fn in spec]
         cols.append([f"N={r.get('n')}", *cells])
     widths = [max(len(c) for c in col) for col in cols]
     rows = [["", *(c[0] for c in cols)]]
-    for i, (label, _) in enumerate(ROWS):
+    for i, (label, _) in enumerate(spec):
         rows.append([label, *(c[i + 1] for c in cols)])
     for row in rows:
         cells = [row[0].ljust(label_w)] + [
@@ -812,11 +859,22 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
     lines.append("")
     lines.append("targets:")
     for t in targets:
+        spec = "+.2f" if t["unit"] == " pp" else ".2f"
         if t["value"] is None:
-            lines.append(f"  {t['status']:<4}  {t['target']}: {t['why']}")
+            line = f"  {t['status']:<4}  {t['target']}: {t['why']}"
         else:
-            spec = "+.2f" if t["unit"] == " pp" else ".2f"
-            lines.append(f"  {t['status']:<4}  {t['target']}: {t['value']:{spec}}{t['unit']}")
+            line = f"  {t['status']:<4}  {t['target']}: {t['value']:{spec}}{t['unit']}"
+        if "echo_status" in t:
+            echo = t["echo_value"]
+            shown = "no value either" if echo is None else f"{echo:{spec}}{t['unit']}"
+            line += f" (echo agents: {shown}, {t['echo_status']})"
+        lines.append(line)
+    if any(t.get("echo_status") == "MISS" for t in targets):
+        lines.append(
+            "echo agents: one process per agent that only answers with a zero force "
+            "(--echo-floor); where they miss a target, this machine misses it before any "
+            "firmware runs"
+        )
     return "\n".join(lines)
 
 
@@ -878,6 +936,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "targets are not judged",
     )
     p.add_argument(
+        "--echo-floor",
+        action="store_true",
+        help="after each run, run the same N again with echo agents (as --echo-agents) and "
+        "report their fresh-tick share beside the firmware's, and on each target line whether "
+        "they met it: where they miss, the machine does (doubles the bench's time)",
+    )
+    p.add_argument(
         "--keep-cpus-awake",
         action="store_true",
         help="run with every CPU kept awake by a SCHED_IDLE busy loop (eciton run "
@@ -915,9 +980,17 @@ def resolve_rt_priority(text: str, log: Callable[[str], None]) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.echo_agents and args.agents_per_process != 1:
-        print("eciton bench runtime: error: --echo-agents runs one agent per process",
-              file=sys.stderr)  # fmt: skip
+    for flag, given in (("--echo-agents", args.echo_agents), ("--echo-floor", args.echo_floor)):
+        if given and args.agents_per_process != 1:
+            print(f"eciton bench runtime: error: {flag} runs one agent per process",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+    if args.echo_agents and args.echo_floor:
+        print(
+            "eciton bench runtime: error: --echo-floor runs echo agents beside the firmware; "
+            "with --echo-agents there is no firmware to set them beside",
+            file=sys.stderr,
+        )
         return 2
     stamp = time.strftime("%Y%m%d-%H%M%S")
 
@@ -934,33 +1007,39 @@ def run(args: argparse.Namespace) -> int:
     # Here, not at the top: the floor loops run this module, and need none of the firmware.
     from deploy.bench_tick import machine_speed_us, speed_line
 
-    results: list[dict] = []
-    speed_before = machine_speed_us()
-    for n in args.agents:
+    def one(n: int, echo_agents: bool, run_name: str, idle_floor: bool) -> dict:
         try:
             r = bench_one(
                 n,
                 args.seconds,
                 Path(args.out),
-                run=f"bench-rt-{stamp}-n{n}",
-                idle_floor=not args.no_idle_floor,
+                run=run_name,
+                idle_floor=idle_floor,
                 gains=args.gains,
                 progress=not args.no_progress,
                 log=log,
                 per_process=args.agents_per_process,
-                echo_agents=args.echo_agents,
+                echo_agents=echo_agents,
                 keep_cpus_awake=args.keep_cpus_awake,
                 rt_priority=rt_priority,
             )
         except (RuntimeError, TimeoutError, OSError) as exc:
             log(f"N={n}: run failed: {exc}")
-            r = {"n": n, "error": str(exc)}
-        else:
-            log(
-                f"N={n}: fresh {_pct(r['fresh_tick_share'])} % beside a floor of "
-                f"{_pct(r['floor_share'])} % (idle {_pct(r['idle_floor_share'])} %), latency "
-                f"p50 {_f(r['latency_p50_ms'])} ms, cold start {_f(r['cold_start_s'])} s"
-            )
+            return {"n": n, "error": str(exc)}
+        log(
+            f"N={n}{' echo agents' if echo_agents else ''}: fresh {_pct(r['fresh_tick_share'])} "
+            f"% beside a floor of {_pct(r['floor_share'])} % (idle {_pct(r['idle_floor_share'])} "
+            f"%), latency p50 {_f(r['latency_p50_ms'])} ms, cold start {_f(r['cold_start_s'])} s"
+        )
+        return r
+
+    results: list[dict] = []
+    speed_before = machine_speed_us()
+    for n in args.agents:
+        r = one(n, args.echo_agents, f"bench-rt-{stamp}-n{n}", not args.no_idle_floor)
+        if args.echo_floor and not r.get("error"):
+            # Right after, under the same conditions: the machine has had no time to change.
+            r["echo_floor"] = one(n, True, f"bench-rt-{stamp}-n{n}-echo", False)
         results.append(r)
     speed = (speed_before, machine_speed_us())
     per = args.agents_per_process
@@ -987,6 +1066,7 @@ def run(args: argparse.Namespace) -> int:
             f"{os.cpu_count()} CPUs, gains {args.gains}"
             + (f", {per} agents per process" if per != 1 else ", one process per agent")
             + (", echo agents (deploy/echo_agent.py)" if args.echo_agents else "")
+            + (", each run followed by echo agents (--echo-floor)" if args.echo_floor else "")
             + (", CPUs kept awake" if args.keep_cpus_awake else "")
             + (
                 f", SCHED_FIFO: agents {rt_priority}, plant and floor loops {rt_priority + 1}"

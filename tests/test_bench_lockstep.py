@@ -27,6 +27,8 @@ def test_tiny_bench_through_the_cli_with_floor_and_cpus_kept_awake(tmp_path, cap
         assert 0.0 <= r["steal_pct"] <= 100.0, r
     assert one["target"] is None and one["meets_target"] is None
     assert four["target"] == 20.0 and four["meets_target"] is (four["real_time_factor"] >= 20.0)
+    assert four["floor_meets_target"] is (four["floor_real_time_factor"] >= 20.0)
+    assert one["floor_meets_target"] is None  # no target at N = 1
     before, after = out["hot_agent_tick_us"]  # the machine's speed, read around the runs
     assert 0 < before < 10_000 and 0 < after < 10_000
 
@@ -49,3 +51,20 @@ def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):
 def test_seconds_must_be_positive(capsys):
     assert main(["bench", "lockstep", "--seconds", "0"]) == 2
     assert "--seconds must be > 0" in capsys.readouterr().err
+
+
+def test_targets_say_whether_the_bare_bus_met_them_too(capsys):
+    def result(n: int, rtf: float, floor: float | None) -> Result:
+        return Result(n, rtf, rtf * 100, 10.0, 10.0 / rtf, 0, 1.0, {4: 20.0, 64: 2.0}[n], floor)
+
+    print_table([result(4, 12.5, 25.0), result(64, 0.6, 0.8)], seconds=10.0)
+    out = capsys.readouterr().out
+    assert "MISS  N=4: >= 20x real time: 12.50x (bare bus: 25.00x, PASS)" in out
+    assert "MISS  N=64: >= 2x real time: 0.60x (bare bus: 0.80x, MISS)" in out
+    assert "the transport alone misses it on this machine" in out
+    print_table([result(4, 21.0, 25.0)], seconds=10.0)
+    out = capsys.readouterr().out
+    assert "PASS  N=4: >= 20x real time: 21.00x (bare bus: 25.00x, PASS)" in out
+    assert "transport alone misses" not in out  # the bare bus met every target
+    print_table([result(4, 12.5, None)], seconds=10.0)
+    assert "beside the bare bus" not in capsys.readouterr().out  # no --floor: no such lines

@@ -99,16 +99,57 @@ def test_table_and_targets_with_missing_and_failed_runs():
     assert "N=4 was stopped" not in table
 
 
+def test_targets_say_whether_the_echo_floor_met_them_too():
+    # N=32: the firmware misses by 7 pp and the echo agents by 5: the machine misses it.
+    # N=64: the firmware misses, the echo agents pass: Eciton's own cost.
+    results = [
+        {"n": 32, "fresh_tick_share": 0.9, "floor_share": 0.97, "gap_pp": -7.0,
+         "latency_p50_ms": 2.5, "cold_start_s": 2.0, "rss_mib_max": 40.0,
+         "echo_floor": {"fresh_tick_share": 0.92, "gap_pp": -5.0, "cold_start_s": 2.5,
+                        "rss_mib_max": 45.0, "cpu": {"agent_cpu_us_per_tick": 321.0}}},
+        {"n": 64, "fresh_tick_share": 0.5, "floor_share": 0.97, "gap_pp": -47.0,
+         "latency_p50_ms": 9.0, "cold_start_s": 4.0, "rss_mib_max": 40.0,
+         "echo_floor": {"fresh_tick_share": 0.96, "gap_pp": -1.0}},
+    ]  # fmt: skip
+    targets = {t["target"].split(" (")[0]: t for t in evaluate_targets(results)}
+    n32 = targets["N=32: fresh-tick share within 1 pp of the floor"]
+    assert (n32["status"], n32["echo_value"], n32["echo_status"]) == ("MISS", -5.0, "MISS")
+    n64 = targets["N=64: fresh-tick share within 3 pp of the floor"]
+    assert (n64["status"], n64["echo_value"], n64["echo_status"]) == ("MISS", -1.0, "PASS")
+    assert targets["N=32: cold start <= 3 s"]["echo_status"] == "PASS"
+    # An echo run that completed without the figure (never all N forces at once) misses too;
+    # a failed echo run is not judged.
+    no_value = {**results[1], "echo_floor": {"fresh_tick_share": None, "gap_pp": None}}
+    failed = {**results[0], "echo_floor": {"error": "the plant exited with code 1"}}
+    again = {t["target"].split(" (")[0]: t for t in evaluate_targets([failed, no_value])}
+    assert "echo_status" not in again["N=32: fresh-tick share within 1 pp of the floor"]
+    n64_none = again["N=64: fresh-tick share within 3 pp of the floor"]
+    assert (n64_none["echo_value"], n64_none["echo_status"]) == (None, "MISS")
+    assert "(echo agents: no value either, MISS)" in format_table([no_value], [n64_none])
+    assert "echo_value" not in targets["N=32: latency p50 <= 3 ms"]  # echo agents have none
+    assert "echo_value" not in targets["RSS per agent <= 60 MiB"]  # another program's RSS
+    table = format_table(results, list(targets.values()))
+    assert "echo agents instead: fresh [%]" in table and "321" in table
+    assert "-7.00 pp (echo agents: -5.00 pp, MISS)" in table
+    assert "-47.00 pp (echo agents: -1.00 pp, PASS)" in table
+    assert "this machine misses it before any firmware runs" in table
+    plain = format_table([{k: v for k, v in r.items() if k != "echo_floor"} for r in results],
+                         evaluate_targets([]))  # fmt: skip
+    assert "echo" not in plain  # no echo rows or notes without --echo-floor
+
+
 @pytest.mark.parametrize(
-    ("awake", "rt"), [(False, None), (True, None), (False, "auto")],
-    ids=["plain", "keep-cpus-awake", "rt-priority-auto"],
+    ("awake", "rt", "echo"), [(False, None, False), (True, None, False), (False, "auto", False),
+                              (False, None, True)],
+    ids=["plain", "keep-cpus-awake", "rt-priority-auto", "echo-floor"],
 )  # fmt: skip
-def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt):
+def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt, echo):
     rc = main(
         ["bench", "runtime", "--agents", "2", "--seconds", "2", "--no-idle-floor",
          "--no-progress", "--json", "--out", str(tmp_path / "runs")]
         + (["--keep-cpus-awake"] if awake else [])
         + (["--rt-priority", rt] if rt else [])
+        + (["--echo-floor"] if echo else [])
     )  # fmt: skip
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
@@ -129,6 +170,12 @@ def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt):
     table = format_table(out["results"], out["targets"])
     assert "N=2" in table and "fresh-tick share" in table
     assert not _live_pids_mentioning(r["run"]), "the run left processes behind"
+    assert ("echo_floor" in r) is echo
+    if echo:  # the same N again, right after, with echo agents in place of the firmware
+        e = r["echo_floor"]
+        assert e["error"] is None and e["echo_agents"] is True and e["n"] == 2
+        assert e["fresh_tick_share"] is not None and e["run"] == r["run"] + "-echo"
+        assert "echo agents instead" in table
 
 
 def _live_pids_mentioning(text: str) -> list[int]:
@@ -237,3 +284,20 @@ def test_bench_tick_times_the_plant_and_an_agent(capsys: pytest.CaptureFixture[s
     assert set(out["plant_tick_us"]) == {"1", "3"}
     assert all(us > 0 for us in out["plant_tick_us"].values()) and out["agent_tick_us"] > 0
     assert out["agent_tick_after_sleep_us"] > 0  # (AgentProcess.tick answered every tick)
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--echo-floor", "--agents-per-process", "2"], "--echo-floor runs one agent per process"),
+        (["--echo-agents", "--agents-per-process", "2"], "--echo-agents runs one agent per"),
+        (["--echo-floor", "--echo-agents"], "there is no firmware to set them beside"),
+    ],
+)
+def test_echo_options_that_cannot_go_together_are_refused_before_any_run(
+    tmp_path, capsys, extra, says
+):
+    out = tmp_path / "runs"
+    rc = main(["bench", "runtime", "--agents", "2", "--no-progress", "--out", str(out), *extra])
+    assert rc == 2 and says in capsys.readouterr().err
+    assert not out.exists()  # refused before anything was started or written
