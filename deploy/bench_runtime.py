@@ -64,6 +64,7 @@ run failed, 2 for bad options).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import select
@@ -248,6 +249,11 @@ def start_probe(probe_file: Path, seconds: float, rt_priority: int) -> subproces
     line = probe.stdout.readline().decode(errors="replace").strip() if ready else ""
     if line != PROBE_READY:
         exited = probe.poll()
+        if ready and not line and exited is None:
+            # Its stdout closed: it is exiting. Reap it for its exit code (poll() right after
+            # the end of its output can still find it running).
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                exited = probe.wait(timeout=PROBE_STOP_TIMEOUT)
         stop_probe(probe)
         why = (
             f"did not start its loop within {PROBE_START_TIMEOUT:g} s"
