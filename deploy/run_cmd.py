@@ -255,6 +255,8 @@ def print_summary(s: dict) -> None:
             f"; barrier timeouts: {s['barrier_timeouts']}, late answers: "
             f"{s.get('late_answers', 0)}, duplicate answers: {s.get('duplicate_answers', 0)}"
         )
+        if s.get("answers_after_leave"):
+            barrier += f", answers after their agent left: {s['answers_after_leave']}"
     print(
         f"  overruns        : {s['agent_overruns']} of {s['agent_ticks']} agent ticks; "
         f"plant stalls: {s['plant_stalls']}{barrier}"

@@ -134,6 +134,11 @@ class PlantProcess:
         self.waiting: set[str] = set()  # agents the open tick still waits for
         self.late_answers = 0  # answers that came after their tick closed (dropped)
         self.late_from: set[str] = set()  # who sent them, since the loop last looked
+        # An answer that reaches _on_force after its agent's leave: sent before the token was
+        # withdrawn, but the two reach this process on two Zenoh threads, in either order. Its
+        # tick closed without it (dropped, bus/PROTOCOL.md section 7); not the agent's lateness.
+        self.answers_after_leave = 0
+        self.left: set[str] = set()  # agents whose token went, until they come back
         self.duplicate_answers = 0  # second answers from one agent to the open tick (dropped)
         self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
         self.lockstep_result: str | None = None  # why the run ended (set by whoever ended it)
@@ -176,6 +181,8 @@ class PlantProcess:
                     waiting.discard(agent_id)
                     if not waiting:
                         self._lockstep_advance()
+            elif agent_id in self.left:  # overtaken here by its own leave: dropped
+                self.answers_after_leave += 1
             else:  # tagged with a tick that is closed: never applied to another one
                 self.late_answers += 1
                 self.late_from.add(agent_id)
@@ -188,9 +195,11 @@ class PlantProcess:
         with self.cond:
             if alive:
                 self.live.add(agent_id)
+                self.left.discard(agent_id)
                 self.presence.append((agent_id, alive, time.monotonic()))
             else:
                 self.live.discard(agent_id)
+                self.left.add(agent_id)
                 self.answers.pop(agent_id, None)
                 self.presence.append((agent_id, alive, time.monotonic()))
                 if agent_id in self.waiting:
@@ -624,6 +633,7 @@ class PlantProcess:
             "all_forces_monotonic": self.all_in_wall,
             "barrier_timeouts": self.barrier_timeouts,
             "late_answers": self.late_answers,
+            "answers_after_leave": self.answers_after_leave,
             "duplicate_answers": self.duplicate_answers,
             "physics_dt": self.config.plant.physics_dt,
             "plant_stalls": self.stalls,

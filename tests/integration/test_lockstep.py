@@ -263,6 +263,7 @@ def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
     assert summary["converged"], summary
     assert summary["late_answers"] == 0 and not events_of(record, "late_answer"), summary
     assert summary["duplicate_answers"] == 0 and summary["barrier_timeouts"] == 0, summary
+    assert summary["answers_after_leave"] <= 1, summary  # a1's last, overtaken by its leave
     (leave,) = events_of(record, "leave", "a1")
     a1 = [f for f in record.forces if f["agent_id"] == "a1"]
     assert a1 and all(s["agents_alive"] == 3 for s in record.states if s["t"] > leave["t"])

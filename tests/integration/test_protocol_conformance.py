@@ -95,6 +95,8 @@ def test_foreign_agents_take_part_in_a_lockstep_run(make_spec, launch):
     # It waited for every live agent at every tick, and no answer came too late.
     assert summary["barrier_timeouts"] == 0 and not events_of(record, "barrier_timeout")
     assert summary["late_answers"] == 0 and not events_of(record, "late_answer")
+    # x1's last answer may reach the plant's code after its leave (bus/PROTOCOL.md section 7)
+    assert summary["answers_after_leave"] <= 1, summary
     assert summary["duplicate_answers"] == 0  # one answer per agent per tick
     assert summary["end_reason"] == "duration" and summary["sim_time"] == pytest.approx(DURATION)
 
