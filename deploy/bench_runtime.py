@@ -687,9 +687,11 @@ def _meets(t: Target, value: float) -> bool:
     return value >= t.limit if t.at_least else value <= t.limit
 
 
-# Targets the echo agents are judged on too: not latency (they answer with no dwell, so the
-# plant measures none) and not RSS (another program's memory).
-ECHO_JUDGED = ("gap_pp", "cold_start_s")
+# Targets the echo agents are judged on too: the fresh-tick gaps only. Not latency (they
+# answer with no dwell, so the plant measures none), not RSS (another program's memory) and not
+# cold start (theirs is no floor for the firmware's: 7.7-9.7 s at N = 32 against the
+# firmware's 3.0-3.7 s in the same sessions, session 12).
+ECHO_JUDGED = ("gap_pp",)
 
 
 def _echo_verdict(t: Target, runs: Sequence[dict]) -> dict:

@@ -116,7 +116,7 @@ def test_targets_say_whether_the_echo_floor_met_them_too():
     assert (n32["status"], n32["echo_value"], n32["echo_status"]) == ("MISS", -5.0, "MISS")
     n64 = targets["N=64: fresh-tick share within 3 pp of the floor"]
     assert (n64["status"], n64["echo_value"], n64["echo_status"]) == ("MISS", -1.0, "PASS")
-    assert targets["N=32: cold start <= 3 s"]["echo_status"] == "PASS"
+    assert "echo_value" not in targets["N=32: cold start <= 3 s"]  # no floor for the firmware's
     # An echo run that completed without the figure (never all N forces at once) misses too;
     # a failed echo run is not judged.
     no_value = {**results[1], "echo_floor": {"fresh_tick_share": None, "gap_pp": None}}
