@@ -348,8 +348,8 @@ def print_table(results: list[Result], seconds: float) -> None:
     judged = [r for r in results if r.floor_meets_target is not None]
     if judged:
         print("targets, beside the bare bus:")
+        status = {True: "PASS", False: "MISS", None: "n/a"}
         for r in judged:
-            status = {True: "PASS", False: "MISS", None: "n/a"}
             print(f"  {status[r.meets_target]:<4}  N={r.agents}: >= {r.target:g}x real time: "
                   f"{_fmt(r.real_time_factor, '.2f')}x (bare bus: "
                   f"{r.floor_real_time_factor:.2f}x, {status[r.floor_meets_target]})")  # fmt: skip

@@ -824,20 +824,20 @@ def _crowded_note(results: Sequence[dict], key: str, threshold: float, opening: 
 def format_table(results: Sequence[dict], targets: Sequence[dict], header: str = "") -> str:
     """The results as a table (one column per N) and one PASS/MISS line per target."""
     lines = [header] if header else []
-    spec = ROWS
+    row_spec = ROWS
     if any(_echo(r) for r in results):
-        spec = ROWS[:ECHO_AFTER] + ECHO_ROWS + ROWS[ECHO_AFTER:]
-    label_w = max(len(label) for label, _ in spec)
+        row_spec = ROWS[:ECHO_AFTER] + ECHO_ROWS + ROWS[ECHO_AFTER:]
+    label_w = max(len(label) for label, _ in row_spec)
     cols = []
     for r in results:
         if r.get("error"):
-            cells = [f"failed: {r['error']}"[:40]] + [""] * (len(spec) - 1)
+            cells = [f"failed: {r['error']}"[:40]] + [""] * (len(row_spec) - 1)
         else:
-            cells = [fn(r) for _, fn in spec]
+            cells = [fn(r) for _, fn in row_spec]
         cols.append([f"N={r.get('n')}", *cells])
     widths = [max(len(c) for c in col) for col in cols]
     rows = [["", *(c[0] for c in cols)]]
-    for i, (label, _) in enumerate(spec):
+    for i, (label, _) in enumerate(row_spec):
         rows.append([label, *(c[i + 1] for c in cols)])
     for row in rows:
         cells = [row[0].ljust(label_w)] + [

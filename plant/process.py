@@ -135,8 +135,9 @@ class PlantProcess:
         self.late_answers = 0  # answers that came after their tick closed (dropped)
         self.late_from: set[str] = set()  # who sent them, since the loop last looked
         # An answer that reaches _on_force after its agent's leave: sent before the token was
-        # withdrawn, but the two reach this process on two Zenoh threads, in either order. Its
-        # tick closed without it (dropped, bus/PROTOCOL.md section 7); not the agent's lateness.
+        # withdrawn, but zenoh-python hands each subscription's samples to a thread of its own,
+        # so the two are handled here in either order. Its tick closed without it (dropped,
+        # bus/PROTOCOL.md section 7): not the agent's lateness.
         self.answers_after_leave = 0
         self.left: set[str] = set()  # agents whose token went, until they come back
         self.duplicate_answers = 0  # second answers from one agent to the open tick (dropped)
