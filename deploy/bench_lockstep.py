@@ -16,7 +16,7 @@ answer each state with a constant force, and no physics, firmware, record or lau
 That is the transport's ceiling on this machine; the lockstep figure can only sit below it.
 
 The lines under the table then say, for each target, whether the bare barrier met it too:
-where it did not, no change to Eciton's own code could meet it on this machine.
+where it did not, no change to Eciton's own code can be expected to meet it on this machine.
 
 With --keep-cpus-awake, each N is also run with one SCHED_IDLE busy loop per CPU
 (deploy/keep_awake.py, `eciton run --keep-cpus-awake`), reported beside the plain figure. On a

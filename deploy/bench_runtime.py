@@ -44,8 +44,8 @@ With --echo-floor each N is run a second time, right after, with echo agents in 
 firmware (deploy/echo_agent.py: one process per agent on its own 100 Hz loop, answering the
 newest state with a zero force, and nothing else): what one process per agent costs here
 before any firmware runs. Its fresh-tick share and gap are reported beside the firmware's, and
-each gap target says whether the echo agents met it too: where they miss it, so would any
-firmware, on this machine.
+each gap target says whether the echo agents met it too: where they miss it, no firmware can be
+expected to meet it on this machine.
 
 Scheduling. By default everything runs time-shared, as `eciton run` does. With --rt-priority P
 (auto: 10 where this process may set real-time priorities, else 0) the agents run SCHED_FIFO at
