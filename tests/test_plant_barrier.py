@@ -29,8 +29,9 @@ def test_the_first_answer_to_the_open_tick_acts_and_a_second_is_dropped(tmp_path
 def test_an_answer_overtaken_by_its_agents_leave_is_dropped_but_not_called_late(
     tmp_path: Path,
 ) -> None:
-    """Forces and liveliness reach the plant's code on two Zenoh threads, so an agent's last
-    answer, sent before its token went, can come after the leave that closed its tick."""
+    """Forces and liveliness reach the plant's code on two zenoh-python hand-off threads, so an
+    agent's last answer, sent before its token went, can come after the leave that closed its
+    tick."""
     config = PlantRunConfig("unit", BusConfig(), tmp_path / "run.mcap", clock="lockstep")
     plant = PlantProcess(config)
     plant.open_tick, plant.waiting, plant.live = 7, {"a1"}, {"a0", "a1"}
