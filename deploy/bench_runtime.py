@@ -697,8 +697,10 @@ ECHO_JUDGED = ("gap_pp",)
 def _echo_verdict(t: Target, runs: Sequence[dict]) -> dict:
     """With --echo-floor: the echo agents' value of a per-N target and whether it met it
     (no value from a completed echo run, e.g. never all N forces at once, is a miss)."""
-    echoes = [_echo(r) for r in runs if _echo(r) and not _echo(r).get("error")]
-    if t.key not in ECHO_JUDGED or not echoes:
+    if t.key not in ECHO_JUDGED:
+        return {}
+    echoes = [e for e in map(_echo, runs) if e and not e.get("error")]
+    if not echoes:
         return {}
     value = echoes[0].get(t.key)
     ok = value is not None and _meets(t, value)

@@ -90,12 +90,18 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
     return 1e6 * statistics.median(passes)
 
 
-def agent_tick_us(ticks: int) -> float:
-    """Median microseconds per lockstep tick of one agent (decode, firmware step, encode)."""
+def _booted_agent(clock: str) -> AgentProcess:
+    """One agent, calibrated, publishing to _DroppingPublishers: no bus."""
     agent = AgentProcess(AgentConfig(agent_id="a0", r_i=(0.2, 0.0)), "bench-tick", BusConfig(),
-                         "lockstep")  # fmt: skip
+                         clock)  # fmt: skip
     agent.boot()
     agent.force_pub = agent.telemetry_pub = _DroppingPublisher()
+    return agent
+
+
+def agent_tick_us(ticks: int) -> float:
+    """Median microseconds per lockstep tick of one agent (decode, firmware step, encode)."""
+    agent = _booted_agent("lockstep")
     z = (0.1, -0.2, 0.3)
     passes = []
     seq = 0
@@ -114,10 +120,7 @@ def agent_tick_us(ticks: int) -> float:
 
 def agent_tick_after_sleep_us(ticks: int, sleep: float = COLD_SLEEP) -> float:
     """Median microseconds of one agent's real-time tick, each after ``sleep`` seconds idle."""
-    agent = AgentProcess(AgentConfig(agent_id="a0", r_i=(0.2, 0.0)), "bench-tick", BusConfig(),
-                         "realtime")  # fmt: skip
-    agent.boot()
-    agent.force_pub = agent.telemetry_pub = _DroppingPublisher()
+    agent = _booted_agent("realtime")
     z = (0.1, -0.2, 0.3)
     payloads = [encode(PlantState(k, k / 100.0, z, z, z, z)) for k in range(ticks)]
     times = []
