@@ -1,8 +1,11 @@
 """`eciton bench`: the benchmarks, one sub-command each (`eciton bench paper`, ...).
 
-A sub-bench is a module with `register(subparsers)` that adds its parser and sets
+The benches live in deploy/bench/, which nothing but this command imports. A sub-bench is a
+module with `register(subparsers)` that adds its parser and sets
 `func=<callable taking the parsed args and returning an exit code>`; adding one is one entry in
-_SUB_BENCHES. Benchmarks measure and report; they are not tests and assert no timings.
+_SUB_BENCHES. Every sub-bench also gets `--markdown FILE` (deploy/bench/markdown.py), which
+writes what it printed into FILE as its own section. Benchmarks measure and report; they are
+not tests and assert no timings.
 """
 
 from __future__ import annotations
@@ -12,11 +15,11 @@ from types import ModuleType
 
 # (module, required): optional sub-benches are skipped while their module does not exist yet.
 _SUB_BENCHES = (
-    ("deploy.bench_paper", True),
-    ("deploy.bench_runtime", False),
-    ("deploy.bench_lockstep", False),
-    ("deploy.bench_tick", False),
-    ("deploy.bench_callbacks", False),
+    ("deploy.bench.paper", True),
+    ("deploy.bench.runtime", False),
+    ("deploy.bench.lockstep", False),
+    ("deploy.bench.tick", False),
+    ("deploy.bench.callbacks", False),
 )
 
 
@@ -32,6 +35,8 @@ def _sub_bench_modules() -> list[ModuleType]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from deploy.bench.markdown import with_markdown
+
     p = sub.add_parser(
         "bench",
         help="benchmarks (eciton bench paper, ...)",
@@ -40,6 +45,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     benches = p.add_subparsers(dest="bench", metavar="BENCH")
     for module in _sub_bench_modules():
         module.register(benches)
+    for name, parser in benches.choices.items():
+        parser.add_argument(
+            "--markdown",
+            default=None,
+            metavar="FILE",
+            help="also write the printed results into the Markdown file FILE as this bench's "
+            "section (replacing it if FILE has one, keeping the rest), headed with the date, "
+            "the CPU model, the core count and this command line",
+        )
+        parser.set_defaults(func=with_markdown(name, parser.get_default("func")))
 
     def no_bench(_args: argparse.Namespace) -> int:
         p.print_help()

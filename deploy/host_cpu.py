@@ -1,5 +1,8 @@
 """The machine's CPU time as the kernel counts it (/proc/stat, /proc/pressure/cpu).
 
+It sits in deploy/, not deploy/bench/, because `eciton run` reads the steal too (its summary's
+one-line steal note); the benches read it from here.
+
 On a VM part of the time can go to the host instead: steal, the time a virtual CPU wanted to
 run and the hypervisor ran something else. It is counted as busy in /proc/stat but in no
 task's run time (CONFIG_PARAVIRT_TIME_ACCOUNTING), and no code in the guest can get it back: a
@@ -21,7 +24,7 @@ def system_cpu() -> tuple[float, float, float | None]:
     pressure total [s] from /proc/pressure/cpu ("some": time in which at least one runnable
     task waited for a CPU), or None without PSI. Busy time is taken as wall time x CPUs less
     idle: user/system in /proc/stat are sampled at timer ticks, which a workload that wakes on
-    a 1 kHz / 100 Hz grid fools (measured here: 10 % busy where schedstat showed 24 %)."""
+    a 1 kHz / 100 Hz grid fools (it can sleep through most of them)."""
     hz = os.sysconf("SC_CLK_TCK")
     with open("/proc/stat") as f:
         fields = [int(v) for v in f.readline().split()[1:9]]

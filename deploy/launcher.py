@@ -8,13 +8,28 @@ waits a bounded time, SIGKILLs what is left and reaps everything.
 
 Agents are started one of two ways (`RunSpec.agent_host`, or ECITON_AGENT_HOST=0 to force the
 second): by default through the agent host (deploy/agent_host.py), one spawned interpreter that
-has imported the firmware but opened no session and forks one agent per request (a few ms each
-instead of ~0.15 s of CPU for a fresh interpreter's imports); or one `python -m agent_fw`
+has imported the firmware but opened no session and forks one agent per request (a fork
+instead of a fresh interpreter's imports each); or one `python -m agent_fw`
 subprocess per agent. Either way `Launcher.agents[id]` is a Popen-like handle (pid, poll(),
 returncode, wait(timeout), send_signal, terminate, kill); with `RunSpec.agents_per_process` K > 1
 the starting agents run K to a process (agent_fw/group.py) and share its handle. A hosted agent
 is the host's child: the host reaps it and reports its exit code over its stdout, which a thread
 here turns into the handle's returncode; signals go to the agent's PID directly.
+
+Extension point. The launcher knows nothing of benchmarks; a caller that measures a run (the
+`eciton bench` commands in deploy/bench/) may change two things about it, and only these:
+
+- the agent program, ``RunSpec.agent_program``: the module every agent process runs with
+  ``python -m``, given agent_fw.main's command line (default ``agent_fw``, the firmware; any
+  other module is spawned, one agent per process, since the agent host forks only agent_fw);
+- side processes, ``Launcher(spec, side_processes=[SideProcess(name, argv), ...])``: commands
+  started right after the plant and before the agents, in the run's process group, with their
+  output in ``<name>.log``; ``close()`` stops and reaps them with the run's other children, and
+  ``Launcher.helpers[name]`` is each one's Popen. A side process that must not outlive a
+  launcher killed with SIGKILL watches its own parent (deploy/bench/keep_awake.py does).
+
+Everything else a bench wants to know it reads from outside: the run's summary, its record and
+/proc.
 """
 
 from __future__ import annotations
@@ -28,6 +43,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -43,7 +59,6 @@ from bus.scheduling import (
     realtime_permitted,
 )
 from bus.session import Bus, BusConfig, BusError, free_loopback_port, loopback_endpoint
-from deploy.host_cpu import StealWindow
 
 logger = logging.getLogger(__name__)
 
@@ -83,6 +98,17 @@ class Join:
 
 
 @dataclass(frozen=True)
+class SideProcess:
+    """A command a run starts beside its plant and agents, and stops with them (see the top)."""
+
+    name: str  # its log is <name>.log in the run directory; Launcher.helpers[name] its Popen
+    argv: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "argv", tuple(self.argv))
+
+
+@dataclass(frozen=True)
 class RunSpec:
     run: str
     agents: tuple[AgentSpec, ...]
@@ -111,12 +137,9 @@ class RunSpec:
     extra_plant_args: tuple[str, ...] = field(default=())
     agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
     agents_per_process: int = 1  # >1: the starting agents share processes (agent_fw/group.py)
-    # The module an agent process runs (python -m); benches swap in deploy.echo_agent, which the
-    # agent host cannot fork (it runs agent_fw only), so those are spawned.
+    # The module an agent process runs (python -m) with agent_fw.main's command line; one other
+    # than agent_fw is spawned one agent per process (the agent host forks agent_fw only).
     agent_program: str = "agent_fw"
-    # One SCHED_IDLE busy loop per CPU while the run lasts (deploy/keep_awake.py): faster small
-    # lockstep runs on VMs that halt idle vCPUs, at the cost of every idle CPU cycle.
-    keep_cpus_awake: bool = False
     # > 0: every agent process (and the coordinator) runs SCHED_FIFO at this priority and the
     # plant at one above it (bus/scheduling.py); 0: Linux's time-sharing, the default.
     rt_priority: int = 0
@@ -351,7 +374,7 @@ class Monitor:
     """The launcher's own bus client: live progress from the plant's progress and events.
 
     It follows ``plant/progress`` (the state, a few times per wall second), not every tick's
-    ``plant/state``: a monitor woken 800 times a second took a third of a core from a lockstep run.
+    ``plant/state``: a monitor woken at every tick would compete with the run for the CPUs.
     """
 
     def __init__(self, keys: RunKeys, endpoint: str, count_traffic: bool = False) -> None:
@@ -375,8 +398,8 @@ class Monitor:
         self.bus.subscribe(keys.events, PlantEvent, self._on_event)
         self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
         self.bus.watch_liveliness(keys.coordinator_alive, self._on_coordinator)
-        # Counting every message of the run costs the monitor a wake-up per message (5-15% of
-        # a lockstep run's speed), so it is only done when asked (eciton compare).
+        # Counting every message of the run costs the monitor a wake-up per message, which slows
+        # a lockstep run, so it is only done when asked (eciton compare).
         self.traffic = self.bus.count_traffic(keys.all) if count_traffic else None
         self.bus.watch_liveliness(keys.all_alive, self._on_agent)
 
@@ -419,9 +442,17 @@ class Launcher:
     """Owns every process of one run. Use as a context manager."""
 
     def __init__(
-        self, spec: RunSpec, python: str = sys.executable, count_traffic: bool = False
+        self,
+        spec: RunSpec,
+        python: str = sys.executable,
+        count_traffic: bool = False,
+        side_processes: Sequence[SideProcess] = (),
     ) -> None:
+        names = [p.name for p in side_processes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"side process names must differ: {names}")
         self.count_traffic = count_traffic
+        self.side_processes = tuple(side_processes)
         self.spec = spec
         self.python = python
         self.keys = RunKeys(spec.run)
@@ -432,7 +463,7 @@ class Launcher:
         self.agents: dict[str, subprocess.Popen | HostedAgent] = {}  # agent id -> its process
         self.agent_logs: dict[str, Path] = {}  # agent id -> its process's log
         self.host: AgentHost | None = None
-        self.helpers: dict[str, subprocess.Popen] = {}  # side processes, e.g. a bench's probe
+        self.helpers: dict[str, subprocess.Popen] = {}  # side processes by name
         self.monitor: Monitor | None = None
         self.launched_at = 0.0
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
@@ -461,11 +492,8 @@ class Launcher:
         )
         self.launched_at = time.monotonic()
         self.start_plant()
-        if spec.keep_cpus_awake:
-            for cpu in sorted(os.sched_getaffinity(0)):
-                self.start_helper(
-                    f"keep-awake-cpu{cpu}", [self.python, "-m", "deploy.keep_awake", str(cpu)]
-                )
+        for side in self.side_processes:
+            self.start_helper(side.name, list(side.argv))
         if self.uses_agent_host:
             self.start_agent_host()  # its imports overlap the plant's start
         try:
@@ -693,7 +721,6 @@ class Launcher:
         limit = timeout if timeout is not None else spec.duration * 20 + 60
         deadline = time.monotonic() + limit
         stopped_at: float | None = None
-        steal = StealWindow.begin()
         bar = None
         if progress:
             from tqdm import tqdm
@@ -741,7 +768,6 @@ class Launcher:
         summary["record"] = str(spec.record_path)
         summary["agents_failed"] = dict(self.failed)
         summary["stopped_at_timeout_s"] = stopped_at
-        summary["host_steal_pct"] = steal.share()  # the VM's host's share of the CPUs meanwhile
         if self.monitor.traffic is not None:
             messages, size = self.monitor.traffic.snapshot()
             ticks = max(1, summary.get("ticks") or 1)

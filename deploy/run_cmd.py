@@ -22,12 +22,11 @@ from agent_fw.control_law import (
 )
 from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
 from deploy import scenario_args
-from deploy.host_cpu import STEAL_NOTE_PCT
+from deploy.host_cpu import STEAL_NOTE_PCT, StealWindow
 from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
 
 # Real time, one process per agent: beyond this many per CPU the machine is mostly waking
-# processes (`eciton bench runtime` on 2 CPUs: 65-67% busy at 32 agents; at 64, 94-95% busy and
-# 22-46% fresh ticks), so `eciton run` suggests --agents-per-process.
+# processes (see `eciton bench runtime`), so `eciton run` suggests --agents-per-process.
 PROCESSES_PER_CPU = 16
 
 
@@ -124,23 +123,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the agent's whole process; see agent_fw/group.py",
     )
     p.add_argument(
-        "--keep-cpus-awake",
-        action="store_true",
-        help="keep every CPU busy at the lowest priority while the run lasts, so that no "
-        "message waits for an idle CPU to wake (virtual machines without guest halt polling). "
-        "Helps a single agent process (lockstep 1.7x faster on a 2-CPU VM, "
-        "lower latency in real time); with 4 or more it is no faster or slower. Burns all idle "
-        "CPU; see deploy/keep_awake.py",
-    )
-    p.add_argument(
         "--rt-priority",
         type=int,
         default=0,
         metavar="P",
         help="run every agent process SCHED_FIFO at real-time priority P (1-98) and the plant "
         "at P+1, as firmware runs its loop: a woken agent no longer waits behind the others, "
-        "so fewer late ticks while the CPUs keep up, a harder collapse once they do not "
-        "(README). Needs root, CAP_SYS_NICE or `ulimit -r` "
+        "so fewer late ticks while the CPUs keep up, a harder collapse once they do not. "
+        "Needs root, CAP_SYS_NICE or `ulimit -r` "
         ">= P+1 (0: Linux's time-sharing, default); see bus/scheduling.py",
     )
     p.add_argument(
@@ -212,7 +202,6 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         joins=tuple(joins),
         extra_plant_args=physics_args,
         agents_per_process=args.agents_per_process,
-        keep_cpus_awake=args.keep_cpus_awake,
         rt_priority=args.rt_priority,
     )
 
@@ -282,14 +271,15 @@ def crowding_note(spec: RunSpec, cpus: int) -> str | None:
         "on time more often, but a harder collapse when the CPUs run out"
     )
     return (
-        f"note: {n} agent processes on {cpus} CPUs: in real time expect late ticks (each "
-        f"process costs ~0.2-0.3 ms of CPU a tick to wake); --agents-per-process 8 runs them 8 "
+        f"note: {n} agent processes on {cpus} CPUs: in real time expect late ticks (waking "
+        f"each process costs CPU time at every tick); --agents-per-process 8 runs them 8 "
         f"to a process{rt}"
     )
 
 
 def steal_note(summary: dict) -> str | None:
-    """A note when the VM's host took a share of its CPUs during the run (steal)."""
+    """One line when the VM's host took more than STEAL_NOTE_PCT of its CPUs during the run
+    (steal); nothing below it, where it does not change what the run's figures mean."""
     steal = summary.get("host_steal_pct")
     if steal is None or steal <= STEAL_NOTE_PCT:
         return None
@@ -447,7 +437,6 @@ def run(args: argparse.Namespace) -> int:
             f"run {spec.run}: {len(spec.agents)} agents"
             + (f", {per} per process" if per > 1 else "")
             + f" at {spec.rate:g} Hz ({spec.clock}, {spec.controller}"
-            + (", CPUs kept awake" if spec.keep_cpus_awake else "")
             + (
                 f", SCHED_FIFO agents {spec.rt_priority} / plant {spec.rt_priority + 1}"
                 if spec.rt_priority
@@ -460,7 +449,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         with Launcher(spec) as launcher:
             launcher.start()
+            steal = StealWindow.begin()
             summary = launcher.wait(progress=not args.json)
+            summary["host_steal_pct"] = steal.share()  # the VM's host's share of the CPUs
     except (RuntimeError, TimeoutError) as exc:
         print(f"eciton run: error: {exc}", file=sys.stderr)
         return 1

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from deploy.bench_lockstep import Result, print_table
+from deploy.bench.lockstep import Result, print_table
 from deploy.cli import main
 
 

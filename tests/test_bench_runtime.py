@@ -19,19 +19,19 @@ import numpy as np
 import pytest
 
 from bus.scheduling import realtime_permitted
-from deploy.bench_runtime import (
-    AUTO_RT_PRIORITY,
-    _CpuSample,
+from deploy.bench.floor import (
     bare_loop,
-    bench_gains,
-    cpu_figures,
-    descendants,
-    evaluate_targets,
     floor_from_lateness,
-    format_table,
     measure_floor,
     start_probe,
     stop_probe,
+)
+from deploy.bench.proc import _CpuSample, cpu_figures, descendants
+from deploy.bench.runtime import (
+    AUTO_RT_PRIORITY,
+    bench_gains,
+    evaluate_targets,
+    format_table,
 )
 from deploy.cli import main
 

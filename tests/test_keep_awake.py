@@ -1,4 +1,4 @@
-"""deploy/keep_awake.py: a SCHED_IDLE busy loop on one CPU that ends when its parent does."""
+"""deploy/bench/keep_awake.py: a SCHED_IDLE busy loop on one CPU that ends when its parent does."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from deploy import keep_awake
+from deploy.bench import keep_awake
 from tests.integration.conftest import pid_alive
 
 WAIT = 10.0  # [s] bound on every wait below
@@ -26,13 +26,15 @@ def _wait_until(condition, what: str) -> None:
 
 PARENT = (
     "import subprocess, sys\n"
-    "p = subprocess.Popen([sys.executable, '-m', 'deploy.keep_awake', sys.argv[1]])\n"
+    "p = subprocess.Popen([sys.executable, '-m', 'deploy.bench.keep_awake', *sys.argv[1:]])\n"
     "print(p.pid, flush=True)\n"
     "sys.stdin.readline()\n"  # exit (without stopping the spinner) when the test says so
 )
 
 
-def test_spinner_idles_on_its_cpu_and_exits_when_its_parent_is_gone():
+@pytest.mark.parametrize("how", ["exits", "sigkill"])
+def test_spinner_idles_on_its_cpu_and_exits_when_its_parent_is_gone(how: str):
+    """The parent exits on its own, or is SIGKILLed (it cannot stop the spinner either way)."""
     cpu = max(os.sched_getaffinity(0))
     parent = subprocess.Popen(
         [sys.executable, "-c", PARENT, str(cpu)],
@@ -46,7 +48,10 @@ def test_spinner_idles_on_its_cpu_and_exits_when_its_parent_is_gone():
         _wait_until(lambda: os.sched_getscheduler(spinner) == os.SCHED_IDLE, "it is SCHED_IDLE")
         assert os.sched_getaffinity(spinner) == {cpu}
         assert pid_alive(spinner)
-        parent.stdin.close()  # the parent exits and leaves the spinner behind
+        if how == "sigkill":
+            parent.kill()
+        else:
+            parent.stdin.close()  # the parent exits and leaves the spinner behind
         parent.wait(timeout=WAIT)
         _wait_until(lambda: not pid_alive(spinner), "the orphaned spinner has exited")
     finally:
@@ -63,3 +68,29 @@ def test_a_cpu_this_process_may_not_use_is_refused(capsys):
         keep_awake.main([str(bad)])
     assert exc.value.code == 2
     assert f"CPU {bad} is not one this process may run on" in capsys.readouterr().err
+
+
+def test_a_spinner_whose_parent_is_already_not_the_one_named_exits_at_once():
+    """--parent names the launcher: a spinner started after it died (re-parented) never spins."""
+    not_my_parent = os.getpid() + 1_000_000  # no such PID is this child's parent
+    spinner = subprocess.run(
+        [sys.executable, "-m", "deploy.bench.keep_awake", str(min(os.sched_getaffinity(0))),
+         "--parent", str(not_my_parent)],
+        timeout=WAIT,
+    )  # fmt: skip
+    assert spinner.returncode == 0
+
+
+def test_side_processes_are_one_spinner_per_cpu_naming_this_process_as_parent():
+    sides = keep_awake.side_processes("python3")
+    cpus = sorted(os.sched_getaffinity(0))
+    assert [s.name for s in sides] == [f"keep-awake-cpu{c}" for c in cpus]
+    for side, cpu in zip(sides, cpus, strict=True):
+        assert side.argv == (
+            "python3",
+            "-m",
+            "deploy.bench.keep_awake",
+            str(cpu),
+            "--parent",
+            str(os.getpid()),
+        )

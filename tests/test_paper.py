@@ -1,5 +1,5 @@
 """Tests of `eciton paper` and `eciton bench` (deploy.paper_cmd, deploy.bench_cmd,
-deploy.bench_paper): the files written, that the CSVs parse and agree with the reference
+deploy.bench.paper): the files written, that the CSVs parse and agree with the reference
 simulator and with each other, that report.md has its tables, the formation generator, the
 distance measures, and the bench dispatcher. Reduced sweeps (--per-n 1 or 2) keep them fast."""
 
@@ -196,7 +196,7 @@ def test_bench_dispatcher(monkeypatch: pytest.MonkeyPatch, capsys: pytest.Captur
     monkeypatch.setattr(
         bench_cmd,
         "_SUB_BENCHES",
-        (("deploy.bench_paper", True), ("deploy.bench_not_written_yet", False)),
+        (("deploy.bench.paper", True), ("deploy.bench_not_written_yet", False)),
     )
     build_parser()  # a missing optional sub-bench is skipped
     monkeypatch.setattr(bench_cmd, "_SUB_BENCHES", (("deploy.bench_not_written_yet", True),))

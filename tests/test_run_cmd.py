@@ -52,8 +52,8 @@ def test_run_spec_checks_agents_per_process() -> None:
         with pytest.raises(ValueError, match="agents_per_process"):
             replace(spec, agents_per_process=bad)
     with pytest.raises(ValueError, match="one agent per process"):
-        replace(spec, agents_per_process=2, agent_program="deploy.echo_agent")
-    assert replace(spec, agent_program="deploy.echo_agent").agents_per_process == 1
+        replace(spec, agents_per_process=2, agent_program="deploy.bench.echo_agent")
+    assert replace(spec, agent_program="deploy.bench.echo_agent").agents_per_process == 1
 
 
 def test_controller_reaches_the_run_spec(capsys: pytest.CaptureFixture[str]) -> None:
@@ -64,9 +64,13 @@ def test_controller_reaches_the_run_spec(capsys: pytest.CaptureFixture[str]) -> 
     assert "invalid choice" in capsys.readouterr().err
 
 
-def test_keep_cpus_awake_is_opt_in_and_reaches_the_run_spec() -> None:
-    assert run_cmd.spec_from_args(parse()).keep_cpus_awake is False
-    assert run_cmd.spec_from_args(parse("--keep-cpus-awake")).keep_cpus_awake is True
+def test_keep_cpus_awake_is_a_bench_option_not_a_run_option(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit):
+        parse("--keep-cpus-awake")
+    assert "unrecognized arguments: --keep-cpus-awake" in capsys.readouterr().err
+    assert not hasattr(run_cmd.spec_from_args(parse()), "keep_cpus_awake")
 
 
 def test_a_real_time_plant_that_fell_behind_is_reported() -> None:

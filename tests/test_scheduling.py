@@ -19,7 +19,8 @@ from bus.scheduling import (
     realtime_permitted,
     set_realtime_priority,
 )
-from deploy import bench_runtime, run_cmd
+from deploy import run_cmd
+from deploy.bench import runtime as bench_runtime
 from deploy.cli import main
 from deploy.launcher import Launcher, RunSpec, rim_agents
 

@@ -29,10 +29,12 @@ from agent_fw.control_law import Gains
 from bus.keys import RunKeys
 from bus.messages import PlantEvent, PlantState
 from bus.session import Bus, BusConfig
+from deploy.bench import keep_awake
 from deploy.launcher import Fault, Launcher
 from plant.model import ObjectParams
 from plant.record import RunRecord, read_record
 from plant.reference import Scenario, simulate
+from tests.integration.conftest import pid_alive
 from tests.processes import await_exit, children
 
 pytestmark = pytest.mark.timeout(240)
@@ -141,19 +143,25 @@ def run_once(launch: Callable[..., Launcher], spec) -> tuple[dict[str, Any], Run
 
 
 def test_two_lockstep_runs_give_identical_records(make_spec, launch):
-    """Also when the second run keeps the CPUs awake (deploy/keep_awake.py): only time changes."""
+    """Also when the second run keeps the CPUs awake (the benches' keep-awake spinners, side
+    processes of the launcher): only time changes."""
     spec = lockstep_spec(make_spec, "det-a", noise=NOISE, seed=SEED, f_max=F_MAX)
     first, rec_a = run_once(launch, spec)
-    awake = replace(spec, run=spec.run.replace("det-a", "det-b"), keep_cpus_awake=True)
-    launcher = launch(awake)
-    second = launcher.wait(timeout=WAIT)
+    awake = replace(spec, run=spec.run.replace("det-a", "det-b"))
+    pids: list[int] = []
+    with Launcher(awake, side_processes=keep_awake.side_processes()) as launcher:
+        launcher.start()
+        pids = [p.pid for p in launcher.children()]
+        second = launcher.wait(timeout=WAIT)
+        spinners = {name: p.pid for name, p in launcher.helpers.items()}
+        assert set(spinners) == {f"keep-awake-cpu{c}" for c in os.sched_getaffinity(0)}
+        for name, pid in spinners.items():
+            assert launcher.helpers[name].poll() is None, f"{name} is not running"
+            assert os.sched_getscheduler(pid) == os.SCHED_IDLE, name
+    left = [pid for pid in pids if pid_alive(pid)]
+    assert not left, f"processes left behind: {left}"
     rec_b = read_record(second["record"])
     assert rec_b.complete
-    spinners = {name: p.pid for name, p in launcher.helpers.items()}
-    assert set(spinners) == {f"keep-awake-cpu{c}" for c in os.sched_getaffinity(0)}
-    for name, pid in spinners.items():
-        assert launcher.helpers[name].poll() is None, f"{name} is not running"
-        assert os.sched_getscheduler(pid) == os.SCHED_IDLE, name
     for s in (first, second):
         assert s["converged"] and s["barrier_timeouts"] == 0 and s["late_answers"] == 0, s
     assert rec_a.states == rec_b.states  # the /state channel, bit for bit

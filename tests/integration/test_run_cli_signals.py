@@ -75,7 +75,7 @@ def wait_until_ticking(run: str, run_file: Path, t: float) -> None:
     ("sig", "to_group", "code", "extra"),
     [
         (signal.SIGINT, True, 130, []),  # Ctrl-C in the terminal: the job's whole group
-        (signal.SIGTERM, False, 128 + signal.SIGTERM, ["--keep-cpus-awake"]),
+        (signal.SIGTERM, False, 128 + signal.SIGTERM, ["--agents", "3"]),
         (signal.SIGHUP, False, 128 + signal.SIGHUP, []),
     ],
     ids=["ctrl-c", "sigterm", "sighup"],

@@ -237,12 +237,12 @@ def test_agent_joined_by_hand_leaves_cleanly_on_ctrl_c(make_spec, launch, tmp_pa
 
 
 def test_echo_agents_for_the_benchmark_floor_answer_every_tick(make_spec, launch):
-    """deploy/echo_agent.py, the least an agent process can do: spawned, answers on its own
+    """deploy/bench/echo_agent.py, the least an agent process can do: spawned, answers on its own
     clock with a zero force tagged with the newest state's seq, and leaves on the end event."""
     spec = make_spec(
         (0.0, 120.0, 240.0),
         prefix="echo",
-        agent_program="deploy.echo_agent",
+        agent_program="deploy.bench.echo_agent",
         end_on_settle=False,
         duration=1.5,
     )

@@ -73,7 +73,7 @@ def measure(mode: str, messages: int, rate: float) -> Result:
     endpoint = loopback_endpoint(port)
     # The child starts before this process opens a session (never fork or spawn from one).
     child = subprocess.Popen(
-        [sys.executable, "-m", "deploy.bench_callbacks", "--publish", endpoint, run,
+        [sys.executable, "-m", "deploy.bench.callbacks", "--publish", endpoint, run,
          str(messages), str(rate)],
         start_new_session=True,
     )  # fmt: skip

@@ -18,19 +18,13 @@ for --seconds of sim time (end-on-settle off) through deploy.launcher, and repor
   (/proc/<pid>/task/*/schedstat, all threads: how long they were runnable but not running), and
   the agents' tick-body time p50 from their telemetry (the rest of the CPU is waking up).
 
-The floor. The VM stalls now and then, so a bare fixed-rate loop is measured in the same
-invocation, twice: in a helper process started by the launcher alongside the swarm (the same
-stalls, plus whatever CPU contention the swarm causes) and, right before the run, in this
-process while nothing else of the bench runs (the idle floor). The loop waits on
-threading.Event.wait to absolute deadlines start + k * T, T = 1 / 100 Hz (as the agents'
-FixedRateLoop does), and does no work. Deadline k is *on time* if the loop was running within
-one period after it: lateness_k <= T, where lateness_k is the time from deadline k to the loop's
-first wake-up at or after it. A deadline passed during a stall counts once, like a plant tick:
-a stall of d ms makes about d / T - 1 deadlines late. This matches the fresh-tick criterion,
-which gives the state -> agent -> plant chain two periods, of which the agent's wait for its
-own next tick takes up to one: what is left for wake-ups and transport is one period. Only the
-deadlines inside the plant's counting window (from its first tick with all N forces to the
-run's end) count for the concurrent floor. The gap is fresh share - floor, in percentage points.
+The floor. The VM stalls now and then, so the loop floor of deploy/bench/floor.py (a bare
+fixed-rate loop that does no work, and the share of its deadlines it wakes within one period)
+is measured in the same invocation, twice: in a probe process started alongside the swarm (the
+same stalls, plus whatever CPU contention the swarm causes) and, right before the run, in this
+process while nothing else of the bench runs (the idle floor). Only the deadlines inside the
+plant's counting window (from its first tick with all N forces to the run's end) count for the
+concurrent floor. The gap is fresh share - floor, in percentage points.
 
 Gains. For N evenly spaced agents the decentralized law's resultant map is T = (N / 2) I, so
 with Table 1's gains the loop gain grows with N and the delay margin falls to ~19 ms at N = 32
@@ -41,7 +35,7 @@ K_p, K_d times 4 / N, the N = 4 closed loop at every N; --gains paper keeps 10 a
 
 The echo floor. The bare loop shows what the machine takes from a process that only sleeps.
 With --echo-floor each N is run a second time, right after, with echo agents in place of the
-firmware (deploy/echo_agent.py: one process per agent on its own 100 Hz loop, answering the
+firmware (deploy/bench/echo_agent.py: one process per agent on its own 100 Hz loop, answering the
 newest state with a zero force, and nothing else): what one process per agent costs here
 before any firmware runs. Its fresh-tick share and gap are reported beside the firmware's, and
 each gap target says whether the echo agents met it too: where they miss it, no firmware can be
@@ -58,23 +52,23 @@ Targets (2-core machine): at N = 32 the fresh share within 1 pp of the floor and
 PASS / MISS lines follow the table; a MISS is a measurement, not an error (exit code 0; 1 if a
 run failed, 2 for bad options).
 
-`python -m deploy.bench_runtime --probe-out FILE` is the floor helper process itself.
+With --keep-cpus-awake every run has one SCHED_IDLE busy loop per CPU beside it
+(deploy/bench/keep_awake.py); the targets are then not judged.
+
+This module is the bench's runs, targets and table; the floors are in floor.py and the /proc
+sampling in proc.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import select
 import statistics
-import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -85,397 +79,28 @@ from bus.scheduling import (
     check_priority,
     not_permitted_message,
     realtime_permitted,
-    set_realtime_priority,
 )
-from bus.signals import StopSignals
 from deploy import scenario_args
-from deploy.host_cpu import STEAL_NOTE_PCT, steal_share, system_cpu
+from deploy.bench import keep_awake
+from deploy.bench.floor import (
+    PROBE_STOP_TIMEOUT,
+    RATE,
+    floor_from_lateness,
+    measure_floor,
+    start_probe,
+    stop_probe,
+)
+from deploy.bench.proc import _Sampler
+from deploy.host_cpu import STEAL_NOTE_PCT
 
-RATE = 100.0  # [Hz] control rate of the agents and tick rate of the plant
 DEFAULT_NS = (4, 16, 32, 64)
 DEFAULT_SECONDS = 12.0  # [s] of sim time per run
 RADIUS = 0.2  # [m] object radius; agents evenly spaced on the rim
 PAPER_GAINS = (10.0, 5.0)  # (K_p, K_d) of the paper's Table 1
 GAINS_REFERENCE_N = 4  # --gains scaled keeps the closed loop of this N at every N
 WALL_LIMIT_FACTOR = 4  # a run is stopped after this many times its sim seconds (+30 s) of wall
-PROBE_STOP_TIMEOUT = 5.0  # [s] for the floor helper to write its result after SIGTERM
-PROBE_START_TIMEOUT = 60.0  # [s] for the floor helper to start its loop
-PROBE_READY = "floor probe: loop started"
-SAMPLE_POLL = 0.05  # [s] the sampler's poll of the plant's sim time
 AUTO_RT_PRIORITY = 10  # --rt-priority auto: agents and floors SCHED_FIFO 10, the plant 11
 BUSY_MACHINE_PCT = 5.0  # [% of all CPUs] used by other processes: the table says so
-
-
-# --- the floor: a bare fixed-rate loop -------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Floor:
-    """On-time share of a bare loop's deadlines (see the module docstring for the definition)."""
-
-    ticks: int  # deadlines counted
-    on_time: int  # of those, woken within one period
-    late_p99_ms: float | None
-    late_max_ms: float | None
-
-    @property
-    def share(self) -> float | None:
-        return self.on_time / self.ticks if self.ticks else None
-
-
-def bare_loop(
-    rate: float,
-    stop: threading.Event,
-    max_seconds: float,
-    clock: Callable[[], float] = time.monotonic,
-) -> tuple[float, np.ndarray]:
-    """Wait to absolute deadlines start + k / rate until stop or max_seconds; no work per tick.
-
-    Returns (start, lateness): lateness[k] is the time [s] from deadline k to the first wake-up
-    at or after it (no deadline is skipped: after a stall the passed ones are stamped in turn).
-    """
-    period = 1.0 / rate
-    start = clock()
-    end = start + max_seconds
-    n_max = int(max_seconds * rate) + 1
-    lateness = np.empty(n_max)
-    k = 0
-    while k < n_max and not stop.is_set():
-        deadline = start + k * period
-        if deadline > end:
-            break
-        now = clock()
-        if now < deadline:
-            if stop.wait(deadline - now):
-                break
-            now = clock()
-        lateness[k] = now - deadline
-        k += 1
-    return start, lateness[:k]
-
-
-def floor_from_lateness(
-    start: float,
-    period: float,
-    lateness: np.ndarray,
-    window: tuple[float, float] | None = None,
-) -> Floor:
-    """Count the deadlines (inside window, monotonic [t0, t1], if given) woken within a period."""
-    lateness = np.asarray(lateness, dtype=float)
-    if window is not None:
-        deadlines = start + np.arange(len(lateness)) * period
-        lateness = lateness[(deadlines >= window[0]) & (deadlines <= window[1])]
-    if len(lateness) == 0:
-        return Floor(0, 0, None, None)
-    late_ms = lateness * 1e3
-    return Floor(
-        ticks=len(lateness),
-        on_time=int(np.count_nonzero(lateness <= period)),
-        late_p99_ms=float(np.percentile(late_ms, 99)),
-        late_max_ms=float(late_ms.max()),
-    )
-
-
-def measure_floor(seconds: float, rate: float = RATE, rt_priority: int = 0) -> Floor:
-    """The bare loop in this thread for `seconds` (SCHED_FIFO at rt_priority if > 0), and its
-    on-time share."""
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    set_realtime_priority(rt_priority)
-    try:
-        start, lateness = bare_loop(rate, threading.Event(), seconds)
-    finally:
-        os.sched_setscheduler(0, policy, param)
-    return floor_from_lateness(start, 1.0 / rate, lateness)
-
-
-def probe_main(argv: Sequence[str] | None = None) -> int:
-    """The floor helper process: run the bare loop until SIGTERM, write the lateness as JSON."""
-    p = argparse.ArgumentParser(prog="python -m deploy.bench_runtime", description=__doc__)
-    p.add_argument("--probe-out", type=Path, required=True, metavar="FILE")
-    p.add_argument("--rate", type=float, default=RATE)
-    p.add_argument("--max-seconds", type=float, default=600.0)
-    p.add_argument("--rt-priority", type=int, default=0)
-    args = p.parse_args(argv)
-    set_realtime_priority(args.rt_priority)  # the plant's: above the agents (see bench_one)
-    stop = threading.Event()
-    parent = os.getppid()
-    result: list[tuple[float, np.ndarray]] = []
-    loop = threading.Thread(
-        target=lambda: result.append(bare_loop(args.rate, stop, args.max_seconds)),
-        name="floor-loop",
-    )
-    # SIGTERM / SIGINT set `stop` through StopSignals (bus/signals.py): a handler that set it
-    # itself could deadlock on the lock of the stop.wait() it interrupted.
-    with StopSignals(lambda _name: stop.set()):
-        loop.start()
-        print(PROBE_READY, flush=True)  # the bench starts the run on this line
-        while loop.is_alive() and not stop.wait(1.0):
-            if os.getppid() != parent:
-                stop.set()  # the bench is gone
-        loop.join(timeout=PROBE_STOP_TIMEOUT)
-    if not result:
-        return 1  # the loop did not end (or failed): nothing to write
-    start, lateness = result[0]
-    tmp = args.probe_out.with_suffix(".tmp")
-    tmp.write_text(
-        json.dumps({"start": start, "period": 1.0 / args.rate, "lateness": lateness.tolist()})
-    )
-    tmp.replace(args.probe_out)
-    return 0
-
-
-def start_probe(probe_file: Path, seconds: float, rt_priority: int) -> subprocess.Popen:
-    """Start the floor helper and wait until its loop runs, so that its deadlines cover the
-    whole counting window of the run started after it (started with the run, a probe slow to
-    import on a loaded VM once began after a 2 s run had ended and counted no deadline).
-    Its output goes to floor-probe.log beside probe_file. Raises RuntimeError if it is not
-    running within PROBE_START_TIMEOUT; the caller stops it (stop_probe) in every case."""
-    from deploy.launcher import child_environment
-
-    with open(probe_file.with_name("floor-probe.log"), "wb") as log:
-        probe = subprocess.Popen(
-            [sys.executable, "-m", "deploy.bench_runtime",
-             "--probe-out", str(probe_file),
-             "--rate", repr(RATE),
-             "--max-seconds", repr(seconds * 20 + 120),
-             "--rt-priority", str(rt_priority)],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=log,
-            env=child_environment(),  # as the launcher's children
-        )  # fmt: skip
-    assert probe.stdout is not None
-    ready, _, _ = select.select([probe.stdout], [], [], PROBE_START_TIMEOUT)
-    line = probe.stdout.readline().decode(errors="replace").strip() if ready else ""
-    if line != PROBE_READY:
-        exited = probe.poll()
-        if ready and not line and exited is None:
-            # Its stdout closed: it is exiting. Reap it for its exit code (poll() right after
-            # the end of its output can still find it running).
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                exited = probe.wait(timeout=PROBE_STOP_TIMEOUT)
-        stop_probe(probe)
-        why = (
-            f"did not start its loop within {PROBE_START_TIMEOUT:g} s"
-            if exited is None
-            else f"exited with code {exited} before its loop started"
-        )
-        raise RuntimeError(f"the floor probe {why}; see {probe_file.with_name('floor-probe.log')}")
-    return probe
-
-
-def stop_probe(probe: subprocess.Popen) -> bool:
-    """SIGTERM the floor helper and reap it (SIGKILL past PROBE_STOP_TIMEOUT); True if it
-    stopped on SIGTERM, and so wrote its file."""
-    stopped = True
-    if probe.poll() is None:
-        probe.terminate()
-        try:
-            probe.wait(timeout=PROBE_STOP_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            stopped = False
-            probe.kill()
-            probe.wait(timeout=PROBE_STOP_TIMEOUT)
-    if probe.stdout is not None:
-        probe.stdout.close()
-    return stopped
-
-
-# --- /proc sampling --------------------------------------------------------------------------
-
-
-def rss_kib(pid: int) -> dict[str, int]:
-    """VmRSS and RssAnon [kB] of a live process ({} if it is gone)."""
-    out: dict[str, int] = {}
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key in ("VmRSS", "RssAnon"):
-                    out[key] = int(value.split()[0])
-    except (FileNotFoundError, ProcessLookupError):
-        return {}
-    return out
-
-
-def sched_ns(pid: int) -> tuple[int, int] | None:
-    """(on-CPU, runnable-waiting) ns summed over the process's threads; None if it is gone."""
-    cpu = wait = 0
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except (FileNotFoundError, ProcessLookupError):
-        return None
-    for tid in tids:
-        try:
-            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
-                fields = f.read().split()
-        except (FileNotFoundError, ProcessLookupError):
-            continue  # a thread that just ended
-        cpu += int(fields[0])
-        wait += int(fields[1])
-    return cpu, wait
-
-
-def descendants(pid: int) -> list[int]:
-    """The pids of every live process below ``pid`` (children, theirs, ...), from /proc."""
-    found: list[int] = []
-    todo = [pid]
-    while todo:
-        parent = todo.pop()
-        try:
-            tids = os.listdir(f"/proc/{parent}/task")
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        for tid in tids:
-            try:
-                with open(f"/proc/{parent}/task/{tid}/children") as f:
-                    kids = [int(v) for v in f.read().split()]
-            except (FileNotFoundError, ProcessLookupError):
-                continue  # a thread that just ended
-            found += kids
-            todo += kids
-    return found
-
-
-@dataclass
-class _CpuSample:
-    wall: float
-    system: tuple[float, float, float | None]
-    plant: tuple[int, int] | None
-    agents: dict[int, tuple[int, int]]
-    bench: dict[int, tuple[int, int]]  # this process and the floor probe
-    # The run's other processes: the plant's record writer, the agent host, a coordinator.
-    helpers: dict[int, tuple[int, int]] = field(default_factory=dict)
-
-
-def _cpu_sample(
-    plant_pid: int, agent_pids: list[int], bench_pids: list[int], helper_pids: list[int]
-) -> _CpuSample:
-    def sample(pids: list[int]) -> dict[int, tuple[int, int]]:
-        return {pid: s for pid in pids if (s := sched_ns(pid)) is not None}
-
-    return _CpuSample(
-        time.monotonic(),
-        system_cpu(),
-        sched_ns(plant_pid),
-        sample(agent_pids),
-        sample(bench_pids),
-        sample(helper_pids),
-    )
-
-
-def cpu_figures(
-    a: _CpuSample, b: _CpuSample, rate: float, n_agents: int | None = None
-) -> dict[str, float | None]:
-    """CPU use between two samples: system busy/steal [% of all CPUs], CPU pressure [% of wall
-    time], plant [% of a core], agents in total [% of a core], per agent tick [us] of CPU and of
-    run-queue wait, and what processes outside the run used [% of all CPUs]: busy time less the
-    steal, the plant's, the agents', the run's helpers', this process's and the probe's (other
-    sessions on a shared machine, kernel threads). The steal comes off because the kernel
-    counts the time the hypervisor took as busy in /proc/stat but not in any task's run time
-    (CONFIG_PARAVIRT_TIME_ACCOUNTING, as on this VM): left in, a VM losing 20 % of its CPUs
-    to its host read as 11 % used by other processes when nothing else ran.
-    Per agent tick: the agent processes' total over n_agents (default: one agent per process)."""
-    wall = b.wall - a.wall
-    capacity = wall * (os.cpu_count() or 1)
-    idle, steal = b.system[0] - a.system[0], b.system[1] - a.system[1]
-    psi = None if a.system[2] is None or b.system[2] is None else b.system[2] - a.system[2]
-    both = [pid for pid in b.agents if pid in a.agents]
-    agent_cpu = [(b.agents[p][0] - a.agents[p][0]) * 1e-9 for p in both]
-    agent_wait = [(b.agents[p][1] - a.agents[p][1]) * 1e-9 for p in both]
-    ticks = wall * rate
-    per_agent_ticks = ticks * (len(both) if n_agents is None else n_agents)
-    plant = None
-    if a.plant is not None and b.plant is not None and wall > 0:
-        plant = 100.0 * (b.plant[0] - a.plant[0]) * 1e-9 / wall
-    bench = sum((b.bench[p][0] - a.bench[p][0]) * 1e-9 for p in b.bench if p in a.bench)
-    helpers = sum((b.helpers[p][0] - a.helpers[p][0]) * 1e-9 for p in b.helpers if p in a.helpers)
-    ours = sum(agent_cpu) + bench + helpers + (0.0 if plant is None else plant / 100.0 * wall)
-    other = None
-    if capacity > 0:
-        other = 100.0 * max(0.0, (capacity - idle - steal) - ours) / capacity
-    return {
-        "window_s": wall,
-        "system_busy_pct": 100.0 * max(0.0, 1.0 - idle / capacity) if capacity > 0 else None,
-        "steal_pct": steal_share(steal, wall),
-        "cpu_pressure_pct": 100.0 * psi / wall if psi is not None and wall > 0 else None,
-        "other_processes_pct": other,
-        "bench_core_pct": 100.0 * bench / wall if wall > 0 else None,
-        "helpers_core_pct": 100.0 * helpers / wall if wall > 0 else None,
-        "plant_core_pct": plant,
-        "agents_core_pct": 100.0 * sum(agent_cpu) / wall if wall > 0 and both else None,
-        "agent_cpu_us_per_tick": 1e6 * sum(agent_cpu) / per_agent_ticks
-        if both and per_agent_ticks > 0
-        else None,
-        "agent_runq_wait_us_per_tick": 1e6 * sum(agent_wait) / per_agent_ticks
-        if both and per_agent_ticks > 0
-        else None,
-    }
-
-
-class _Sampler:
-    """A thread that samples /proc at fixed points of the run: CPU at 1/4 and 3/4 of it, RSS at
-    1/2. The points are on the wall clock from the plant's first state with t > 0 (sim time
-    follows wall time in real time; the monitor's sim time stops if the state goes non-finite,
-    which the bus rejects)."""
-
-    def __init__(self, launcher: Any, seconds: float, rate: float, probe_pid: int) -> None:
-        self.launcher = launcher
-        self.bench_pids = [os.getpid(), probe_pid]
-        self.seconds = seconds
-        self.rate = rate
-        self.stop = threading.Event()
-        self.rss: dict[int, dict[str, int]] = {}  # agent process pid -> its RSS
-        self.cpu: dict[str, float | None] = {}
-        self.plant_rss: dict[str, int] = {}
-        self.started = 0.0  # monotonic time of the first state with t > 0
-        self.thread = threading.Thread(target=self._run, name="bench-sampler", daemon=True)
-
-    def __enter__(self) -> _Sampler:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop.set()
-        self.thread.join(timeout=5.0)
-
-    def _sim_time(self) -> float:
-        monitor = self.launcher.monitor
-        return monitor.snapshot()[0] if monitor is not None else 0.0
-
-    def _wait_until(self, t: float) -> bool:
-        """Wait until t [s] of wall time after the sim started; False if stopped first."""
-        return not self.stop.wait(max(0.0, self.started + t - time.monotonic()))
-
-    def _helper_pids(self, plant_pid: int, agent_pids: list[int]) -> list[int]:
-        """The run's processes that are neither the plant nor an agent: the plant's record
-        writer (its child), the agent host, a coordinator."""
-        launcher = self.launcher
-        extra = [p.pid for p in (launcher.host.proc if launcher.host else None,
-                                 launcher.coordinator) if p is not None]  # fmt: skip
-        return sorted(set(descendants(plant_pid) + extra) - set(agent_pids) - {plant_pid})
-
-    def _run(self) -> None:
-        plant_pid = self.launcher.plant.pid
-        # One entry per agent process (agents sharing a process share its pid).
-        pids = [p.pid for p in self.launcher.agent_processes()]
-        n_agents = len(self.launcher.agents)
-        while self._sim_time() <= 0.0:
-            if self.stop.wait(SAMPLE_POLL):
-                return
-        self.started = time.monotonic()
-        helpers = self._helper_pids(plant_pid, pids)  # the plant's writer is up by now
-        if not self._wait_until(0.25 * self.seconds):
-            return
-        first = _cpu_sample(plant_pid, pids, self.bench_pids, helpers)
-        if not self._wait_until(0.5 * self.seconds):
-            return
-        self.rss = {pid: rss_kib(pid) for pid in pids}
-        self.plant_rss = rss_kib(plant_pid)
-        if not self._wait_until(0.75 * self.seconds):
-            return
-        last = _cpu_sample(plant_pid, pids, self.bench_pids, helpers)
-        self.cpu = cpu_figures(first, last, self.rate, n_agents)
 
 
 # --- one run ---------------------------------------------------------------------------------
@@ -555,16 +180,16 @@ def bench_one(
         duration=seconds,
         end_on_settle=False,
         agents_per_process=per_process,
-        agent_program="deploy.echo_agent" if echo_agents else "agent_fw",
-        keep_cpus_awake=keep_cpus_awake,
+        agent_program="deploy.bench.echo_agent" if echo_agents else "agent_fw",
         rt_priority=rt_priority,
     )
+    side = keep_awake.side_processes() if keep_cpus_awake else ()
     probe_file = spec.run_dir / "floor-probe.json"
     spec.run_dir.mkdir(parents=True, exist_ok=True)
     probe = start_probe(probe_file, seconds, floor_priority)
     try:
         log(f"N={n}: swarm run {spec.run}, {seconds:g} s of sim time")
-        with Launcher(spec) as launcher:
+        with Launcher(spec, side_processes=side) as launcher:
             launcher.start()
             with _Sampler(launcher, seconds, RATE, probe.pid) as sampler:
                 # A plant this far behind real time has collapsed: stop the run, report what ran.
@@ -689,8 +314,8 @@ def _meets(t: Target, value: float) -> bool:
 
 # Targets the echo agents are judged on too: the fresh-tick gaps only. Not latency (they
 # answer with no dwell, so the plant measures none), not RSS (another program's memory) and not
-# cold start (theirs is no floor for the firmware's: 7.7-9.7 s at N = 32 against the
-# firmware's 3.0-3.7 s in the same sessions, session 12).
+# cold start (they are spawned, not forked by the agent host, so theirs is slower and no floor
+# for the firmware's).
 ECHO_JUDGED = ("gap_pp",)
 
 
@@ -942,7 +567,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--echo-agents",
         action="store_true",
         help="agents that only answer the newest state with a zero force on their own 100 Hz "
-        "loop (deploy/echo_agent.py): the floor one process per agent leaves on this machine; "
+        "loop (deploy/bench/echo_agent.py): the floor one process per agent leaves on this "
+        "machine; "
         "targets are not judged",
     )
     p.add_argument(
@@ -955,15 +581,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--keep-cpus-awake",
         action="store_true",
-        help="run with every CPU kept awake by a SCHED_IDLE busy loop (eciton run "
-        "--keep-cpus-awake; the concurrent floor runs beside them); targets are not judged",
+        help="run with every CPU kept awake by a SCHED_IDLE busy loop per CPU (for VMs that "
+        "halt idle vCPUs; the concurrent floor runs beside them); targets are not judged",
     )
     p.add_argument(
         "--rt-priority",
         default="0",
         metavar="P",
         help="run the agents SCHED_FIFO at real-time priority P, the plant and both floor "
-        "loops at P+1 (eciton run --rt-priority); 0 (default): Linux's time-sharing, as "
+        "loops at P+1 (as eciton run --rt-priority); 0 (default): Linux's time-sharing, as "
         f"eciton run; auto: {AUTO_RT_PRIORITY} where this process may set it (root, "
         "CAP_SYS_NICE or `ulimit -r`), else 0. The table's header says which ran",
     )
@@ -1014,8 +640,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"eciton bench runtime: error: {exc}", file=sys.stderr)
         return 2
 
-    # Here, not at the top: the floor loops run this module, and need none of the firmware.
-    from deploy.bench_tick import machine_speed_us, speed_line
+    from deploy.bench.tick import machine_speed_us, speed_line  # imports the firmware
 
     def one(n: int, echo_agents: bool, run_name: str, idle_floor: bool) -> dict:
         try:
@@ -1075,7 +700,7 @@ def run(args: argparse.Namespace) -> int:
             f"eciton bench runtime: {RATE:g} Hz, real time, {args.seconds:g} s of sim per run, "
             f"{os.cpu_count()} CPUs, gains {args.gains}"
             + (f", {per} agents per process" if per != 1 else ", one process per agent")
-            + (", echo agents (deploy/echo_agent.py)" if args.echo_agents else "")
+            + (", echo agents (deploy/bench/echo_agent.py)" if args.echo_agents else "")
             + (", each run followed by echo agents (--echo-floor)" if args.echo_floor else "")
             + (", CPUs kept awake" if args.keep_cpus_awake else "")
             + (
@@ -1087,7 +712,3 @@ def run(args: argparse.Namespace) -> int:
         )
         print(format_table(results, targets, header + "\n" + speed_line(*speed)))
     return 1 if failed else 0
-
-
-if __name__ == "__main__":
-    sys.exit(probe_main())

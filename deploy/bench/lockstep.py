@@ -11,17 +11,19 @@ With --agents-per-process K,K,... each N is run once per K with the agents K to 
 (agent_fw/group.py); the targets are judged for K = 1 only.
 
 With --floor, each N is also measured without Eciton on top: a bare barrier over the same bus
-(`bus.Bus`, the plant's router session, the same keys and messages) with N echo processes that
-answer each state with a constant force, and no physics, firmware, record or launcher monitor.
-That is the transport's ceiling on this machine; the lockstep figure can only sit below it.
+with N echo agents and no physics, firmware, record or launcher monitor (the barrier floor of
+deploy/bench/floor.py). That is the transport's ceiling on this machine; the lockstep figure
+can only sit below it.
 
 The lines under the table then say, for each target, whether the bare barrier met it too:
 where it did not, no change to Eciton's own code can be expected to meet it on this machine.
 
 With --keep-cpus-awake, each N is also run with one SCHED_IDLE busy loop per CPU
-(deploy/keep_awake.py, `eciton run --keep-cpus-awake`), reported beside the plain figure. On a
-VM that halts idle vCPUs it shows how much of a tick is spent waking them. The targets are
-judged on the plain figure.
+(deploy/bench/keep_awake.py), reported beside the plain figure. On a VM that halts idle vCPUs
+it shows how much of a tick is spent waking them. The targets are judged on the plain figure.
+
+The steal column is the share of all CPUs' time the VM's host took during each run
+(/proc/stat, deploy/host_cpu.py).
 
 Measures and reports; it asserts nothing.
 """
@@ -29,13 +31,10 @@ Measures and reports; it asserts nothing.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,20 +42,16 @@ from typing import Any
 
 import numpy as np
 
-from bus.keys import RunKeys
-from bus.messages import AgentForce, PlantEvent, PlantState
-from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
-from bus.signals import StopSignals
 from deploy import scenario_args
-from deploy.bench_tick import machine_speed_us, speed_line
+from deploy.bench import keep_awake
+from deploy.bench.floor import barrier_ticks_per_s
+from deploy.bench.tick import machine_speed_us, speed_line
+from deploy.host_cpu import StealWindow
 from deploy.launcher import Launcher, RunSpec, rim_agents
 
 DEFAULT_AGENTS = (1, 4, 16, 64)
 TARGETS = {4: 20.0, 64: 2.0}  # N -> minimum real-time factor on a 2-core machine
 RATE = 100.0  # [Hz] control and tick rate
-FLOOR_START_TIMEOUT = 60.0  # [s] wall for the echo processes to come up
-FLOOR_TICK_TIMEOUT = 1.0  # [s] wall per bare-barrier tick
-STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -96,7 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--floor",
         action="store_true",
-        help="also measure a bare barrier over the same bus with N echo processes",
+        help="also measure a bare barrier over the same bus with N echo agents",
     )
     p.add_argument(
         "--out",
@@ -115,7 +110,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--keep-cpus-awake",
         action="store_true",
-        help="also run each N with every CPU kept awake (eciton run --keep-cpus-awake)",
+        help="also run each N with every CPU kept awake by a SCHED_IDLE busy loop per CPU "
+        "(for VMs that halt idle vCPUs); the targets are judged without",
     )
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
@@ -181,11 +177,13 @@ def measure(
         end_on_settle=False,
         extra_plant_args=extra,
         agents_per_process=per_process,
-        keep_cpus_awake=keep_cpus_awake,
     )
-    with Launcher(spec) as launcher:
+    side = keep_awake.side_processes() if keep_cpus_awake else ()
+    with Launcher(spec, side_processes=side) as launcher:
         launcher.start()
+        steal = StealWindow.begin()
         s = launcher.wait(timeout=seconds * 20 + 120)
+        steal_pct = steal.share()
     rtf = s.get("real_time_factor")
     wall = float(s["wall_time"])
     return Result(
@@ -198,111 +196,8 @@ def measure(
         cold_start_s=s.get("cold_start_s"),
         target=TARGETS.get(n) if per_process == 1 else None,
         agents_per_process=per_process,
-        steal_pct=s.get("host_steal_pct"),
+        steal_pct=steal_pct,
     )
-
-
-# --- the transport's floor: a bare barrier over the same bus -------------------------------
-
-
-def echo_main(run: str, endpoint: str, agent_id: str) -> int:
-    """An echo 'agent': answers every state with a constant force tagged with its seq."""
-    keys = RunKeys(run)
-    stop = threading.Event()
-    config = BusConfig(mode="client", connect=(endpoint,), lease_ms=1000, connect_timeout_ms=20000)
-    with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
-        pub = bus.publisher(keys.force(agent_id))
-
-        def on_state(_key: str, msg: PlantState) -> None:
-            pub.put(AgentForce(agent_id, msg.seq, (0.0, 0.0), (0.2, 0.0), 0.0, 0.0))
-
-        def on_event(_key: str, msg: PlantEvent) -> None:
-            if msg.kind == "end":
-                stop.set()
-
-        bus.subscribe(keys.state, PlantState, on_state)
-        bus.subscribe(keys.events, PlantEvent, on_event)
-        bus.declare_token(keys.alive(agent_id))
-        stop.wait(3600.0)
-    return 0
-
-
-class _Barrier:
-    """The bare plant side: counts the answers to the open tick, wakes the loop at N."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self.cond = threading.Condition()
-        self.live: set[str] = set()
-        self.tick = -1
-        self.answered = 0
-
-    def on_force(self, _key: str, msg: AgentForce) -> None:
-        with self.cond:
-            if msg.seq == self.tick:
-                self.answered += 1
-                if self.answered == self.n:
-                    self.cond.notify()
-
-    def on_alive(self, key: str, alive: bool) -> None:
-        with self.cond:
-            (self.live.add if alive else self.live.discard)(key)
-            self.cond.notify()
-
-
-def measure_floor(n: int, ticks: int) -> float:
-    """Ticks per second of a bare barrier with n echo processes over the same bus."""
-    run = _run_name("floor", n)
-    keys = RunKeys(run)
-    endpoint = loopback_endpoint(free_loopback_port())
-    barrier = _Barrier(n)
-    procs: list[subprocess.Popen] = []
-    with Bus(BusConfig(mode="router", listen=(endpoint,))) as bus:
-        try:
-            bus.subscribe(keys.all_forces, AgentForce, barrier.on_force)
-            bus.watch_liveliness(keys.all_alive, barrier.on_alive)
-            state_pub = bus.publisher(keys.state)
-            events_pub = bus.publisher(keys.events)
-            for i in range(n):
-                procs.append(
-                    subprocess.Popen(
-                        [sys.executable, "-m", "deploy.bench_lockstep", "--echo", run, endpoint,
-                         f"e{i}"],
-                        stdin=subprocess.DEVNULL,
-                        stdout=subprocess.DEVNULL,
-                    )
-                )  # fmt: skip
-            with barrier.cond:
-                if not barrier.cond.wait_for(lambda: len(barrier.live) >= n, FLOOR_START_TIMEOUT):
-                    raise RuntimeError(f"only {len(barrier.live)} of {n} echo processes came up")
-            zeros = (0.0, 0.0, 0.0)
-            started = time.monotonic()
-            for k in range(ticks):
-                with barrier.cond:
-                    barrier.tick, barrier.answered = k, 0
-                state_pub.put(PlantState(k, k / RATE, zeros, zeros, zeros, zeros, True))
-                with barrier.cond:
-                    if not barrier.cond.wait_for(lambda: barrier.answered >= n, FLOOR_TICK_TIMEOUT):
-                        raise RuntimeError(f"bare barrier: tick {k} timed out")
-            elapsed = time.monotonic() - started
-            events_pub.put(PlantEvent("end", ticks / RATE))
-        finally:
-            _stop_all(procs)
-    return ticks / elapsed
-
-
-def _stop_all(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    deadline = time.monotonic() + STOP_GRACE
-    for p in procs:
-        try:
-            p.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(2.0)
 
 
 # --- reporting ------------------------------------------------------------------------------
@@ -340,7 +235,7 @@ def print_table(results: list[Result], seconds: float) -> None:
     print("K: agents per process (the targets are for K = 1, one process per agent)")
     print("steal %: the share of this VM's CPU time its host took during the run (/proc/stat)")
     if floor:
-        print("bare bus RTF: the same barrier over bus.Bus with echo processes and no physics, "
+        print("bare bus RTF: the same barrier over bus.Bus with echo agents and no physics, "
               "firmware, record or launcher monitor (the transport's ceiling here)")  # fmt: skip
     if awake:
         print("RTF awake: the same run with every CPU kept awake by a SCHED_IDLE busy loop "
@@ -381,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
                         ).real_time_factor
                         result = Result(**{**result.__dict__, "awake_real_time_factor": awake})
                     if args.floor and i == 0:
-                        floor = measure_floor(n, ticks) / RATE
+                        floor = barrier_ticks_per_s(n, ticks, _run_name("floor", n)) / RATE
                         result = Result(**{**result.__dict__, "floor_real_time_factor": floor})
                 except (RuntimeError, TimeoutError) as exc:
                     print(f"eciton bench lockstep: N = {n}, K = {k} failed: {exc}", file=sys.stderr)
@@ -398,11 +293,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    if argv is None:
-        argv = sys.argv[1:]
-    if argv[:1] == ["--echo"] and len(argv) == 4:
-        return echo_main(*argv[1:])
-    parser = argparse.ArgumentParser(prog="python -m deploy.bench_lockstep", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m deploy.bench.lockstep", description=__doc__)
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

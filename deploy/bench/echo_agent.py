@@ -1,0 +1,100 @@
+"""An echo agent for benchmarks: the least an agent process can do on the same bus.
+
+`python -m deploy.bench.echo_agent` takes the agent's command line (agent_fw.main's options; it
+uses --run, --id, --r / --angle, --rate, --clock, --connect, --lease-ms, --rt-priority,
+--exit-with-parent and ignores the rest) and answers plant states with a zero force tagged
+with the state's seq, as the firmware's clocks do: in real time on its own fixed-rate loop,
+with the newest state; in lockstep on each state's arrival. No calibration, firmware,
+watchdog, arrival stamp or telemetry. What it measures is the floor that one process per agent,
+the bus and this machine's scheduler leave to any agent: `eciton bench runtime --echo-agents`
+(and --echo-floor) run it through the launcher in real time, and `eciton bench lockstep
+--floor` runs it in lockstep beside a bare barrier (deploy/bench/floor.py). It is the only echo
+agent of the benches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+
+from agent_fw.clock import FixedRateLoop
+from agent_fw.main import add_arguments, config_from_args, connect_endpoints
+from bus.keys import RunKeys
+from bus.messages import AgentForce, PlantEvent, PlantState
+from bus.scheduling import check_priority, set_realtime_priority
+from bus.session import Bus, BusConfig
+from bus.signals import StopSignals
+
+PARENT_POLL = 0.5  # [s] how often a lockstep echo agent looks for its parent
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.members is not None:
+        print("python -m deploy.bench.echo_agent: error: one agent per process (no --members)",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    keys = RunKeys(args.run)
+    agent = config_from_args(args)  # the firmware's reading of --id, --r / --angle, --rate
+    set_realtime_priority(check_priority(args.rt_priority))  # as the firmware does
+    agent_id, r_i = agent.agent_id, agent.r_i
+    stop = threading.Event()
+    config = BusConfig(
+        mode="client",
+        connect=connect_endpoints(args),
+        lease_ms=args.lease_ms,
+        connect_timeout_ms=int(args.connect_timeout * 1000),
+    )
+    parent = os.getppid()
+
+    def parent_gone() -> bool:
+        return bool(args.exit_with_parent) and os.getppid() != parent
+
+    def on_event(_key: str, msg: PlantEvent) -> None:
+        if msg.kind == "end":
+            stop.set()
+
+    with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
+        force_pub = bus.publisher(keys.force(agent_id))
+        bus.subscribe(keys.events, PlantEvent, on_event)
+        if args.clock == "lockstep":
+
+            def on_state(_key: str, msg: PlantState) -> None:
+                force_pub.put(AgentForce(agent_id, msg.seq, (0.0, 0.0), r_i, time.monotonic()))
+
+            bus.subscribe(keys.state, PlantState, on_state)
+            bus.declare_token(keys.alive(agent_id))
+            while not stop.wait(PARENT_POLL):
+                if parent_gone():
+                    break
+        else:
+            state_in = bus.latest(keys.state, PlantState)
+            bus.declare_token(keys.alive(agent_id))
+            newest: list[PlantState] = []
+
+            def tick(_now: float) -> None:
+                if parent_gone():
+                    stop.set()
+                msg = state_in.take()
+                if msg is not None:
+                    newest[:] = [msg]
+                if newest:
+                    force_pub.put(
+                        AgentForce(agent_id, newest[0].seq, (0.0, 0.0), r_i, time.monotonic())
+                    )
+
+            FixedRateLoop(agent.rate).run(tick, stop)
+        bus.close(timeout=2.0)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m deploy.bench.echo_agent", description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
