@@ -7,8 +7,8 @@ largest |difference of settling time| over the runs.
 
 Both sides use solve_ivp's RK45 with plant.reference's tolerances (rtol 1e-8, atol 1e-10):
 against DOP853 at rtol 1e-13, atol 1e-15 the settling times of this sweep (seed 0) are then
-accurate to 4.1e-8 s (largest of the 340 runs, measured once), so 1e-6 s agreement is a
-statement about accuracy, not only about two copies of one algorithm agreeing.
+accurate to well under 1e-6 s, so 1e-6 s agreement is a statement about accuracy, not only
+about two copies of one algorithm agreeing.
 
 Wall times are the headline; CPU times (process_time) are printed too, because on a shared
 machine other processes' load lands on the short batched run. Exit code 1 if the settling times

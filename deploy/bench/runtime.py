@@ -56,7 +56,8 @@ With --keep-cpus-awake every run has one SCHED_IDLE busy loop per CPU beside it
 (deploy/bench/keep_awake.py); the targets are then not judged.
 
 This module is the bench's runs, targets and table; the floors are in floor.py and the /proc
-sampling in proc.py.
+sampling in proc.py. It is over 400 lines because the table's row specifications and the
+targets' verdicts belong together with the one run they read.
 """
 
 from __future__ import annotations

@@ -12,9 +12,9 @@ switches and cold caches come on top.
 
 A firmware in a run sleeps between its ticks, so it is also timed that way: one agent's
 real-time tick (AgentProcess.tick: take the state, step, encode the force) after a sleep of one
-control period, as its fixed-rate loop does. On this VM that tick took 3-6x its hot time
-(about 200 against 33-60 us): while a process sleeps its caches go cold, and an idle vCPU is
-descheduled by the host. That cold tick, not the hot one, is what an agent process pays.
+control period, as its fixed-rate loop does. It takes longer than the hot tick: while a process
+sleeps its caches go cold, and on a VM an idle vCPU is descheduled by the host. That cold tick,
+not the hot one, is what an agent process pays.
 
 Measures and reports; it asserts nothing.
 """
@@ -141,10 +141,9 @@ SPEED_PROBE_TICKS = 1000
 def machine_speed_us() -> float:
     """This machine's Python speed as the benches read it: one agent's hot tick, in us.
 
-    The VM's speed moves from hour to hour (the same code has read 8.7 us here one day and
-    over 40 the next), and every real-time and lockstep figure moves with it. `eciton bench
-    runtime` and `eciton bench lockstep` print it before and after their runs, so that a
-    slower machine can be told from slower code. About 0.1-0.3 s.
+    A shared VM's speed moves from hour to hour, and every real-time and lockstep figure moves
+    with it. `eciton bench runtime` and `eciton bench lockstep` print it before and after their
+    runs, so that a slower machine can be told from slower code.
     """
     return agent_tick_us(SPEED_PROBE_TICKS)
 
