@@ -18,14 +18,16 @@ checks vector lengths, and refuses a payload larger than ``MAX_PAYLOAD_BYTES``.
 Both directions use per-class field specs computed once at import; a call is a loop over a
 short tuple, with no dataclass reflection.
 
-Fast path. For the message types whose fields all have a typed equivalent (every type but
-PlantEvent), ``decode`` first hands the payload to a msgspec decoder built from the same field
-kinds (one C call that parses and checks types, shapes, finiteness, version and type name;
-about 0.5 us against 3.8 us for the Python checks on a PlantState, on a 2-core VM). It only ever
-accepts: whatever it rejects goes through the Python checks, which decide and name the reason,
-so the reasons and the leniencies above are those of the Python path. tests/test_bus_messages.py
-checks on tampered payloads that ``decode`` returns exactly what the Python checks alone return
-(the same message, or a rejection) and that the fast path never accepts what they reject.
+Two decoders: msgspec's is fast on the hot path, the Python checks say why a payload is bad.
+
+The fast path (every type but
+PlantEvent, whose free-form ``data`` has no typed equivalent) is one msgspec call built from
+the same field kinds; it only ever accepts: whatever it rejects goes through the Python checks,
+which decide and name the reason, so the reasons and the leniencies above are those of the
+Python path. One rule for numbers: every float a message carries (a float or duration field,
+each element of a vector, each float in an event's ``data``) must be finite, in both paths.
+tests/test_bus_messages.py checks each path on its own (``_decode_fast``, ``_decode_checked``)
+against that rule for every float field of the field table, and that the two agree.
 """
 
 from __future__ import annotations
@@ -571,15 +573,24 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     spec = _SPECS.get(expected)
     if spec is None:
         raise TypeError(f"not an Eciton message type: {expected!r}")
-    fast = spec.wire_decoder
-    if fast is not None and len(payload) <= MAX_PAYLOAD_BYTES:
-        try:
-            wire = fast.decode(payload)
-        except (msgspec.ValidationError, msgspec.DecodeError):
-            pass  # not valid for the fast path: the Python checks below decide, and say why
-        else:
-            return spec.cls(*msgspec.structs.astuple(wire)[:-2])  # all but "v" and "type"
+    msg = _decode_fast(spec, payload)
+    if msg is not None:
+        return msg
+    # not valid for the fast path: the Python checks decide, and say why
     return _decode_checked(spec, payload)
+
+
+def _decode_fast(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any | None:
+    """decode() by the msgspec fast path alone: the message, or None where it rejects (or the
+    type has no fast path)."""
+    fast = spec.wire_decoder
+    if fast is None or len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        wire = fast.decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        return None
+    return spec.cls(*msgspec.structs.astuple(wire)[:-2])  # all but "v" and "type"
 
 
 def _decode_checked(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any:

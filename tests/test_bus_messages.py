@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, fields, replace
-from typing import Any
+from typing import Any, get_type_hints
 
 import msgpack
-import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bus.messages import (
+    _FIELD_KINDS,
     _SPECS,
     MAX_PAYLOAD_BYTES,
     MESSAGE_TYPES,
@@ -27,7 +27,10 @@ from bus.messages import (
     ForceCommand,
     PlantEvent,
     PlantState,
+    Vec2,
+    Vec3,
     _decode_checked,
+    _decode_fast,
     decode,
     decode_any,
     encode,
@@ -324,32 +327,80 @@ def test_msgpack_extension_types_are_a_bad_field_type() -> None:
     assert reason_of(pack(d), AgentForce) == "bad_field_type"
 
 
-@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-@pytest.mark.parametrize(
-    ("cls", "name", "vector"),
-    [
-        (PlantState, "t", False),
-        (PlantState, "e", True),
-        (PlantState, "velocity", True),
-        (AgentForce, "f", True),
-        (AgentForce, "r", True),
-        (AgentForce, "t_agent", False),
-        (AgentTelemetry, "jitter_p99_us", False),
-        (AgentTelemetry, "r_hat", True),
-        (PlantEvent, "t", False),
-        (PlantEvent, "data", False),
-        (ForceCommand, "f", True),
-    ],
-)
-def test_non_finite(cls: type, name: str, vector: bool, bad: float) -> None:
+# Every place a float sits in a message, from the codec's own field table: (type, field, index
+# of the element in a vector or None, or the key of a float in an event's data).
+SCALAR_FLOAT_KINDS = {"float", "duration"}
+VECTOR_KINDS = {"vec2": 2, "vec3": 3}
+FLOAT_SLOTS = [
+    (cls, name, slot)
+    for cls, kinds in _FIELD_KINDS.items()
+    for name, kind in kinds
+    for slot in (
+        [None]
+        if kind in SCALAR_FLOAT_KINDS
+        else list(range(VECTOR_KINDS[kind]))
+        if kind in VECTOR_KINDS
+        else ["x"]
+        if kind == "data"
+        else []
+    )
+]
+NON_FINITE = [math.nan, math.inf, -math.inf]
+
+
+def test_the_field_table_gives_every_float_typed_field_a_float_kind() -> None:
+    """A float field the table called something else would escape the finiteness rule."""
+    expected = {float: SCALAR_FLOAT_KINDS, Vec2: {"vec2"}, Vec3: {"vec3"}}
+    checked = 0
+    for cls in MESSAGE_TYPES:
+        hints = get_type_hints(cls)
+        for name, kind in _FIELD_KINDS[cls]:
+            if hints[name] in expected:
+                assert kind in expected[hints[name]], (cls.__name__, name, kind)
+                checked += 1
+    assert checked == sum(1 for _, _, slot in FLOAT_SLOTS if slot in (None, 0))
+
+
+def with_float(cls: type, name: str, slot: Any, value: float) -> bytes:
+    """The sample of ``cls`` with one float (a field, a vector element, a data entry) replaced."""
     d = as_map(SAMPLES[cls])
-    if name == "data":
-        d[name] = {"x": bad}
-    elif vector:
-        d[name] = [*d[name][:-1], bad]
+    if slot is None:
+        d[name] = value
+    elif isinstance(slot, int):
+        d[name] = [value if i == slot else x for i, x in enumerate(d[name])]
     else:
-        d[name] = bad
-    assert reason_of(pack(d), cls) == "non_finite"
+        d[name] = {**d[name], slot: value}
+    return pack(d)
+
+
+@pytest.mark.parametrize("bad", NON_FINITE, ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize(
+    ("cls", "name", "slot"), FLOAT_SLOTS, ids=lambda x: getattr(x, "__name__", str(x))
+)
+def test_non_finite_is_rejected_by_each_decoder_on_its_own(
+    cls: type, name: str, slot: Any, bad: float
+) -> None:
+    spec = _SPECS[cls]
+    payload = with_float(cls, name, slot, bad)
+    with pytest.raises(DecodeError) as info:
+        _decode_checked(spec, payload)
+    assert info.value.reason == "non_finite", info.value
+    assert _decode_fast(spec, payload) is None  # (None too for a type without a fast path)
+    assert reason_of(payload, cls) == "non_finite"
+    # The same slot with a finite value is accepted by both: the rejection is the value's.
+    ok = with_float(cls, name, slot, 0.25)
+    assert _decode_checked(spec, ok) is not None
+    if spec.wire_decoder is not None:
+        assert _decode_fast(spec, ok) == _decode_checked(spec, ok)
+
+
+def test_every_float_slot_of_a_fast_path_type_is_seen_by_the_fast_path() -> None:
+    """The cases above reach the fast path for every type that has one."""
+    fast_types = {c for c in MESSAGE_TYPES if _SPECS[c].wire_decoder is not None}
+    assert fast_types <= {cls for cls, _, _ in FLOAT_SLOTS}
+    assert {(PlantState, "e_dot", 2), (AgentTelemetry, "loop_time_p50_us", None)} <= {
+        (c, n, s) for c, n, s in FLOAT_SLOTS
+    }
 
 
 def test_encode_does_not_judge_but_receivers_reject_nan() -> None:
@@ -497,13 +548,10 @@ def test_the_fast_path_and_the_python_checks_agree(data: st.DataObject, msg: Any
         expected = _decode_checked(spec, payload)
     except DecodeError:
         expected = None
-    if spec.wire_decoder is not None:
-        try:
-            fast = spec.wire_decoder.decode(payload)
-        except (msgspec.ValidationError, msgspec.DecodeError):
-            fast = None
-        if fast is not None:  # whatever the fast path accepts, the Python checks accept too
-            assert expected is not None, d
+    fast = _decode_fast(spec, payload)
+    if fast is not None:  # whatever the fast path accepts, the Python checks accept the same
+        assert fast == expected, d
+        assert type(fast) is type(expected)
     out = decode(payload, type(msg)) if expected is not None else None
     assert out == expected
     if expected is None:
@@ -520,27 +568,37 @@ ODD_CONSTANTS = [
 
 
 def _both(payload: bytes, cls: type) -> tuple[Any, Any]:
-    """(decode(), the Python checks alone), each a message or None if rejected."""
-    out = []
-    for fn in (lambda: decode(payload, cls), lambda: _decode_checked(_SPECS[cls], payload)):
-        try:
-            out.append(fn())
-        except DecodeError:
-            out.append(None)
-    return out[0], out[1]
+    """(the fast path alone, the Python checks alone), each a message or None if rejected."""
+    spec = _SPECS[cls]
+    try:
+        checked = _decode_checked(spec, payload)
+    except DecodeError:
+        checked = None
+    return _decode_fast(spec, payload), checked
 
 
 @pytest.mark.parametrize("cls", [c for c in MESSAGE_TYPES if _SPECS[c].wire_decoder is not None])
 def test_the_fast_path_agrees_on_every_field_set_to_every_odd_value(cls: type) -> None:
+    """Each decoder called on its own: the fast path accepts only what the Python checks
+    accept, as the same message; it accepts every valid sample; where it rejects a payload the
+    checks accept (a leniency it lacks), decode still returns the checks' message."""
     base = as_map(SAMPLES[cls])
+    assert _both(pack(base), cls) == (SAMPLES[cls], SAMPLES[cls])
+    rejected_by_both = 0
     for key in [*base, "extra"]:
-        for value in ODD_CONSTANTS:
-            d = {**base, key: value}
-            fast, checked = _both(pack(d), cls)
-            assert fast == checked, (key, value)
-        d = {k: v for k, v in base.items() if k != key}
-        fast, checked = _both(pack(d), cls)
-        assert fast == checked, (key, "deleted")
+        cases = [{**base, key: value} for value in ODD_CONSTANTS]
+        cases.append({k: v for k, v in base.items() if k != key})
+        for d in cases:
+            payload = pack(d)
+            fast, checked = _both(payload, cls)
+            if fast is not None:
+                assert fast == checked, d
+            if checked is None:
+                rejected_by_both += 1
+                assert fast is None, d
+            else:
+                assert decode(payload, cls) == checked, d
+    assert rejected_by_both > len(base)  # the odd values really include invalid ones
 
 
 def test_every_hot_message_type_has_a_fast_path() -> None:
