@@ -6,7 +6,7 @@ answered. So a run is a pure function of its scenario and seed: two runs give th
 record bit for bit, and the record equals the in-process reference simulator (sampled control at
 the control rate, the plant's RK4 step) to rounding, measurement noise and saturation included.
 An agent that dies is released by its liveliness token, one that freezes by the per-tick
-deadline; neither hangs the run, and a late answer never acts on another tick.
+deadline; neither hangs the run.
 
 Real processes through deploy.launcher (the `launch` fixture reaps them and checks that none is
 left); every wait is bounded.
@@ -210,13 +210,12 @@ def test_sigkilled_agent_is_released_by_liveliness_and_run_converges(make_spec, 
     assert summary["barrier_timeouts"] == 0 and not events_of(record, "barrier_timeout")
     assert summary["agents_dropped"] == ["a1"]
     (leave,) = events_of(record, "leave", "a1")
-    last_a1 = max(f["seq"] for f in record.forces if f["agent_id"] == "a1")
     after = [s for s in record.states if s["t"] > leave["t"]]
     assert after, "the run did not go on after the kill"
     assert all(s["agents_alive"] == 3 for s in after)
-    assert all(f["seq"] <= last_a1 for f in record.forces if f["agent_id"] == "a1")
-    # Only answers tagged k act on tick k, never held over to another tick.
-    assert all(f["state_seq"] == f["seq"] and f["held"] == 0.0 for f in record.forces)
+    # a1's force acted on no tick after its leave (tests/integration/test_stale_answers.py
+    # checks by force values that no answer acts on another tick than its own)
+    assert all(f["t"] <= leave["t"] for f in record.forces if f["agent_id"] == "a1")
 
 
 def test_sigstopped_agent_is_released_by_the_deadline_and_its_late_answer_dropped(
@@ -250,8 +249,6 @@ def test_sigstopped_agent_is_released_by_the_deadline_and_its_late_answer_droppe
     tick = timeouts[0]["data"]["tick"]
     acted = {f["agent_id"] for f in record.forces if f["seq"] == tick}
     assert acted == {"a0", "a1", "a3"}, acted  # tick k went on without a2
-    # No answer acted on any other tick than the one it was computed for.
-    assert all(f["state_seq"] == f["seq"] for f in record.forces)
     assert events_of(record, "late_answer", "a2")
 
 
@@ -268,7 +265,6 @@ def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
     a1 = [f for f in record.forces if f["agent_id"] == "a1"]
     assert a1 and all(s["agents_alive"] == 3 for s in record.states if s["t"] > leave["t"])
     assert all(f["seq"] <= round(leave["t"] * launcher.spec.rate) for f in a1)  # none after leaving
-    assert all(f["state_seq"] == f["seq"] for f in record.forces)
 
 
 def test_a_sigkilled_plant_leaves_a_complete_record_and_no_writer(make_spec, launch):

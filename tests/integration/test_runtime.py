@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 
 from bus.keys import RunKeys
-from bus.messages import AgentForce, encode
+from bus.messages import AgentForce, PlantState, encode
 from bus.scheduling import current_scheduling, realtime_permitted
 from bus.session import Bus, BusConfig
 from deploy.launcher import AgentSpec, Fault, Join
 from plant.model import ObjectParams, rim_points
 from plant.record import read_record
-from plant.reference import Scenario, simulate
+from plant.reference import SETTLE_THRESHOLD, Scenario, simulate
 from tests.integration.conftest import pid_alive
 
 pytestmark = pytest.mark.timeout(180)
@@ -62,22 +62,23 @@ def test_fig3_over_the_bus_matches_the_sampled_reference(make_spec, launch):
     assert abs(summary["settling_time"] - ref) <= 0.10 * ref, (summary["settling_time"], ref)
     assert sorted(summary["agents_seen"]) == ["a0", "a1", "a2", "a3"]
     assert summary["agents_dropped"] == []
-    # The record reads back complete and agrees with the summary.
+    # The record reads back complete, and the summary's settling time is the record's: the
+    # last entry into ||e|| <= 0.01, recomputed here from the recorded error vectors.
     record = read_record(summary["record"])
     assert record.complete and record.summary is not None
-    assert record.summary["settling_time"] == summary["settling_time"]
     seqs = [s["seq"] for s in record.states]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "a tick is missing in /state"
     assert len(record.states) == summary["ticks"]
+    t = record.state_array("t")
+    outside = np.flatnonzero(np.linalg.norm(record.state_array("e"), axis=1) > SETTLE_THRESHOLD)
+    assert outside.size and outside[-1] + 1 < len(t), "the record never settled"
+    assert t[outside[-1]] <= summary["settling_time"] <= t[outside[-1] + 1], summary
     assert {f["agent_id"] for f in record.forces} == {"a0", "a1", "a2", "a3"}
-    # Each force acted from its arrival until the staleness timeout at most (or a newer one).
-    stale = 5.0 / RATE  # the plant's default staleness timeout: five ticks
-    assert all(0.0 <= f["held"] <= stale + 1e-9 for f in record.forces)
     assert [e["kind"] for e in record.events][-1] == "end"
     assert record.scenario["run"] == spec.run
 
 
-def test_sigkilled_agent_stops_acting_within_staleness_and_run_converges(make_spec, launch):
+def test_sigkilled_agent_is_dropped_and_the_others_converge(make_spec, launch):
     stale = 0.05
     spec = make_spec(
         FIG3, prefix="kill", stale_timeout=stale, faults=(Fault(1.0, "a1", signal.SIGKILL),)
@@ -100,25 +101,52 @@ def test_sigkilled_agent_stops_acting_within_staleness_and_run_converges(make_sp
     assert max(s["t"] for s in record.states) > last["t"] + 1.0
 
 
-def test_frozen_agent_is_dropped_by_the_staleness_timeout(make_spec, launch):
+def test_a_frozen_agents_force_stops_acting_within_the_staleness_timeout(make_spec, launch):
+    """SIGSTOP one agent: its link stays up (its liveliness lease is 1 s), so only the plant's
+    staleness expiry can take its last force off the object. Judged by the recorded forces: no
+    tick applied a2's force longer than the timeout after it arrived, and ticks with a2 still
+    counted alive went on without it. Then SIGCONT, and a2 ends with the run."""
     stale = 0.05
-    spec = make_spec(
-        FIG3, prefix="stop", stale_timeout=stale, faults=(Fault(1.0, "a2", signal.SIGSTOP),)
-    )
+    stop_at, stopped_for = 1.0, 0.4  # [s] sim
+    spec = make_spec(FIG3, prefix="stop", stale_timeout=stale, end_on_settle=False, duration=3.0)
     launcher = launch(spec)
+    keys = RunKeys(spec.run)
+    reached = {stop_at: threading.Event(), stop_at + stopped_for: threading.Event()}
+
+    def on_state(_key: str, msg: PlantState) -> None:
+        for t, ev in reached.items():
+            if msg.t >= t:
+                ev.set()
+
+    stopped = False
     try:
+        with Bus(BusConfig(mode="client", connect=(launcher.endpoint,))) as watch:
+            watch.subscribe(keys.state, PlantState, on_state)
+            assert reached[stop_at].wait(60), "the run did not get to the stop time"
+            launcher.signal_agent("a2", signal.SIGSTOP)
+            stopped = True
+            assert reached[stop_at + stopped_for].wait(60), "the run stalled with a2 stopped"
+            launcher.signal_agent("a2", signal.SIGCONT)
+            stopped = False
+            watch.close(timeout=2.0)
         summary = launcher.wait(timeout=120)
     finally:
-        launcher.agents["a2"].send_signal(signal.SIGKILL)
+        if stopped:
+            launcher.signal_agent("a2", signal.SIGCONT)
     record = read_record(summary["record"])
-    stale_events = events_of(record, "stale", "a2")
-    assert stale_events, record.events
-    # Its force stopped acting once held for the staleness timeout since it arrived (the
-    # frozen agent's last sign of life), however late that force was on a loaded machine.
-    a2_forces = forces_by_agent(record)["a2"]
-    assert a2_forces[-1]["held"] <= stale + 1e-9, a2_forces[-1]
-    assert all(f["t"] <= stale_events[0]["t"] for f in a2_forces)
-    assert summary["converged"], summary
+    a2 = forces_by_agent(record)["a2"]
+    worst = max(a2, key=lambda f: f["held"])
+    assert worst["held"] <= stale + 1e-9, worst
+    # a2's force was off the object for the stop, while a2 was still counted alive: the
+    # expiry took it off, not its leave.
+    acted = sorted(f["t"] for f in a2)
+    gaps = [(a, b) for a, b in zip(acted, acted[1:], strict=False) if b - a > stopped_for / 2]
+    assert gaps, "a2's force never stopped acting"
+    gap_start, gap_end = gaps[0]
+    during = [s for s in record.states if gap_start < s["t"] < gap_end]
+    assert any(s["agents_alive"] == 4 for s in during), "a2 was dropped by its leave instead"
+    launcher.close()
+    assert launcher.agents["a2"].poll() is not None, "a2 still runs after the run"
 
 
 def test_agent_started_mid_run_joins_and_is_recorded(make_spec, launch):
