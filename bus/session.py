@@ -87,8 +87,8 @@ class BusConfig:
     """How one process joins the Zenoh network.
 
     ``listen`` and ``connect`` are written to Zenoh as given, so an empty ``listen`` means the
-    session listens nowhere (Zenoh's own default would listen on every interface). Measured
-    on zenoh 1.10.2: a peer that listens nowhere is reachable only through the session it
+    session listens nowhere (Zenoh's own default would listen on every interface). With
+    zenoh 1.10, a peer that listens nowhere is reachable only through the session it
     connects to, and that session (peer or router) does not forward between two such peers;
     it does forward whenever one end is a ``client`` (client-client, client-peer). So if
     agents must reach another connecting party (the centralized coordinator), make one side
@@ -112,27 +112,23 @@ class BusConfig:
     with the reactor of the pool that opened it (app on the connecting side, acc on the
     listening side), while the task that reads it runs on rx, so with separate pools every
     message received wakes two Zenoh threads, the reactor's and the reader's, before the
-    subscriber's. On one runtime the thread that the socket wakes reads it (zenoh 1.10.2,
-    2-core VM: per-thread context switches of one subscriber process, one Zenoh wake-up per
-    message instead of two; lockstep runs of 4 / 16 agent processes through the launcher, 40
-    sim s, 4 interleaved pairs: 15.4 -> 17.6x / 6.7 -> 7.9x real time).
+    subscriber's. On one runtime the thread that the socket wakes reads it: one Zenoh wake-up
+    per message instead of two.
 
     ``low_latency`` turns on Zenoh's low-latency unicast transport
     (``transport/unicast/lowlatency``, which needs ``transport/unicast/qos/enabled = false``):
     no batching and no priority queues, each message is written to the link as it is put. Our
     messages are small (under 2 kB) and one per key per tick, so batching buys nothing and the
-    hop through the batching queue costs a thread wake-up. A bare barrier over raw Zenoh (the
-    plant puts a tick, 4 echo processes answer, no Eciton code) ran 2200-2700 ticks/s with it
-    against 1900-2200 without it on a 2-core VM. Measured on zenoh 1.10.2: a session with it
-    and one without still connect and exchange messages, so a stock Zenoh tool can join a run.
+    hop through the batching queue costs a thread wake-up. A session with it and one without
+    still connect and exchange messages (zenoh 1.10), so a stock Zenoh tool can join a run.
     Zenoh's low-latency transport does not fragment: one message must fit in one batch (64 kB).
 
     ``stamp_arrivals`` turns on Zenoh's timestamping (``timestamping/enabled``): this session's
     hybrid logical clock stamps every sample that reaches it without a timestamp, as it arrives
     from the network, before any handler runs. ``Inbox.drain_stamped`` turns the stamps into
     arrival times on the monotonic clock, so a loop that drains once in a while still knows when
-    each message came, without a Python thread woken per message (measured on zenoh 1.10.2: a
-    router's stamp on a client's put is 0.4-0.6 ms after the put, i.e. the transport). A
+    each message came, without a Python thread woken per message (the stamp is taken as the
+    sample leaves the transport, before any handler). A
     sample stamped before it got here (its sender or a router on the way stamped it) keeps that
     stamp, another node's clock: ``drain_stamped`` gives no arrival for it. Zenoh routers stamp
     by default; Eciton sessions do so only with ``stamp_arrivals`` (it is written as false for
@@ -144,11 +140,9 @@ class BusConfig:
     and a buffer stays out of the pool while any sample read into it is alive (in a handler, a
     ring channel, a Python object). Zenoh's default, 64 kB, is a pool of one: a second sample in
     flight on a link allocates and zeroes a fresh 64 kB buffer, which is then freed again. The
-    plant, holding a tick's forces in a ring until its loop reads them, did that for most
-    messages at 64 agents (10-19 thousand page faults in 3 s, memset and page clearing among
-    its top costs in perf). 1 MiB (16 buffers, allocated only as needed) took that to a few
-    hundred, and the plant's CPU time in 3 s of a 64-agent real-time run from 1094 / 1275 /
-    1223 ms to 1000 / 1105 / 941 ms (zenoh 1.10.2, 2-core VM). None keeps Zenoh's default.
+    plant holds a tick's forces in a ring until its loop reads them, so with many agents it
+    would do that for most messages (page faults and memset among its top costs); 1 MiB (16
+    buffers, allocated only as needed) avoids it. None keeps Zenoh's default.
     """
 
     mode: str = "peer"
@@ -590,12 +584,10 @@ def keep_python_thread_state() -> None:
     ``PyGILState_Ensure`` on that thread, never released, keeps its thread state: the C API
     allows nested calls, and pyo3's Release then finds the state still in use and only drops
     the GIL, at the end of every callback as before. A Bus is closed before the interpreter
-    exits, so no callback comes after finalization clears the kept state. `eciton bench
-    callbacks` (a subscriber taking 500 states/s on a 2-core VM, zenoh 1.10.2): 84.7-90.3 us
-    of CPU and 1.03 thread wake-ups per message on Zenoh's thread with the state kept, 129.5
-    us with this function made a no-op, 88.5-99.3 us and 2.01 wake-ups on zenoh-python's
-    hand-off thread. Call it with the GIL held, from the thread concerned (``Bus`` does, once
-    per thread).
+    exits, so no callback comes after finalization clears the kept state. Creating and deleting
+    a thread state per message is a measurable share of a small callback's cost; `eciton bench
+    callbacks` measures it. Call it with the GIL held, from the thread concerned (``Bus`` does,
+    once per thread).
     """
     ctypes.pythonapi.PyGILState_Ensure()
 
@@ -761,7 +753,7 @@ class Bus:
         rather than on the Python thread Zenoh hands each sample to (one thread wake-up less
         per message). That thread reads every link of the session, so ``on_message`` must be
         short and must not put on the bus: a put from Zenoh's worker makes Zenoh hand the
-        worker to another thread (measured: a lockstep agent answering from there woke three
+        worker to another thread (a lockstep agent answering from there would wake three
         threads per tick instead of two).
         """
         if msg_type not in MESSAGE_TYPES:

@@ -5,7 +5,7 @@ on. Setting it from a signal handler is unsafe: Python runs the handler in the m
 between two bytecodes, and if that thread is inside `Event.wait()` at the moment it holds the
 Event's (non-reentrant) lock, `Event.set()` in the handler waits forever for a lock its own
 thread holds. A loop that waits on the Event every tick (the plant's, the floor probe's) meets
-that window sooner or later; a bench's floor probe once never stopped on SIGTERM.
+that window sooner or later, and then never stops.
 
 `StopSignals` keeps the handler to one call that is documented as safe there,
 `queue.SimpleQueue.put`, and calls `on_stop(name)` from its own watcher thread, where taking
