@@ -21,6 +21,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Generic, TypeVar
 
@@ -40,6 +41,7 @@ from bus.messages import (
     decode,
     encode,
 )
+from bus.security import Credentials
 
 logger = logging.getLogger(__name__)
 
@@ -143,6 +145,15 @@ class BusConfig:
     plant holds a tick's forces in a ring until its loop reads them, so with many agents it
     would do that for most messages (page faults and memset among its top costs); 1 MiB (16
     buffers, allocated only as needed) avoids it. None keeps Zenoh's default.
+
+    Security (bus/security.py builds the data; Zenoh enforces it):
+    ``credentials_file`` is this session's own ``user:password`` (a 0600 file, so no secret
+    ever sits in argv or in ``to_dict``), presented to every session it connects to;
+    ``users_file`` is the dictionary of ``user:password`` lines a listening session accepts
+    (with it, a session without valid credentials cannot connect); ``access_control`` is
+    Zenoh's rule set applied on this session's links (``bus.security.access_control``);
+    ``tls_root_ca`` is the CA a ``tls/...`` connect endpoint's certificate must chain to, and
+    ``tls_certificate`` / ``tls_private_key`` are what a ``tls/...`` listener presents.
     """
 
     mode: str = "peer"
@@ -155,6 +166,12 @@ class BusConfig:
     low_latency: bool = True  # Zenoh's low-latency unicast transport (no batching, no QoS)
     stamp_arrivals: bool = False  # Zenoh timestamps every sample that arrives without one
     rx_buffer_bytes: int | None = RX_BUFFER_BYTES  # per link: up to 16 receive buffers reused
+    credentials_file: str | None = None  # this session's own user:password (0600 file)
+    users_file: str | None = None  # the user:password dictionary a listener accepts
+    access_control: Mapping[str, Any] | None = field(default=None, repr=False)  # Zenoh's ACL
+    tls_root_ca: str | None = None  # CA that a tls/ connect endpoint's certificate must match
+    tls_certificate: str | None = None  # certificate a tls/ listener presents
+    tls_private_key: str | None = None  # its private key
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -180,6 +197,39 @@ class BusConfig:
             isinstance(threads, bool) or not isinstance(threads, int) or threads <= 0
         ):
             raise ValueError(f"runtime_threads must be a positive int or None, got {threads!r}")
+        self._check_security()
+
+    def _check_security(self) -> None:
+        """Refuse a security setting that cannot work, naming the field and what it needs."""
+        for name in (
+            "credentials_file",
+            "users_file",
+            "tls_root_ca",
+            "tls_certificate",
+            "tls_private_key",
+        ):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"{name}: no such file: {path}")
+        if self.credentials_file is not None:
+            Credentials.read(self.credentials_file)  # raises with the file's name and why
+        if self.access_control is not None:
+            object.__setattr__(self, "access_control", json.loads(json.dumps(self.access_control)))
+        tls_listen = any(ep.startswith("tls/") for ep in self.listen)
+        if tls_listen and (self.tls_certificate is None or self.tls_private_key is None):
+            raise ValueError(
+                "a tls/ listen endpoint needs tls_certificate and tls_private_key "
+                "(the listener's certificate and key)"
+            )
+        if any(ep.startswith("tls/") for ep in self.connect) and self.tls_root_ca is None:
+            raise ValueError(
+                "a tls/ connect endpoint needs tls_root_ca (the CA its certificate must match)"
+            )
+
+    @property
+    def secured(self) -> bool:
+        """True if a session connecting to this one must authenticate (a users file is set)."""
+        return self.users_file is not None
 
     def apply_runtime(self) -> None:
         """Set ``ZENOH_RUNTIME`` for ``runtime_threads`` unless it is None or already set.
@@ -225,7 +275,28 @@ class BusConfig:
                     {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}
                 ),
             )
+        self._security_to_zenoh(conf)
         return conf
+
+    def _security_to_zenoh(self, conf: zenoh.Config) -> None:
+        usrpwd = "transport/auth/usrpwd"
+        if self.credentials_file is not None:
+            own = Credentials.read(self.credentials_file)
+            conf.insert_json5(f"{usrpwd}/user", json.dumps(own.user))
+            conf.insert_json5(f"{usrpwd}/password", json.dumps(own.password))
+        if self.users_file is not None:
+            conf.insert_json5(f"{usrpwd}/dictionary_file", json.dumps(str(self.users_file)))
+        if self.access_control is not None:
+            conf.insert_json5("access_control", json.dumps(self.access_control))
+        tls = "transport/link/tls"
+        for name, key in (
+            ("tls_root_ca", "root_ca_certificate"),
+            ("tls_certificate", "listen_certificate"),
+            ("tls_private_key", "listen_private_key"),
+        ):
+            value = getattr(self, name)
+            if value is not None:
+                conf.insert_json5(f"{tls}/{key}", json.dumps(str(value)))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (lists, not tuples), e.g. to hand to a spawned child."""
@@ -240,6 +311,12 @@ class BusConfig:
             "low_latency": self.low_latency,
             "stamp_arrivals": self.stamp_arrivals,
             "rx_buffer_bytes": self.rx_buffer_bytes,
+            "credentials_file": self.credentials_file,
+            "users_file": self.users_file,
+            "access_control": self.access_control,
+            "tls_root_ca": self.tls_root_ca,
+            "tls_certificate": self.tls_certificate,
+            "tls_private_key": self.tls_private_key,
         }
 
     @classmethod
@@ -256,6 +333,12 @@ class BusConfig:
             "low_latency",
             "stamp_arrivals",
             "rx_buffer_bytes",
+            "credentials_file",
+            "users_file",
+            "access_control",
+            "tls_root_ca",
+            "tls_certificate",
+            "tls_private_key",
         }
         unknown = set(d) - known
         if unknown:
@@ -612,7 +695,13 @@ class Bus:
         try:
             self._session = zenoh.open(config.to_zenoh())
         except zenoh.ZError as exc:
-            raise BusError(f"cannot open a Zenoh session with {config}: {exc}") from exc
+            hint = ""
+            if config.credentials_file is not None or config.tls_root_ca is not None:
+                hint = (
+                    " (a secured listener refuses a session whose credentials or CA are not "
+                    f"the run's: check {config.credentials_file or config.tls_root_ca})"
+                )
+            raise BusError(f"cannot open a Zenoh session with {config}: {exc}{hint}") from exc
         self.zid = str(self._session.zid())  # this session's Zenoh id (its timestamps carry it)
 
     # -- context manager ---------------------------------------------------------------------
