@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from plant.model import (
+    SETTLE_THRESHOLD,
     ObjectParams,
     initial_state,
     object_error,
@@ -33,7 +34,6 @@ from plant.model import (
     resultant_floats,
     rk4_step,
 )
-from plant.reference import SETTLE_THRESHOLD
 
 
 @dataclass(frozen=True)

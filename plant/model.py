@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 STATE_SIZE = 6
+SETTLE_THRESHOLD = 0.01  # ||e|| band of the paper's settling time (Section 4)
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,11 @@ def resultant(forces: np.ndarray, r: np.ndarray) -> np.ndarray:
 def resultant_floats(
     forces: list[tuple[float, float]], r: list[tuple[float, float]]
 ) -> tuple[float, float, float]:
-    """resultant() for one formation in plain floats, summed in the order given (the plant's
-    path: a handful of agents every tick, where numpy's per-call overhead dominates)."""
+    """resultant() for one formation in plain floats, summed in the order given.
+
+    A twin of resultant() for speed: the plant sums a handful of forces every tick, where
+    numpy's per-call overhead dominates. tests/test_model.py checks the two agree.
+    """
     Fx = Fy = Mz = 0.0
     for (fx, fy), (rx, ry) in zip(forces, r, strict=True):
         Fx += fx
@@ -122,7 +126,11 @@ def dynamics(y: np.ndarray, F: np.ndarray, params: ObjectParams) -> np.ndarray:
 
 
 def _dynamics_floats(y: tuple, Fx: float, Fy: float, Mz: float, m: float, I: float) -> tuple:
-    """dynamics() for one state in plain floats: same equations, ~10x less overhead."""
+    """dynamics() for one state in plain floats: the same equations.
+
+    A twin of dynamics() for speed: the plant's per-tick path evaluates it four times a physics
+    step, where numpy's per-call overhead dominates. tests/test_model.py checks the two agree.
+    """
     _, _, theta, vx, vy, omega = y
     c, s = math.cos(theta), math.sin(theta)
     return (
@@ -153,7 +161,11 @@ def rk4_step(y: np.ndarray, F: np.ndarray, dt: float, params: ObjectParams) -> n
 
 
 def _rk4_step_floats(y: np.ndarray, F: np.ndarray, dt: float, params: ObjectParams) -> np.ndarray:
-    """rk4_step() for one state in plain floats (the same classical RK4 tableau)."""
+    """rk4_step() for one state in plain floats (the same classical RK4 tableau).
+
+    A twin of the numpy path of rk4_step() for speed: the plant steps one object every physics
+    step. tests/test_model.py checks the two agree.
+    """
     y0 = [float(v) for v in y]
     Fx, Fy, Mz = (float(v) for v in F)
     m, I = params.m, params.I

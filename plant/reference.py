@@ -35,6 +35,7 @@ from agent_fw.control_law import (
     saturate,
 )
 from plant.model import (
+    SETTLE_THRESHOLD,
     ObjectParams,
     dynamics,
     initial_state,
@@ -44,7 +45,6 @@ from plant.model import (
     rk4_step,
 )
 
-SETTLE_THRESHOLD = 0.01  # ||e|| band of the paper's settling time (Section 4)
 # |(e, e_dot)| past which sampled control stops integrating: the run has diverged, and with the
 # object spinning ever faster an adaptive step would only crawl on (the plant process ends a
 # run at ||e|| > 1e6; its fixed step does not crawl).

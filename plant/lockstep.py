@@ -1,0 +1,213 @@
+"""The lockstep barrier: the plant's tick advances when every live agent has answered it.
+
+The barrier publishes tick k and waits until every live agent has answered with a force tagged
+k, or until the per-tick wall-clock deadline; only answers tagged k, received while tick k is
+open, act on tick k. An agent that dies or stalls is released by its liveliness withdrawal
+(on_leave) or by the deadline (a `barrier_timeout` event), so the run never hangs. A timed-out
+agent is not waited for again until one of its answers makes it in time (`barrier_rejoin`); its
+late answers are counted and dropped (`late_answer`). The answer that empties the set of
+awaited agents runs the tick on the thread that delivered it, once: no thread hand-off per
+tick. Forces are applied in agent-id order (plant.core), so a lockstep run is reproducible bit
+for bit.
+
+Every method but on_force and run expects the plant's lock (cond) held; on_force and run take
+it themselves.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from bus.messages import AgentForce
+from plant.core import ForceSlot, PlantCore
+from plant.metrics import RunMetrics
+from plant.outlets import EventLog, StatePublisher
+from plant.presence import Presence
+from plant.tick_record import TickRecorder, snapshot
+
+BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a barrier waiting longer flushes the record
+
+
+class LockstepBarrier:
+    """Drives PlantCore one tick per round of answers."""
+
+    def __init__(
+        self,
+        core: PlantCore,
+        cond: threading.Condition,
+        stop: threading.Event,
+        presence: Presence,
+        metrics: RunMetrics,
+        record: TickRecorder,
+        events: EventLog,
+        state: StatePublisher,
+        timeout: float,
+    ) -> None:
+        self.core = core
+        self.cond = cond
+        self.stop = stop
+        self.presence = presence
+        self.metrics = metrics
+        self.record = record
+        self.events = events
+        self.state = state
+        self.timeout = timeout  # [s] wall per tick
+        # Guarded by cond:
+        self.open_tick = -1  # the tick whose answers count, -1 while none is open
+        self.answers: dict[str, tuple[AgentForce, float]] = {}  # answers tagged open_tick
+        self.waiting: set[str] = set()  # agents the open tick still waits for
+        self.late_from: set[str] = set()  # who sent late answers, since the last tick closed
+        self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
+        self.result: str | None = None  # why the run ended (set by whoever ended it)
+        self.done = False  # the loop is over: no callback may advance the plant
+        self.released: set[str] = set()  # timed out: not waited for until answering in time
+        self.late_reported: set[str] = set()
+
+    # --- Zenoh callbacks ----------------------------------------------------------------
+    def on_force(self, msg: AgentForce, now: float) -> None:
+        """An answer; the one that completes the open tick runs it."""
+        agent_id = msg.agent_id
+        with self.cond:
+            self.metrics.answer_received(msg, now)
+            if msg.seq == self.open_tick:
+                if agent_id in self.answers:  # the first answer to a tick is the one that acts
+                    self.metrics.duplicate_answers += 1
+                    return
+                self.answers[agent_id] = (msg, now)
+                waiting = self.waiting
+                if agent_id in waiting:
+                    waiting.discard(agent_id)
+                    if not waiting:
+                        self.advance()
+            elif agent_id in self.presence.left:
+                # Sent before its agent's token was withdrawn, but zenoh-python hands each
+                # subscription's samples to a thread of its own, so the answer and the leave
+                # are handled here in either order. Its tick closed without it (dropped,
+                # bus/PROTOCOL.md section 7): not the agent's lateness.
+                self.metrics.answers_after_leave += 1
+            else:  # tagged with a tick that is closed: never applied to another one
+                self.metrics.late_answers += 1
+                self.late_from.add(agent_id)
+
+    def on_leave(self, agent_id: str) -> None:
+        """An agent's token went: its answer is void and the open tick no longer waits for it."""
+        self.answers.pop(agent_id, None)
+        if agent_id in self.waiting:
+            self.waiting.discard(agent_id)
+            if not self.waiting and self.open_tick >= 0:
+                self.advance()  # it was the last one awaited
+
+    # --- the loop -----------------------------------------------------------------------
+    def run(self) -> str | None:
+        """Open tick 0, then let the answers drive the ticks; this thread only keeps time.
+
+        It wakes at the open tick's deadline to close it without the missing answers, and on a
+        long wait writes what is pending and flushes the record. Returns why the run ended, or
+        None when it was stopped.
+        """
+        with self.cond:
+            self.core.observe()
+            self.open()
+            self.run_free()
+            flushed_tick = -1
+            while self.result is None and not self.stop.is_set():
+                tick, remaining = self.open_tick, self.tick_deadline - time.monotonic()
+                if remaining <= 0:
+                    self.close_tick()  # the deadline passed: close the tick as it is
+                    continue
+                if self.cond.wait(min(remaining, BARRIER_FLUSH_AFTER, self.timeout)):
+                    continue
+                if self.open_tick == tick and tick != flushed_tick and self.result is None:
+                    # The same tick open for a while: put everything on disk before waiting on.
+                    flushed_tick = tick
+                    self.record.flush()
+            self.done = True  # from now on no callback advances the plant
+            self.record.write_pending()
+        return self.result
+
+    def open(self) -> None:
+        """Open the current tick: whom to wait for, its deadline; publish its state."""
+        if self.presence.changes:
+            self._apply_presence()
+        self.open_tick = self.core.seq
+        self.answers = {}
+        self.waiting = self.presence.live - self.released
+        self.tick_deadline = time.monotonic() + self.timeout
+        self.state.publish()
+
+    def run_free(self) -> None:
+        """With nobody to wait for, the ticks follow one another at once."""
+        while not self.waiting and self.result is None and not self.stop.is_set():
+            self.close_tick()
+
+    def advance(self) -> None:
+        """The open tick's last awaited answer is in (or its agent left): run the tick."""
+        if self.done or self.result is not None or self.stop.is_set():
+            return
+        self.close_tick()
+        self.run_free()
+
+    def close_tick(self) -> None:
+        """Close the open tick k, apply its answers, integrate to k+1 and open it (or end).
+
+        Called on whichever thread closed the tick. Agents still awaited are released.
+        """
+        core = self.core
+        k = self.open_tick
+        answers, missing = self.answers, sorted(self.waiting)
+        late, self.late_from = self.late_from, set()
+        live = set(self.presence.live)
+        self.open_tick = -1
+        self.answers = {}
+        self.waiting = set()
+        if self.presence.changes:
+            self._apply_presence()
+        self._release(k, missing)
+        self._report_late(late)
+        # Only answers tagged k act on tick k (answers holds nothing else), in agent-id order.
+        core.set_forces(
+            {
+                agent_id: ForceSlot(msg.f, msg.r, k, received)
+                for agent_id, (msg, received) in sorted(answers.items())
+            }
+        )
+        for agent_id in sorted(self.released.intersection(answers)):
+            self.released.discard(agent_id)
+            self.events.emit("barrier_rejoin", agent_id, f"answered tick {k} in time")
+        tick = snapshot(core, live, time.monotonic())
+        self.metrics.on_tick(tick)
+        self.record.on_tick(tick)
+        core.advance_tick(core.resultant(only_seq=k))
+        core.observe()
+        reason = core.finished()
+        if reason:
+            self.result = reason
+            self.cond.notify_all()
+            return
+        self.open()
+        # The record of the ticks so far is written while the agents compute k+1.
+        self.record.write_due()
+
+    def _apply_presence(self) -> None:
+        for agent_id in self.presence.apply():
+            self.released.discard(agent_id)
+
+    def _release(self, k: int, missing: list[str]) -> None:
+        """Stop waiting for agents that missed tick k's deadline, until they answer in time."""
+        for agent_id in missing:
+            self.metrics.barrier_timeouts += 1
+            self.released.add(agent_id)
+            self.late_reported.discard(agent_id)
+            self.events.emit(
+                "barrier_timeout",
+                agent_id,
+                f"no answer to tick {k} within {self.timeout:g} s; not waited for until it "
+                "answers in time again",
+                tick=k,
+            )
+
+    def _report_late(self, late: set[str]) -> None:
+        for agent_id in sorted(late - self.late_reported):
+            self.late_reported.add(agent_id)
+            self.events.emit("late_answer", agent_id, "answer to a closed tick, dropped")

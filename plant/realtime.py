@@ -1,0 +1,141 @@
+"""The real-time stepper: the plant's physics on the wall clock, waking once per tick.
+
+Sim time t corresponds to wall time t0 + t. At each tick boundary the stepper integrates the
+tick just past in physics steps, and a force that arrived during it acts from the first step
+that starts after its arrival: the same as waking every physics step, at a tenth of the
+wake-ups. The forces wait in a Zenoh ring channel until then, each stamped by Zenoh as it
+arrived (bus.session.BusConfig.stamp_arrivals), so no Python thread wakes per force: at 64
+agents that would be 6400 thread wake-ups a second. Each agent's latest force is held and
+applied at its true contact point until it is replaced, the agent leaves, or it is older than
+the staleness timeout, judged at each tick's nominal wall time, so a late wake-up of the plant
+itself does not make every agent look stale. A plant that falls more than MAX_CATCH_UP behind
+wall time re-anchors its clock (a `stall` event) instead of racing to catch up.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Protocol
+
+import numpy as np
+
+from bus.messages import AgentForce
+from plant.core import PlantCore
+from plant.metrics import RunMetrics
+from plant.outlets import EventLog, StatePublisher
+from plant.presence import Presence
+from plant.tick_record import TickRecorder, snapshot
+
+logger = logging.getLogger(__name__)
+
+MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its clock
+DIVERGED = 1e6  # ||e|| beyond which a run is ended as diverged
+
+
+class ForceInbox(Protocol):
+    """The forces since the last drain, with their arrival times (bus.session.Inbox)."""
+
+    foreign_stamps: int
+
+    def drain_stamped(self) -> list[tuple[str, AgentForce, float | None]]: ...
+
+
+class RealtimeStepper:
+    """Drives PlantCore on the monotonic clock."""
+
+    def __init__(
+        self,
+        core: PlantCore,
+        stop: threading.Event,
+        presence: Presence,
+        inbox: ForceInbox,
+        metrics: RunMetrics,
+        record: TickRecorder,
+        events: EventLog,
+        state: StatePublisher,
+    ) -> None:
+        self.core = core
+        self.stop = stop
+        self.presence = presence
+        self.inbox = inbox
+        self.metrics = metrics
+        self.record = record
+        self.events = events
+        self.state = state
+        self.warned_foreign_stamps = False
+
+    def run(self) -> str | None:
+        """Step until the run ends; returns why ("settled", "duration", "diverged"), or None
+        when it was stopped."""
+        core, cfg = self.core, self.core.config
+        dt, substeps, period = cfg.physics_dt, cfg.substeps, cfg.tick_period
+        self.state.publish()
+        t0 = time.monotonic()
+        pending: list[tuple[float, AgentForce]] = []
+        while not self.stop.is_set():
+            tick_start = t0 + core.seq * period  # wall time of the current tick's start
+            wait = tick_start + period - time.monotonic()
+            if wait > 0:
+                if self.stop.wait(wait):
+                    break
+                continue
+            if -wait > MAX_CATCH_UP:
+                self.metrics.stalls += 1
+                self.events.emit("stall", detail=f"plant {-wait:.2f} s behind wall time")
+                t0 = time.monotonic() - (core.seq + 1) * period
+                tick_start = t0 + core.seq * period
+            self.presence.apply()
+            arrivals = self.take_arrivals()
+            live = self.presence.live_now()
+            # Also drop what is still pending from an agent that has just left: a force that
+            # arrived in the last physics step of the previous tick waits here, and applied
+            # after the leave it would bring the departed agent back until it went stale.
+            pending = [a for a in [*pending, *arrivals] if a[1].agent_id in live]
+            pending.sort(key=lambda arrival: arrival[0])
+            for j in range(substeps):
+                step_start = tick_start + j * dt
+                while pending and pending[0][0] <= step_start:
+                    self._apply(*pending.pop(0))
+                core.physics_step(core.resultant())
+            core.seq += 1
+            core.t = core.seq * period
+            if not np.all(np.isfinite(core.y)) or core.error_norm() > DIVERGED:
+                return "diverged"
+            core.observe()
+            judged_at = tick_start + period
+            for agent_id in core.expire(judged_at):
+                self.presence.went_stale(agent_id, cfg.stale_timeout)
+            tick = snapshot(core, self.presence.live_now(), time.monotonic(), judged_at)
+            self.metrics.on_tick(tick)
+            self.record.on_tick(tick)
+            self.record.write_due()
+            self.state.publish()
+            reason = core.finished()
+            if reason:
+                return reason
+        return None
+
+    def take_arrivals(self) -> list[tuple[float, AgentForce]]:
+        """Every force that arrived since the last call, with its arrival time."""
+        drained = self.inbox.drain_stamped()
+        now = time.monotonic()
+        if self.inbox.foreign_stamps and not self.warned_foreign_stamps:
+            self.warned_foreign_stamps = True
+            logger.warning(
+                "forces stamped by another Zenoh node (a router between the agents and the plant "
+                "that timestamps, Zenoh's default for routers): their arrival is taken when the "
+                "plant reads them, up to one tick late; turn timestamping off on that router"
+            )
+        arrivals = []
+        for _key, msg, arrived in drained:
+            # our session's stamp on arrival (None: stamped elsewhere, see the warning)
+            received = now if arrived is None else min(arrived, now)
+            self.metrics.answer_received(msg, received)
+            arrivals.append((received, msg))
+        return arrivals
+
+    def _apply(self, received: float, msg: AgentForce) -> None:
+        if self.core.receive_force(msg.agent_id, msg.f, msg.r, msg.seq, received):
+            self.presence.force_arrived(msg.agent_id)
