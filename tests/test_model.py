@@ -12,6 +12,8 @@ from hypothesis.extra.numpy import arrays
 from plant.model import (
     STATE_SIZE,
     ObjectParams,
+    _dynamics_floats,
+    _rk4_step_floats,
     dynamics,
     initial_state,
     object_error,
@@ -255,3 +257,37 @@ def test_resultant_floats_equals_the_numpy_resultant():
     assert resultant_floats([], []) == (0.0, 0.0, 0.0)
     with pytest.raises(ValueError):
         resultant_floats([(1.0, 0.0)], [])
+
+
+# --- the plain-float twins (the plant's per-tick path) against the numpy functions -------------
+
+finite = st.floats(-5, 5, allow_nan=False)
+pair = st.tuples(finite, finite)
+
+
+@FAST
+@given(st.lists(st.tuples(pair, pair), max_size=12))
+def test_resultant_floats_agrees_with_resultant_on_any_formation(contacts):
+    f = [c[0] for c in contacts]
+    r = [c[1] for c in contacts]
+    twin = resultant_floats(f, r)
+    numpy = resultant(
+        np.array(f, dtype=float).reshape(-1, 2), np.array(r, dtype=float).reshape(-1, 2)
+    )
+    np.testing.assert_allclose(twin, numpy, rtol=1e-12, atol=1e-12)
+
+
+@FAST
+@given(state, force, st.floats(0.1, 10), st.floats(0.1, 10))
+def test_dynamics_floats_agrees_with_dynamics(y, F, m, inertia):
+    params = ObjectParams(m=m, I=inertia)
+    twin = _dynamics_floats(tuple(y.tolist()), *F.tolist(), m, inertia)
+    np.testing.assert_allclose(twin, dynamics(y, F, params), rtol=1e-13, atol=1e-13)
+
+
+@FAST
+@given(state, force, st.floats(1e-4, 0.05), st.floats(0.1, 10), st.floats(0.1, 10))
+def test_rk4_step_floats_agrees_with_the_numpy_rk4_step(y, F, dt, m, inertia):
+    params = ObjectParams(m=m, I=inertia)
+    numpy = rk4_step(y[None, :], F[None, :], dt, params)[0]  # a batch of one: the numpy path
+    np.testing.assert_allclose(_rk4_step_floats(y, F, dt, params), numpy, rtol=1e-13, atol=1e-13)
