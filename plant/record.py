@@ -1,5 +1,8 @@
 """The run recorder: one MCAP file per run, written by the plant, read back by the CLI and tests.
 
+The writer and the reader share one module (over 400 lines) because they share the channels,
+their schemas and the log-time rules below; apart, the two could drift.
+
 MCAP is the robotics recording convention: Foxglove and PlotJuggler open the file as it is, and
 the format survives a crash (a linear scan reads every finished chunk even with no footer). Every
 channel uses JSON message encoding with a jsonschema, so those tools show named fields.
@@ -13,8 +16,8 @@ Channels (one schema each, see ``_channel_schemas``):
   each agent whose force acted on that tick: f (object frame, N), r (true contact point, m),
   state_seq (the state it was computed from), age (s), held (s: since the force arrived, as the
   staleness timeout judges it; 0 in lockstep). One message per tick, not one per agent: the
-  MCAP writer's work per message is pure Python (9.5 us a force message on this 2-core VM), and
-  64 agents' forces cost 131 us as one message against 608 us as 64. Foxglove and PlotJuggler
+  MCAP writer's work per message is pure Python, so 64 agents' forces cost several times less
+  as one message than as 64. Foxglove and PlotJuggler
   show them as ``/forces`` ``forces.<id>.f[0]``.
 - ``/events``    t, kind (join / leave / stale / end / ...), agent_id, detail, data.
 - ``/telemetry`` agent_id plus an arbitrary flat dict of numbers and strings.
