@@ -4,14 +4,14 @@ The plant's side of a tick of N agents: decode N answers, close the barrier, int
 (the plant's half: JSON and frames down a pipe to a record writer process, plant/record_writer.py,
 which writes the MCAP file in a temporary directory, as it does beside the plant), encode and
 "publish" the next state. One agent's side: decode the state, step the firmware, encode its
-force. Both run the code the processes run (PlantProcess's and AgentProcess's message handlers),
+force. Both run the code the processes run (PlantProcess's and AgentNode's message handlers),
 with publishers that encode each message and drop it instead of handing it to Zenoh. No bus,
 thread or socket is on the timed path (the writer works beside it), so these are the hot-cache
 costs; `eciton bench lockstep` measures the same work in place, where the transport, process
 switches and cold caches come on top.
 
 A firmware in a run sleeps between its ticks, so it is also timed that way: one agent's
-real-time tick (AgentProcess.tick: take the state, step, encode the force) after a sleep of one
+real-time tick (AgentNode.tick: take the state, step, encode the force) after a sleep of one
 control period, as its fixed-rate loop does. On this VM that tick took 3-6x its hot time
 (about 200 against 33-60 us): while a process sleeps its caches go cold, and an idle vCPU is
 descheduled by the host. That cold tick, not the hot one, is what an agent process pays.
@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 
 from agent_fw.firmware import AgentConfig
-from agent_fw.main import AgentProcess
+from agent_fw.node import AgentNode
+from bus.keys import RunKeys
 from bus.messages import AgentForce, Message, PlantState, decode, encode
 from bus.session import BusConfig
 from deploy import scenario_args
@@ -90,10 +91,9 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
     return 1e6 * statistics.median(passes)
 
 
-def _booted_agent(clock: str) -> AgentProcess:
-    """One agent, calibrated, publishing to _DroppingPublishers: no bus."""
-    agent = AgentProcess(AgentConfig(agent_id="a0", r_i=(0.2, 0.0)), "bench-tick", BusConfig(),
-                         clock)  # fmt: skip
+def _booted_agent(clock: str) -> AgentNode:
+    """One agent's node, calibrated, publishing to _DroppingPublishers: no bus."""
+    agent = AgentNode(AgentConfig(agent_id="a0", r_i=(0.2, 0.0)), RunKeys("bench-tick"), clock)
     agent.boot()
     agent.force_pub = agent.telemetry_pub = _DroppingPublisher()
     return agent
@@ -111,7 +111,7 @@ def agent_tick_us(ticks: int) -> float:
         seq += ticks
         started = time.perf_counter()
         for payload in payloads:
-            agent._on_state_lockstep("", decode(payload, PlantState))
+            agent.answer(decode(payload, PlantState))
         passes.append((time.perf_counter() - started) / ticks)
         if agent.published != seq:  # one force per state
             raise RuntimeError(f"the agent answered {agent.published} of {seq} states")

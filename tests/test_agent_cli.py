@@ -7,8 +7,8 @@ from dataclasses import replace
 
 import pytest
 
-from agent_fw.group import AgentGroup
 from agent_fw.main import add_arguments, configs_from_args
+from agent_fw.process import AgentProcess
 from bus.session import BusConfig
 
 
@@ -66,10 +66,14 @@ def test_a_group_needs_unique_ids_and_in_real_time_one_rate() -> None:
     (a0,) = configs_from_args(parse("--id", "a0", "--r=0.2,0"))
     a1 = replace(a0, agent_id="a1", rate=50.0)
     with pytest.raises(ValueError, match="unique"):
-        AgentGroup([a0, a0], "r1", BusConfig(), "realtime")
+        AgentProcess([a0, a0], "r1", BusConfig(), "realtime")
     with pytest.raises(ValueError, match="one rate"):
-        AgentGroup([a0, a1], "r1", BusConfig(), "realtime")
+        AgentProcess([a0, a1], "r1", BusConfig(), "realtime")
     with pytest.raises(ValueError, match="at least one"):
-        AgentGroup([], "r1", BusConfig(), "lockstep")
+        AgentProcess([], "r1", BusConfig(), "lockstep")
+    with pytest.raises(ValueError, match="clock"):
+        AgentProcess(a0, "r1", BusConfig(), "sometimes")
     # In lockstep each firmware keeps its own rate in sim time: allowed.
-    assert len(AgentGroup([a0, a1], "r1", BusConfig(), "lockstep").members) == 2
+    assert len(AgentProcess([a0, a1], "r1", BusConfig(), "lockstep").nodes) == 2
+    # One agent is one node of the same executor.
+    assert [n.config for n in AgentProcess(a0, "r1", BusConfig(), "realtime").nodes] == [a0]

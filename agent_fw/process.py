@@ -1,0 +1,113 @@
+"""The agent process: one Bus, one executor, its nodes, and how the process starts and stops.
+
+`eciton agent ...` (or `python -m agent_fw ...`) runs this (agent_fw/main.py reads the command
+line). Boot calibrates every node (refusing to start on a degenerate attachment point), then
+the process opens its session, declares each node's ports, subscribes once to the plant's state
+(the executor) and events (here), declares the tokens and spins the executor until stopped.
+It subscribes to the plant's state, events and (centralized) its own commands only, never to
+another agent. SIGTERM / SIGINT, the plant's end-of-run event or the parent's exit shut it down:
+a last zero force (real time), the liveliness tokens withdrawn, the session closed within a
+bounded time, and each agent's counters printed as one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import threading
+import time
+from collections.abc import Sequence
+
+from agent_fw.control_law import DegenerateFormationError
+from agent_fw.executor import TELEMETRY_PERIOD, Executor, LockstepExecutor, RealtimeExecutor
+from agent_fw.firmware import AgentConfig
+from agent_fw.group import check_members
+from agent_fw.node import CLOCKS, AgentNode
+from bus.keys import RunKeys
+from bus.messages import PlantEvent
+from bus.session import Bus, BusConfig
+
+logger = logging.getLogger(__name__)
+
+EXIT_DEGENERATE = 3
+
+
+class AgentProcess:
+    """One process: ``configs`` as nodes of one executor on one Bus (one agent, or a group)."""
+
+    def __init__(
+        self,
+        configs: AgentConfig | Sequence[AgentConfig],
+        run: str,
+        bus_config: BusConfig,
+        clock: str,
+    ) -> None:
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        configs = [configs] if isinstance(configs, AgentConfig) else list(configs)
+        check_members(configs)
+        self.keys = RunKeys(run)
+        self.bus_config = bus_config
+        self.clock = clock
+        self.stop = threading.Event()
+        self.stop_reason = ""
+        self.exit_with_parent = False
+        self._parent = os.getppid()
+        self._next_housekeeping = 0.0
+        self.nodes = [AgentNode(c, self.keys, clock) for c in configs]
+        executor = RealtimeExecutor if clock == "realtime" else LockstepExecutor
+        self.executor: Executor = executor(self.nodes, self.keys, self.stop)
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop.is_set():
+            self.stop_reason = reason
+            self.stop.set()
+
+    def _on_event(self, _key: str, msg: PlantEvent) -> None:
+        if msg.kind == "end":
+            self.request_stop(f"plant ended the run ({msg.detail or 'end'})")
+
+    def housekeeping(self) -> None:
+        """Once a TELEMETRY_PERIOD of wall time: every node's telemetry; is the parent alive?"""
+        wall = time.monotonic()
+        if wall < self._next_housekeeping:
+            return
+        self._next_housekeeping = wall + TELEMETRY_PERIOD
+        for node in self.nodes:
+            node.publish_telemetry()
+        if self.exit_with_parent and os.getppid() != self._parent:
+            self.request_stop("parent process exited")
+
+    def run(self) -> int:
+        """Boot every node, run until stopped, shut every node down. The exit code."""
+        r_hats = []
+        for node in self.nodes:
+            try:
+                r_hats.append(node.boot())
+            except DegenerateFormationError as exc:
+                group = f" (and with it its group of {len(self.nodes)})" if self.nodes[1:] else ""
+                print(
+                    f"agent {node.config.agent_id}: refusing to start{group}: {exc}",
+                    file=sys.stderr,
+                )
+                return EXIT_DEGENERATE
+        with Bus(self.bus_config) as bus:
+            for node, r_hat in zip(self.nodes, r_hats, strict=True):
+                node.declare(bus, r_hat)
+            # Subscribed before any token is declared: the plant's first tick reaches everyone.
+            self.executor.attach(bus)
+            bus.subscribe(self.keys.events, PlantEvent, self._on_event)
+            for node in self.nodes:
+                node.go_live(bus)
+            try:
+                self.executor.spin(self.housekeeping)
+            finally:
+                self.request_stop(self.stop_reason or "stopped")
+                for node in self.nodes:
+                    node.finish()
+            closed = bus.close(timeout=2.0)
+        for node in self.nodes:
+            print(json.dumps(node.status(self.stop_reason, closed)), flush=True)
+        return 0
