@@ -38,11 +38,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
-from agent_fw.control_law import Gains, T_eigenvalues, delta, resultant_map, stability
+from agent_fw.control_law import Gains, T_eigenvalues, delta, resultant_map
 from deploy import scenario_args
 from plant.batched import BatchResult, simulate_batch
 from plant.model import ObjectParams, rim_points
 from plant.reference import SETTLE_THRESHOLD, Scenario
+from plant.stability import stability
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -15,15 +15,13 @@ from agent_fw.control_law import (
     DegenerateFormationError,
     Gains,
     centralized_pinv,
-    delay_margin,
     resultant_map,
-    sampled_stability,
-    stability,
 )
 from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
 from deploy import scenario_args
 from deploy.host_cpu import STEAL_NOTE_PCT
 from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
+from plant.stability import delay_margin, sampled_stability, stability
 
 # Real time, one process per agent: beyond this many per CPU the machine is mostly waking
 # processes (`eciton bench runtime` on 2 CPUs: 65-67% busy at 32 agents; at 64, 94-95% busy and

@@ -12,15 +12,13 @@ from agent_fw.control_law import (
     DegenerateFormationError,
     centralized_pinv,
     decentralized_gains,
-    delay_margin,
     full_jacobian,
     mirrored_T,
     resultant_map,
-    sampled_stability,
-    stability,
 )
 from deploy import scenario_args
 from plant.reference import CONTROLLERS, INTEGRATORS, Scenario, simulate
+from plant.stability import delay_margin, sampled_stability, stability
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from agent_fw.control_law import Gains, mirrored_T, resultant_map, stability
+from agent_fw.control_law import Gains, mirrored_T, resultant_map
 from deploy.cli import main
 from plant.model import ObjectParams, rim_points
+from plant.stability import stability
 
 FIG3_POINTS = rim_points([0.0, 90.0, 100.0, 220.0], 0.2)
 
