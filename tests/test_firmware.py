@@ -1,11 +1,16 @@
-"""Agent firmware without any process, bus or wall clock: step(now, inputs) driven directly."""
+"""Agent firmware without any process, bus or wall clock: step(now, inputs) driven directly.
+
+Expected forces are computed here from the paper, not by agent_fw.control_law: the local
+Jacobian J_i of eq. (9) with the mirrored virtual agent a_i = -r_hat_i, its pseudoinverse from
+numpy.linalg.pinv (rows 1-2 are agent i's, eqs. 10 and 14), phi = K_p e + K_d e_dot (eq. 7).
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agent_fw.control_law import DegenerateFormationError, Gains, local_gain, phi
+from agent_fw.control_law import DegenerateFormationError, Gains
 from agent_fw.firmware import (
     AgentConfig,
     Command,
@@ -17,6 +22,16 @@ from agent_fw.firmware import (
 
 E = np.array([0.5, -0.3, 0.2])
 E_DOT = np.array([0.1, 0.0, -0.05])
+
+
+def paper_force(r_hat: np.ndarray, gains: Gains, f_max: float | None = None) -> np.ndarray:
+    """f_i = rows 1-2 of pinv(J_i) phi(e) (eqs. 7, 9, 10), then |f_i| <= f_max, direction kept."""
+    rx, ry = r_hat
+    ax, ay = -rx, -ry  # the mirrored virtual agent
+    J_i = np.array([[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 1.0], [-ry, rx, -ay, ax]])
+    f = (np.linalg.pinv(J_i) @ (gains.K_p * E + gains.K_d * E_DOT))[:2]
+    norm = float(np.hypot(*f))
+    return f * (f_max / norm) if f_max is not None and norm > f_max else f
 
 
 def booted(**kw) -> Firmware:
@@ -57,19 +72,51 @@ def test_running_force_is_the_decentralized_law_on_the_measured_point():
     gains = Gains(K_p=7.0, K_d=3.0)
     fw = booted(r_i=(0.1, 0.15), gains=gains, noise=0.01, seed=4, index=2)
     assert not np.allclose(fw.r_hat, (0.1, 0.15))  # it measured with noise
+    # The measurement: r_i plus noise from the generator seeded (seed, index).
+    r_hat = np.array([0.1, 0.15]) + 0.01 * np.random.default_rng([4, 2]).standard_normal(2)
+    np.testing.assert_allclose(fw.r_hat, r_hat, rtol=0, atol=1e-15)
     out = fw.step(0.0, sample(3, 0.0))
-    np.testing.assert_allclose(out.f, local_gain(fw.r_hat) @ phi(E, E_DOT, gains))
+    np.testing.assert_allclose(out.f, paper_force(r_hat, gains), rtol=1e-9, atol=1e-12)
+    assert not out.saturated
 
 
 def test_saturation_clips_the_norm_and_keeps_the_direction():
     fw = booted(f_max=0.05)
     out = fw.step(0.0, sample(0, 0.0))
-    raw = local_gain(fw.r_hat) @ phi(E, E_DOT, Gains())
+    raw = paper_force(np.array([0.2, 0.0]), Gains())
     assert np.linalg.norm(raw) > 0.05
+    np.testing.assert_allclose(out.f, paper_force(np.array([0.2, 0.0]), Gains(), 0.05), rtol=1e-9)
     assert np.linalg.norm(out.f) == pytest.approx(0.05)
-    f = np.asarray(out.f)
-    np.testing.assert_allclose(f / np.linalg.norm(f), raw / np.linalg.norm(raw))
     assert out.saturated and fw.counters.saturated_ticks == 1
+    # Below f_max nothing is clipped.
+    fw = booted(f_max=1.1 * float(np.linalg.norm(raw)))
+    out = fw.step(0.0, sample(0, 0.0))
+    np.testing.assert_allclose(out.f, raw, rtol=1e-9)
+    assert not out.saturated
+
+
+TIMEOUT = 0.05  # [s] the watchdog in the boundary tests
+INSIDE, OUTSIDE = TIMEOUT * (1 - 0.02), TIMEOUT * (1 + 0.02)
+
+
+@pytest.mark.parametrize("received", [0.0, 7.3])
+def test_watchdog_fires_just_after_its_timeout_and_not_before(received):
+    fw = booted(watchdog_timeout=TIMEOUT)
+    assert fw.step(received, sample(1, received)).phase is Phase.RUNNING
+    out = fw.step(received + INSIDE, sample(1, received))
+    assert out.phase is Phase.RUNNING and out.f != (0.0, 0.0) and out.seq == 1
+    out = fw.step(received + OUTSIDE, sample(1, received))
+    assert out.phase is Phase.FAILSAFE and out.f == (0.0, 0.0) and out.seq == -1
+    assert fw.counters.failsafe_entries == 1 and fw.counters.failsafe_ticks == 1
+
+
+def test_centralized_watchdog_fires_just_after_its_timeout_and_not_before():
+    fw = booted(controller="centralized", watchdog_timeout=TIMEOUT)
+    cmd = Inputs(command=Command(5, np.array([0.3, 0.4]), 2.0))
+    out = fw.step(2.0 + INSIDE, cmd)
+    assert out.phase is Phase.RUNNING and out.f == (0.3, 0.4)
+    out = fw.step(2.0 + OUTSIDE, cmd)
+    assert out.phase is Phase.FAILSAFE and out.f == (0.0, 0.0)
 
 
 def test_rate_limit_bounds_the_change_per_tick():
