@@ -5,7 +5,8 @@ opens its session; 32 of them on 2 cores make most of a run's cold start. The la
 starts this process once (spawn semantics: `python -m deploy.agent_host`, in the run's process
 group), and it imports everything an agent needs (numpy, zenoh, agent_fw, bus) but opens NO
 Zenoh session and starts no thread of its own, so a fork of it is as clean as a fresh process
-(ZENOH-NOTES: "fork before any session is opened"). Each forked child then runs exactly what
+(a process may fork only before it opens a Zenoh session: the session's runtime threads do not
+survive a fork). Each forked child then runs exactly what
 `python -m agent_fw ARGV` runs (`agent_fw.main.main(ARGV)`) and opens its own session.
 
 Protocol, one JSON object per line; the launcher writes requests on our stdin, we answer on
