@@ -194,6 +194,14 @@ def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:
     return tuple(out)
 
 
+def write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename, so that a reader
+    polling for the file (a hand-joined agent, a test) never sees it half written."""
+    partial = path.with_name(f".{path.name}.partial")
+    partial.write_text(text)
+    os.replace(partial, path)
+
+
 def child_environment() -> dict[str, str]:
     """The environment of every process a run starts: this one's, with OpenBLAS single-threaded.
 
@@ -487,8 +495,9 @@ class Launcher:
         if spec.rt_priority and not realtime_permitted(spec.rt_priority + 1):
             raise SchedulingError(not_permitted_message(spec.rt_priority + 1))
         spec.run_dir.mkdir(parents=True, exist_ok=True)
-        (spec.run_dir / "run.json").write_text(
-            json.dumps({"run": spec.run, "connect": [self.endpoint], "pid": os.getpid()})
+        write_atomically(
+            spec.run_dir / "run.json",
+            json.dumps({"run": spec.run, "connect": [self.endpoint], "pid": os.getpid()}),
         )
         self.launched_at = time.monotonic()
         self.start_plant()

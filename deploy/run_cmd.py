@@ -20,7 +20,15 @@ from agent_fw.control_law import (
 from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
 from deploy import scenario_args
 from deploy.host_cpu import STEAL_NOTE_PCT, StealWindow
-from deploy.launcher import AgentSpec, Fault, Join, Launcher, RunSpec, rim_agents
+from deploy.launcher import (
+    AgentSpec,
+    Fault,
+    Join,
+    Launcher,
+    RunSpec,
+    rim_agents,
+    write_atomically,
+)
 from plant.stability import delay_margin, sampled_stability, stability
 
 # Real time, one process per agent: beyond this many per CPU the machine is mostly waking
@@ -291,7 +299,7 @@ def formation_note(spec: RunSpec) -> str | None:
     """A warning when the starting formation can never settle under the run's controller.
 
     Decentralized: the closed loop linearized at the target with the true mounting points
-    (``control_law.stability``, what `eciton sim` refuses to run open-ended); centralized: the
+    (``plant.stability.stability``, what `eciton sim` refuses to run open-ended); centralized: the
     full Jacobian must have rank 3 (``centralized_pinv``). The run still goes ahead: watching
     firmware fail is a use too. Agents that join later are not counted.
     """
@@ -335,8 +343,8 @@ def sampled_note(spec: RunSpec, T: np.ndarray) -> str | None:
     formation that is stable in continuous time diverge, with gains that would not.
 
     The more agents, the larger T and the stiffer the loop the same gains make: at 100 Hz the
-    paper's K_p = 10, K_d = 5 tolerate 33 ms of control delay with 16 agents on a circle, 15 ms
-    with 32 and 6 ms with 64 (``control_law.delay_margin``).
+    paper's K_p = 10, K_d = 5 tolerate less than a tenth of the control delay with 64 agents on
+    a circle that they tolerate with 8 (``plant.stability.delay_margin``).
     """
     gains = Gains(spec.kp, spec.kd)
     ok, margin = _tolerates(spec, T, gains)
@@ -457,7 +465,7 @@ def run(args: argparse.Namespace) -> int:
         from plant.record_cli import plot
 
         summary["plot"] = str(plot(spec.record_path))
-    (spec.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_atomically(spec.run_dir / "summary.json", json.dumps(summary, indent=2))
     if args.json:
         print(json.dumps(summary))
     else:

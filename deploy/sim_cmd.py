@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         T = full_jacobian(scenario.r) @ centralized_pinv(r_hat)  # = I without noise (eq. 12)
     out["T"] = _matrix(T)
     out.update(stability(T, scenario.gains, params.m, params.I).as_dict())
-    if args.rate is not None:  # the loop as the firmware samples it (control_law.sampled_loop_map)
+    if args.rate is not None:  # the loop as the firmware samples it (stability.sampled_loop_map)
         period = 1.0 / args.rate
         sampled = sampled_stability(T, scenario.gains, params.m, params.I, period)
         margin = delay_margin(T, scenario.gains, params.m, params.I, period)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -373,6 +374,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 1
     text = json.dumps(summary)
     if args.summary_out:
-        args.summary_out.write_text(text)
+        # Written then renamed: a reader polling for the file never sees half of it.
+        partial = args.summary_out.with_name(f".{args.summary_out.name}.partial")
+        partial.write_text(text)
+        os.replace(partial, args.summary_out)
     print(text, flush=True)
     return 0

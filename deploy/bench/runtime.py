@@ -4,7 +4,7 @@ For each N (default 4, 16, 32, 64) it runs the plant and N agent processes at 10
 for --seconds of sim time (end-on-settle off) through deploy.launcher, and reports:
 
 - fresh-tick share: the plant's share of control ticks at which every live agent's applied force
-  came from plant state at most two ticks old (plant/process.py, FRESH_TICKS);
+  came from plant state at most two ticks old (plant/metrics.py, FRESH_TICKS);
 - latency p50/p99 (plant -> agent -> plant, less the agent's dwell) and control delay p50/p99
   (state published -> its force acting), from the plant's summary;
 - loop-interval jitter p99: each agent's own jitter_p99 from its last telemetry in the record;
