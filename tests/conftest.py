@@ -7,6 +7,10 @@ stays visible as a descendant. Around each test the fixture reads the descendant
 not there before fails that test, named with its PID and command line, and is ended (SIGTERM,
 a bounded wait, SIGKILL) so that one leak does not spill into the next test. Processes are
 chosen by ancestry only, never by name.
+
+The one process the pytest process keeps on purpose, multiprocessing's resource tracker (it
+starts with the first spawned ``multiprocessing`` child and lives until pytest exits), is
+started before the first test, so it is part of every test's "before".
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import ctypes
 import os
 import signal
 from collections.abc import Iterator
+from multiprocessing import resource_tracker
 
 import pytest
 
@@ -32,6 +37,7 @@ def _become_subreaper() -> None:
 
 
 _become_subreaper()
+resource_tracker.ensure_running()
 
 
 def _state(pid: int) -> str | None:
