@@ -49,6 +49,34 @@ class Mutant:
 
 MUTANTS: tuple[Mutant, ...] = (
     Mutant(
+        "agent-stamps-state-with-its-own-clock",
+        "agent_fw/node.py",
+        "PlantSample(state.seq, state.e, state.e_dot, arrived)",
+        "PlantSample(state.seq, state.e, state.e_dot, now)",
+        ("tests/integration/test_agent_watchdog.py",),
+    ),
+    Mutant(
+        "firmware-watchdog-15pct-slow",
+        "agent_fw/firmware.py",
+        "if state is None or now - state.received_at > timeout:",
+        "if state is None or now - state.received_at > 1.15 * timeout:",
+        ("tests/test_firmware.py",),
+    ),
+    Mutant(
+        "settle-tracker-never-resets",
+        "plant/core.py",
+        "        elif not inside:\n            self.entered_at = None",
+        "        elif not inside:\n            pass",
+        ("tests/test_plant_core.py",),
+    ),
+    Mutant(
+        "lockstep-barrier-accepts-an-old-tick",
+        "plant/lockstep.py",
+        "if msg.seq == self.open_tick:",
+        "if msg.seq <= self.open_tick:",
+        ("tests/test_plant_barrier.py", "tests/integration/test_stale_answers.py"),
+    ),
+    Mutant(
         "firmware-watchdog-late",
         "agent_fw/firmware.py",
         "if state is None or now - state.received_at > timeout:",
