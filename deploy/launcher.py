@@ -30,6 +30,11 @@ Extension point. The launcher knows nothing of benchmarks; a caller that measure
 
 Everything else a bench wants to know it reads from outside: the run's summary, its record and
 /proc.
+
+The run's specification is deploy/run_spec.py, the agent-host client deploy/agent_host_client.py,
+the bus observer deploy/monitor.py (all re-exported here). This module stays over 400 lines
+because ``Launcher`` is one object: starting, the fault schedule and the bounded stop all work
+on the same handles of every child, and apart they would pass that state between them.
 """
 
 from __future__ import annotations
@@ -44,154 +49,52 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
-
-import numpy as np
+from typing import Any
 
 from bus.keys import RunKeys
-from bus.messages import PlantEvent, PlantState
 from bus.scheduling import (
     SchedulingError,
-    check_priority,
     not_permitted_message,
     realtime_permitted,
 )
-from bus.session import Bus, BusConfig, BusError, free_loopback_port, loopback_endpoint
+from bus.session import BusError, free_loopback_port, loopback_endpoint
+from deploy.agent_host_client import (
+    HOST_READY_TIMEOUT,
+    HOST_REPLY_TIMEOUT,
+    LOST_EXIT_CODE,
+    AgentHost,
+    HostedAgent,
+    wait_for_exit,
+)
+from deploy.monitor import PLANT_READY_TIMEOUT, Monitor
+from deploy.run_spec import AgentSpec, Fault, Join, RunSpec, SideProcess, rim_agents
+
+__all__ = [
+    "AGENT_HOST_ENV",
+    "HOST_READY_TIMEOUT",
+    "HOST_REPLY_TIMEOUT",
+    "LOST_EXIT_CODE",
+    "PLANT_READY_TIMEOUT",
+    "STOP_GRACE",
+    "AgentHost",
+    "AgentSpec",
+    "Fault",
+    "HostedAgent",
+    "Join",
+    "Launcher",
+    "Monitor",
+    "RunSpec",
+    "SideProcess",
+    "child_environment",
+    "rim_agents",
+    "write_atomically",
+]
 
 logger = logging.getLogger(__name__)
 
-PLANT_READY_TIMEOUT = 20.0  # [s] for the plant's session to come up
 STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
-HOST_READY_TIMEOUT = 20.0  # [s] for the agent host's imports
-HOST_REPLY_TIMEOUT = 10.0  # [s] for the agent host to answer a start request
-LOST_EXIT_CODE = 255  # returncode of a hosted agent whose host died before reporting its exit
 AGENT_HOST_ENV = "ECITON_AGENT_HOST"  # "0": one subprocess per agent, whatever the RunSpec says
-
-
-@dataclass(frozen=True)
-class AgentSpec:
-    agent_id: str
-    r_i: tuple[float, float]
-    index: int  # noise stream
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "r_i", (float(self.r_i[0]), float(self.r_i[1])))
-
-
-@dataclass(frozen=True)
-class Fault:
-    """Fault schedule entry: SIGKILL (or SIGSTOP) an agent when the plant's sim time passes t."""
-
-    t: float
-    agent_id: str
-    signal: int = signal.SIGKILL
-
-
-@dataclass(frozen=True)
-class Join:
-    """Start an extra agent when sim time passes t."""
-
-    t: float
-    agent: AgentSpec
-
-
-@dataclass(frozen=True)
-class SideProcess:
-    """A command a run starts beside its plant and agents, and stops with them (see the top)."""
-
-    name: str  # its log is <name>.log in the run directory; Launcher.helpers[name] its Popen
-    argv: tuple[str, ...]
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "argv", tuple(self.argv))
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    run: str
-    agents: tuple[AgentSpec, ...]
-    out_dir: Path
-    rate: float = 100.0  # agents' control rate and the plant's tick rate [Hz]
-    clock: str = "realtime"
-    controller: str = "decentralized"
-    f_max: float | None = None
-    rate_limit: float | None = None
-    noise: float = 0.0
-    seed: int = 0
-    kp: float = 10.0
-    kd: float = 5.0
-    target: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    mass: float = 1.0
-    inertia: float = 1.0
-    radius: float = 0.2
-    duration: float = 60.0
-    settle_hold: float = 1.0
-    end_on_settle: bool = True
-    stale_timeout: float | None = None
-    barrier_timeout: float = 1.0
-    watchdog: float | None = None
-    faults: tuple[Fault, ...] = ()
-    joins: tuple[Join, ...] = ()
-    extra_plant_args: tuple[str, ...] = field(default=())
-    agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
-    agents_per_process: int = 1  # >1: the starting agents share processes (agent_fw/group.py)
-    # The module an agent process runs (python -m) with agent_fw.main's command line; one other
-    # than agent_fw is spawned one agent per process (the agent host forks agent_fw only).
-    agent_program: str = "agent_fw"
-    # > 0: every agent process (and the coordinator) runs SCHED_FIFO at this priority and the
-    # plant at one above it (bus/scheduling.py); 0: Linux's time-sharing, the default.
-    rt_priority: int = 0
-
-    def __post_init__(self) -> None:
-        check_priority(self.rt_priority)
-        k = self.agents_per_process
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
-        if k > 1 and self.agent_program != "agent_fw":
-            raise ValueError(f"{self.agent_program} runs one agent per process")
-
-    @property
-    def run_dir(self) -> Path:
-        return self.out_dir / self.run
-
-    @property
-    def record_path(self) -> Path:
-        return self.run_dir / "run.mcap"
-
-    def scenario(self) -> dict[str, Any]:
-        return {
-            "run": self.run,
-            "agents": [
-                {"agent_id": a.agent_id, "r": list(a.r_i), "index": a.index} for a in self.agents
-            ],
-            "rate": self.rate,
-            "clock": self.clock,
-            "controller": self.controller,
-            "f_max": self.f_max,
-            "noise": self.noise,
-            "seed": self.seed,
-            "gains": {"K_p": self.kp, "K_d": self.kd},
-            "target": list(self.target),
-            "object": {"m": self.mass, "I": self.inertia, "R": self.radius},
-            "duration": self.duration,
-            "agents_per_process": self.agents_per_process,
-            "faults": [{"t": f.t, "agent_id": f.agent_id, "signal": f.signal} for f in self.faults],
-            "joins": [
-                {"t": j.t, "agent_id": j.agent.agent_id, "r": list(j.agent.r_i)} for j in self.joins
-            ],
-        }
-
-
-def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:
-    out = []
-    for i, a in enumerate(angles_deg):
-        rad = np.deg2rad(a)
-        out.append(
-            AgentSpec(f"a{i}", (radius * float(np.cos(rad)), radius * float(np.sin(rad))), i)
-        )
-    return tuple(out)
 
 
 def write_atomically(path: Path, text: str) -> None:
@@ -210,240 +113,6 @@ def child_environment() -> dict[str, str]:
     Eciton's 2x2 and 3xN products never use them (the agent host sets the same).
     """
     return {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
-
-
-def _pid_alive(pid: int) -> bool:
-    """True if pid exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
-    except (FileNotFoundError, IndexError):
-        return False
-
-
-class HostedAgent:
-    """A Popen-like handle on one agent forked by the agent host (the host reaps it)."""
-
-    def __init__(self, pid: int, args: list[str], host: AgentHost) -> None:
-        self.pid = pid
-        self.args = args
-        self.returncode: int | None = None
-        self._host = host
-        self._exited = threading.Event()
-
-    def _set_exit(self, code: int) -> None:
-        self.returncode = code
-        self._exited.set()
-
-    def poll(self) -> int | None:
-        if self.returncode is None and self._host.lost and not _pid_alive(self.pid):
-            self._set_exit(LOST_EXIT_CODE)  # orphaned when the host died; init reaped it
-        return self.returncode
-
-    def wait(self, timeout: float | None = None) -> int:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while self.poll() is None:
-            left = 0.05 if deadline is None else min(0.05, deadline - time.monotonic())
-            if left <= 0:
-                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
-            self._exited.wait(left)
-        assert self.returncode is not None
-        return self.returncode
-
-    def send_signal(self, sig: int) -> None:
-        if self.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, sig)
-
-    def terminate(self) -> None:
-        self.send_signal(signal.SIGTERM)
-
-    def kill(self) -> None:
-        self.send_signal(signal.SIGKILL)
-
-
-class AgentHost:
-    """The launcher's side of deploy/agent_host.py: start it, ask it to fork agents, stop it.
-
-    A reader thread turns the host's answers into HostedAgent handles and their exit codes.
-    Requests are pipelined: start_many() writes them all, then collects the PIDs.
-    """
-
-    def __init__(
-        self, python: str, log: IO[bytes], process_group: int, env: dict[str, str] | None = None
-    ) -> None:
-        self.proc = subprocess.Popen(
-            [python, "-m", "deploy.agent_host"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=log,
-            process_group=process_group,
-            env=env,
-        )
-        self.lost = False  # the host's stdout ended: it exited (or closed it)
-        self.ready = threading.Event()
-        self.info: dict[str, Any] = {}
-        self._cond = threading.Condition()
-        self._replies: dict[int, dict[str, Any]] = {}
-        self._handles: dict[int, HostedAgent] = {}
-        self._args: dict[int, list[str]] = {}
-        self._next_tag = 0
-        self._write_lock = threading.Lock()
-        self._reader = threading.Thread(target=self._read, name="agent-host-reader", daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                logger.warning("agent host: bad line %r", line[:80])
-                continue
-            event = msg.get("event")
-            with self._cond:
-                if event == "ready":
-                    self.info = msg
-                    self.ready.set()
-                elif event == "started":
-                    tag = msg["tag"]
-                    handle = HostedAgent(int(msg["pid"]), self._args.pop(tag, []), self)
-                    self._handles[handle.pid] = handle
-                    self._replies[tag] = {"handle": handle}
-                elif event == "exited":
-                    handle = self._handles.get(int(msg["pid"]))
-                    if handle is not None:
-                        handle._set_exit(int(msg["returncode"]))
-                elif event == "error":
-                    logger.warning("agent host: %s", msg.get("error"))
-                    if msg.get("tag") is not None:
-                        self._replies[msg["tag"]] = {"error": msg.get("error")}
-                self._cond.notify_all()
-        with self._cond:
-            self.lost = True
-            self.ready.set()
-            self._cond.notify_all()
-        for handle in list(self._handles.values()):
-            handle._exited.set()  # wake waiters: poll() now checks the PID itself
-
-    def await_ready(self, timeout: float = HOST_READY_TIMEOUT) -> bool:
-        return self.ready.wait(timeout) and not self.lost
-
-    def start_many(self, requests: list[tuple[list[str], Path]]) -> list[HostedAgent | str]:
-        """Fork one agent per (argv for agent_fw.main, log path); a handle or an error each."""
-        if not self.await_ready():
-            return ["the agent host did not come up"] * len(requests)
-        tags = []
-        lines = []
-        with self._cond:
-            for argv, log in requests:
-                tag, self._next_tag = self._next_tag, self._next_tag + 1
-                self._args[tag] = argv
-                tags.append(tag)
-                lines.append(json.dumps({"op": "start", "tag": tag, "argv": argv, "log": str(log)}))
-        try:
-            with self._write_lock:
-                assert self.proc.stdin is not None
-                self.proc.stdin.write(("\n".join(lines) + "\n").encode())
-                self.proc.stdin.flush()
-        except (OSError, ValueError) as exc:
-            return [f"cannot write to the agent host: {exc}"] * len(requests)
-        out: list[HostedAgent | str] = []
-        deadline = time.monotonic() + HOST_REPLY_TIMEOUT
-        with self._cond:
-            for tag in tags:
-                while tag not in self._replies and not self.lost:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        break
-                    self._cond.wait(left)
-                reply = self._replies.pop(tag, None)
-                if reply is None:
-                    out.append("the agent host did not answer")
-                else:
-                    out.append(reply.get("handle") or str(reply.get("error")))
-        return out
-
-    def close(self, timeout: float) -> None:
-        """Close the host's stdin (it stops and reaps any agent left) and wait for it, bounded."""
-        with self._write_lock, contextlib.suppress(OSError):
-            assert self.proc.stdin is not None
-            self.proc.stdin.close()
-        if not _wait(self.proc, timeout):
-            logger.warning("agent host pid %d did not exit; killing it", self.proc.pid)
-            self.proc.kill()
-            _wait(self.proc, 2.0)
-        self._reader.join(timeout=2.0)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-
-
-class Monitor:
-    """The launcher's own bus client: live progress from the plant's progress and events.
-
-    It follows ``plant/progress`` (the state, a few times per wall second), not every tick's
-    ``plant/state``: a monitor woken at every tick would compete with the run for the CPUs.
-    """
-
-    def __init__(self, keys: RunKeys, endpoint: str, count_traffic: bool = False) -> None:
-        self.keys = keys
-        self.lock = threading.Lock()
-        self.t = 0.0
-        self.error_norm = float("nan")
-        self.agents_alive: set[str] = set()
-        self.events: list[PlantEvent] = []
-        self.plant_up = threading.Event()
-        self.coordinator_up = threading.Event()
-        self.ended = threading.Event()
-        self.bus = Bus(
-            BusConfig(
-                mode="client",
-                connect=(endpoint,),
-                connect_timeout_ms=int(PLANT_READY_TIMEOUT * 1000),
-            )
-        )
-        self.bus.subscribe(keys.progress, PlantState, self._on_state)
-        self.bus.subscribe(keys.events, PlantEvent, self._on_event)
-        self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
-        self.bus.watch_liveliness(keys.coordinator_alive, self._on_coordinator)
-        # Counting every message of the run costs the monitor a wake-up per message, which slows
-        # a lockstep run, so it is only done when asked (eciton compare).
-        self.traffic = self.bus.count_traffic(keys.all) if count_traffic else None
-        self.bus.watch_liveliness(keys.all_alive, self._on_agent)
-
-    def _on_state(self, _key: str, msg: PlantState) -> None:
-        with self.lock:
-            self.t = msg.t
-            self.error_norm = float(np.linalg.norm(msg.e))
-
-    def _on_event(self, _key: str, msg: PlantEvent) -> None:
-        with self.lock:
-            self.events.append(msg)
-        if msg.kind == "end":
-            self.ended.set()
-
-    def _on_plant(self, _key: str, alive: bool) -> None:
-        if alive:
-            self.plant_up.set()
-
-    def _on_coordinator(self, _key: str, alive: bool) -> None:
-        if alive:
-            self.coordinator_up.set()
-
-    def _on_agent(self, key: str, alive: bool) -> None:
-        try:
-            agent_id = self.keys.agent_id_from_key(key)
-        except ValueError:
-            return
-        with self.lock:
-            (self.agents_alive.add if alive else self.agents_alive.discard)(agent_id)
-
-    def snapshot(self) -> tuple[float, float, int]:
-        with self.lock:
-            return self.t, self.error_norm, len(self.agents_alive)
-
-    def close(self) -> None:
-        self.bus.close(timeout=2.0)
 
 
 class Launcher:
@@ -820,7 +489,7 @@ class Launcher:
         # Agents usually exit on the plant's end event; give them a moment, then insist.
         deadline = time.monotonic() + STOP_GRACE
         for proc in self.agent_processes():
-            _wait(proc, max(0.0, deadline - time.monotonic()))
+            wait_for_exit(proc, max(0.0, deadline - time.monotonic()))
         # The agent host is stopped last: it is its agents' reaper (it also stops any it has).
         host = self.host.proc if self.host is not None else None
         procs = [p for p in self.children() if p is not host]
@@ -829,10 +498,10 @@ class Launcher:
                 proc.terminate()
         deadline = time.monotonic() + STOP_GRACE
         for proc in procs:
-            if not _wait(proc, max(0.0, deadline - time.monotonic())):
+            if not wait_for_exit(proc, max(0.0, deadline - time.monotonic())):
                 logger.warning("pid %d ignored SIGTERM; killing it", proc.pid)
                 proc.kill()
-                _wait(proc, 2.0)
+                wait_for_exit(proc, 2.0)
         if self.host is not None:
             self.host.close(STOP_GRACE)
         if self.plant is not None and any(p.returncode is None for p in self.children()):
@@ -853,11 +522,3 @@ def _log_name(agents: list[AgentSpec]) -> str:
     if len(agents) == 1:
         return f"agent-{agents[0].agent_id}"
     return f"agents-{agents[0].agent_id}..{agents[-1].agent_id}"
-
-
-def _wait(proc: subprocess.Popen | HostedAgent, timeout: float) -> bool:
-    try:
-        proc.wait(timeout=timeout)
-        return True
-    except subprocess.TimeoutExpired:
-        return False

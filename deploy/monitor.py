@@ -1,0 +1,81 @@
+"""The launcher's bus observer: the plant's progress and events, and who is alive."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from bus.keys import RunKeys
+from bus.messages import PlantEvent, PlantState
+from bus.session import Bus, BusConfig
+
+PLANT_READY_TIMEOUT = 20.0  # [s] for the plant's session to come up
+
+
+class Monitor:
+    """The launcher's own bus client: live progress from the plant's progress and events.
+
+    It follows ``plant/progress`` (the state, a few times per wall second), not every tick's
+    ``plant/state``: a monitor woken at every tick would compete with the run for the CPUs.
+    """
+
+    def __init__(self, keys: RunKeys, endpoint: str, count_traffic: bool = False) -> None:
+        self.keys = keys
+        self.lock = threading.Lock()
+        self.t = 0.0
+        self.error_norm = float("nan")
+        self.agents_alive: set[str] = set()
+        self.events: list[PlantEvent] = []
+        self.plant_up = threading.Event()
+        self.coordinator_up = threading.Event()
+        self.ended = threading.Event()
+        self.bus = Bus(
+            BusConfig(
+                mode="client",
+                connect=(endpoint,),
+                connect_timeout_ms=int(PLANT_READY_TIMEOUT * 1000),
+            )
+        )
+        self.bus.subscribe(keys.progress, PlantState, self._on_state)
+        self.bus.subscribe(keys.events, PlantEvent, self._on_event)
+        self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
+        self.bus.watch_liveliness(keys.coordinator_alive, self._on_coordinator)
+        # Counting every message of the run costs the monitor a wake-up per message, which slows
+        # a lockstep run, so it is only done when asked (eciton compare).
+        self.traffic = self.bus.count_traffic(keys.all) if count_traffic else None
+        self.bus.watch_liveliness(keys.all_alive, self._on_agent)
+
+    def _on_state(self, _key: str, msg: PlantState) -> None:
+        with self.lock:
+            self.t = msg.t
+            self.error_norm = float(np.linalg.norm(msg.e))
+
+    def _on_event(self, _key: str, msg: PlantEvent) -> None:
+        with self.lock:
+            self.events.append(msg)
+        if msg.kind == "end":
+            self.ended.set()
+
+    def _on_plant(self, _key: str, alive: bool) -> None:
+        if alive:
+            self.plant_up.set()
+
+    def _on_coordinator(self, _key: str, alive: bool) -> None:
+        if alive:
+            self.coordinator_up.set()
+
+    def _on_agent(self, key: str, alive: bool) -> None:
+        try:
+            agent_id = self.keys.agent_id_from_key(key)
+        except ValueError:
+            return
+        with self.lock:
+            (self.agents_alive.add if alive else self.agents_alive.discard)(agent_id)
+
+    def snapshot(self) -> tuple[float, float, int]:
+        with self.lock:
+            return self.t, self.error_norm, len(self.agents_alive)
+
+    def close(self) -> None:
+        self.bus.close(timeout=2.0)

@@ -1,0 +1,141 @@
+"""The specification of one run: its agents, fault and join schedule, side processes, and
+every setting the plant and agent processes are started with (``RunSpec``).
+
+Plain frozen dataclasses; ``RunSpec.scenario()`` is the JSON the plant writes into its record.
+The launcher (deploy/launcher.py) turns a RunSpec into processes.
+"""
+
+from __future__ import annotations
+
+import signal
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.scheduling import check_priority
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    agent_id: str
+    r_i: tuple[float, float]
+    index: int  # noise stream
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "r_i", (float(self.r_i[0]), float(self.r_i[1])))
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Fault schedule entry: SIGKILL (or SIGSTOP) an agent when the plant's sim time passes t."""
+
+    t: float
+    agent_id: str
+    signal: int = signal.SIGKILL
+
+
+@dataclass(frozen=True)
+class Join:
+    """Start an extra agent when sim time passes t."""
+
+    t: float
+    agent: AgentSpec
+
+
+@dataclass(frozen=True)
+class SideProcess:
+    """A command a run starts beside its plant and agents, and stops with them (see the top)."""
+
+    name: str  # its log is <name>.log in the run directory; Launcher.helpers[name] its Popen
+    argv: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "argv", tuple(self.argv))
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    run: str
+    agents: tuple[AgentSpec, ...]
+    out_dir: Path
+    rate: float = 100.0  # agents' control rate and the plant's tick rate [Hz]
+    clock: str = "realtime"
+    controller: str = "decentralized"
+    f_max: float | None = None
+    rate_limit: float | None = None
+    noise: float = 0.0
+    seed: int = 0
+    kp: float = 10.0
+    kd: float = 5.0
+    target: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    mass: float = 1.0
+    inertia: float = 1.0
+    radius: float = 0.2
+    duration: float = 60.0
+    settle_hold: float = 1.0
+    end_on_settle: bool = True
+    stale_timeout: float | None = None
+    barrier_timeout: float = 1.0
+    watchdog: float | None = None
+    faults: tuple[Fault, ...] = ()
+    joins: tuple[Join, ...] = ()
+    extra_plant_args: tuple[str, ...] = field(default=())
+    agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
+    agents_per_process: int = 1  # >1: the starting agents share processes (agent_fw/group.py)
+    # The module an agent process runs (python -m) with agent_fw.main's command line; one other
+    # than agent_fw is spawned one agent per process (the agent host forks agent_fw only).
+    agent_program: str = "agent_fw"
+    # > 0: every agent process (and the coordinator) runs SCHED_FIFO at this priority and the
+    # plant at one above it (bus/scheduling.py); 0: Linux's time-sharing, the default.
+    rt_priority: int = 0
+
+    def __post_init__(self) -> None:
+        check_priority(self.rt_priority)
+        k = self.agents_per_process
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
+        if k > 1 and self.agent_program != "agent_fw":
+            raise ValueError(f"{self.agent_program} runs one agent per process")
+
+    @property
+    def run_dir(self) -> Path:
+        return self.out_dir / self.run
+
+    @property
+    def record_path(self) -> Path:
+        return self.run_dir / "run.mcap"
+
+    def scenario(self) -> dict[str, Any]:
+        return {
+            "run": self.run,
+            "agents": [
+                {"agent_id": a.agent_id, "r": list(a.r_i), "index": a.index} for a in self.agents
+            ],
+            "rate": self.rate,
+            "clock": self.clock,
+            "controller": self.controller,
+            "f_max": self.f_max,
+            "noise": self.noise,
+            "seed": self.seed,
+            "gains": {"K_p": self.kp, "K_d": self.kd},
+            "target": list(self.target),
+            "object": {"m": self.mass, "I": self.inertia, "R": self.radius},
+            "duration": self.duration,
+            "agents_per_process": self.agents_per_process,
+            "faults": [{"t": f.t, "agent_id": f.agent_id, "signal": f.signal} for f in self.faults],
+            "joins": [
+                {"t": j.t, "agent_id": j.agent.agent_id, "r": list(j.agent.r_i)} for j in self.joins
+            ],
+        }
+
+
+def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:
+    out = []
+    for i, a in enumerate(angles_deg):
+        rad = np.deg2rad(a)
+        out.append(
+            AgentSpec(f"a{i}", (radius * float(np.cos(rad)), radius * float(np.sin(rad))), i)
+        )
+    return tuple(out)
