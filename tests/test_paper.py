@@ -15,7 +15,7 @@ import pytest
 from agent_fw.control_law import delta, resultant_map
 from deploy import bench_cmd
 from deploy.cli import build_parser, main
-from deploy.paper_cmd import (
+from deploy.paper_sweeps import (
     FIG7_NS,
     FIG56_NS,
     fig7_formations,

@@ -25,7 +25,7 @@ import time
 
 from tqdm import tqdm
 
-from deploy.paper_cmd import ATOL, FIG7_NS, FIG7_PER_N, RTOL, fig7_formations
+from deploy.paper_sweeps import ATOL, FIG7_NS, FIG7_PER_N, RTOL, fig7_formations
 from plant.batched import simulate_batch
 from plant.model import ObjectParams, rim_points
 from plant.reference import Scenario, simulate
