@@ -28,6 +28,9 @@ Python path. One rule for numbers: every float a message carries (a float or dur
 each element of a vector, each float in an event's ``data``) must be finite, in both paths.
 tests/test_bus_messages.py checks each path on its own (``_decode_fast``, ``_decode_checked``)
 against that rule for every float field of the field table, and that the two agree.
+
+One module over 400 lines for a reason: the message classes, their field table and the two
+decoders built from it must agree field by field, and apart they could drift.
 """
 
 from __future__ import annotations

@@ -24,6 +24,9 @@ What is the same as plant.reference.simulate (continuous control only):
 
 Formations of different N share a batch: per-agent arrays are padded with zero-gain dummy
 agents, which apply no force.
+
+One module over 400 lines for a reason: it is one vectorised integrator (the batch's closed
+loop, its RK45 steps, horizon and settling-time search share the same batch arrays).
 """
 
 from __future__ import annotations
