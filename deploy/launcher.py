@@ -277,28 +277,17 @@ class Launcher:
         return cmd
 
     def start_plant(self) -> None:
-        self.plant = subprocess.Popen(
-            self.plant_command(),
-            stdout=self._log_file("plant"),
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            process_group=0,  # a new group, led by the plant; agents join it
-            env=self.child_env,
-        )
+        # a new group, led by the plant; every other child joins it
+        self.plant = self._spawn(self.plant_command(), "plant", process_group=0)
 
     def start_coordinator(self) -> None:
         """Centralized mode: the process that computes J+ and commands every agent (eq. 8)."""
-        assert self.plant is not None
         s = self.spec
-        self.coordinator = subprocess.Popen(
+        self.coordinator = self._spawn(
             [self.python, "-m", "agent_fw.coordinator", "--run", s.run,
              "--connect", self.endpoint, "--kp", repr(s.kp), "--kd", repr(s.kd),
              "--rt-priority", str(s.rt_priority)],
-            stdout=self._log_file("coordinator"),
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            process_group=self.plant.pid,
-            env=self.child_env,
+            "coordinator",
         )  # fmt: skip
 
     def start_agent_host(self) -> None:
@@ -345,14 +334,20 @@ class Launcher:
             out += [handle] * len(group)
         return out
 
-    def _spawn(self, command: list[str], name: str) -> subprocess.Popen:
-        assert self.plant is not None
+    def _spawn(
+        self, command: list[str], name: str, process_group: int | None = None
+    ) -> subprocess.Popen:
+        """Start one child with its output in <name>.log, in the plant's process group unless
+        ``process_group`` says otherwise."""
+        if process_group is None:
+            assert self.plant is not None
+            process_group = self.plant.pid
         return subprocess.Popen(
             command,
             stdout=self._log_file(name),
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
-            process_group=self.plant.pid,
+            process_group=process_group,
             env=self.child_env,
         )
 
@@ -362,15 +357,7 @@ class Launcher:
 
     def start_helper(self, name: str, argv: list[str]) -> subprocess.Popen:
         """Start a side process (not an agent) in the run's group; close() stops and reaps it."""
-        assert self.plant is not None
-        proc = subprocess.Popen(
-            argv,
-            stdout=self._log_file(name),
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            process_group=self.plant.pid,
-            env=self.child_env,
-        )
+        proc = self._spawn(argv, name)
         self.helpers[name] = proc
         return proc
 
