@@ -9,6 +9,12 @@ Two control timings:
 Each agent builds its gains from its *measured* attachment point r_hat_i (seeded sensor noise);
 the physics applies its force at the *true* r_i. Forces saturate per agent at |f_i| <= f_max.
 
+Three controllers: the paper's decentralized law (10), its centralized benchmark (8), and the
+adaptive decentralized law of agent_fw.adaptive (each agent estimates the map T from the
+published states and its own signal; sampled control only, since it learns from successive
+samples). Sampled control can hold the forces ``delay`` control periods late: the force computed
+from sample k then acts on [(k + delay) T, (k + delay + 1) T), zero before.
+
 The horizon is adaptive unless fixed: integration goes on in growing chunks until the state is so
 close to the target (|(e, e_dot)| <= SETTLE_THRESHOLD * 1e-3) that ||e|| can no longer leave the
 settling band, or until max_horizon. Only then is a settling time trusted: a formation with every
@@ -24,6 +30,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
+from agent_fw.adaptive import AdaptiveBank, AdaptiveParams
 from agent_fw.control_law import (
     DegenerateFormationError,
     Gains,
@@ -49,7 +56,7 @@ from plant.model import (
 # object spinning ever faster an adaptive step would only crawl on (the plant process ends a
 # run at ||e|| > 1e6; its fixed step does not crawl).
 DIVERGED_DEVIATION = 1e3
-CONTROLLERS = ("decentralized", "centralized")
+CONTROLLERS = ("decentralized", "centralized", "adaptive")
 INTEGRATORS = ("RK45", "DOP853", "rk4")
 
 
@@ -65,6 +72,8 @@ class Scenario:
     noise: float = 0.0  # attachment-point measurement noise, std dev per axis [m]
     seed: int = 0
     rate: float | None = None  # control rate [Hz] for sampled control; None = continuous
+    adaptive: AdaptiveParams = field(default_factory=AdaptiveParams)  # the adaptive law's
+    delay: int = 0  # sampled control: control periods between a sample and its force acting
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "r", as_points(self.r))
@@ -76,6 +85,12 @@ class Scenario:
             raise ValueError(f"noise must be >= 0, got {self.noise!r}")
         if self.rate is not None and not (np.isfinite(self.rate) and self.rate > 0):
             raise ValueError(f"rate must be a positive number of Hz, got {self.rate!r}")
+        if self.controller == "adaptive" and self.rate is None:
+            raise ValueError("the adaptive law learns from successive samples: give a rate")
+        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
+            raise ValueError(f"delay must be an int >= 0 control periods, got {self.delay!r}")
+        if self.delay and self.rate is None:
+            raise ValueError("a control delay needs sampled control (give a rate)")
 
     @property
     def N(self) -> int:
@@ -88,8 +103,36 @@ class Scenario:
         )
 
 
+def adaptive_law(scenario: Scenario) -> Callable[[np.ndarray], np.ndarray]:
+    """The adaptive law as a sampler: each call is the next control tick's y -> (N, 2) forces.
+
+    Every agent holds its own estimator (agent_fw.adaptive, stepped together as a bank of N), so
+    an agent whose force saturates freezes its own estimate, as its firmware does.
+    """
+    assert scenario.rate is not None
+    K = decentralized_gains(scenario.r_hat())  # (N, 2, 3)
+    gains, f_max, target = scenario.gains, scenario.f_max, scenario.params.target
+    params = scenario.params
+    bank = AdaptiveBank(scenario.adaptive, 1.0 / scenario.rate, params.m, params.I, (scenario.N,))
+
+    def forces(y: np.ndarray) -> np.ndarray:
+        e, e_dot = object_error(y, target), object_error_rate(y)
+        v = bank.step(e, e_dot, phi(e, e_dot, gains))  # (N, 3)
+        f = np.einsum("nij,nj->ni", K, v)
+        if f_max is not None:
+            bank.mark_saturated(np.linalg.norm(f, axis=-1) > f_max)
+        return saturate(f, f_max)
+
+    return forces
+
+
 def force_law(scenario: Scenario) -> Callable[[np.ndarray], np.ndarray]:
-    """The controller as y -> (N, 2) forces, built once from the measured points r_hat."""
+    """The controller as y -> (N, 2) forces, built once from the measured points r_hat.
+
+    For the adaptive law the callable is stateful: one call per control sample, in order.
+    """
+    if scenario.controller == "adaptive":
+        return adaptive_law(scenario)
     r_hat = scenario.r_hat()
     gains, f_max, target = scenario.gains, scenario.f_max, scenario.params.target
     if scenario.controller == "decentralized":
@@ -260,6 +303,7 @@ def simulate(
     stop_tol = SETTLE_THRESHOLD * 1e-3
     period = None if scenario.rate is None else 1.0 / scenario.rate
     sample_index = 0
+    pending: list[np.ndarray] = []  # forces computed but not yet acting (delay)
     n_sub = None if period is None else max(1, round(period / physics_dt))
 
     while True:
@@ -290,6 +334,9 @@ def simulate(
                 t0 = sample_index * period
                 t1 = (sample_index + 1) * period
                 f = forces_of(y)
+                if scenario.delay:
+                    pending.append(f)
+                    f = pending.pop(0) if len(pending) > scenario.delay else np.zeros_like(f)
                 F = resultant(f, r_true)
                 if method == "rk4":
                     h = period / n_sub
@@ -345,7 +392,8 @@ def simulate(
 
     t = np.concatenate([*ts, [t_now]])
     Y = np.concatenate([*ys, y[None]])
-    forces = np.concatenate([*fs, forces_of(y)[None]])
+    # The forces acting after the last step (the adaptive law advances one more sample here).
+    forces = np.concatenate([*fs, (pending[0] if pending else forces_of(y))[None]])
     error_norm = np.linalg.norm(object_error(Y, target), axis=-1)
     dense = _piecewise_dense(pieces)
     final_error = float(error_norm[-1])
@@ -372,6 +420,7 @@ __all__ = [
     "SETTLE_THRESHOLD",
     "Scenario",
     "SimResult",
+    "adaptive_law",
     "force_law",
     "settling_time",
     "simulate",

@@ -1,0 +1,342 @@
+"""The adaptive decentralized law: each agent estimates how the swarm answers its signal.
+
+Why. With the paper's law (10) every agent commands f_i = K_i phi(e), and the resultant on the
+object is F = T phi(e) (eq. 15), with T -> (N/2) I as N grows (eq. 17). The closed loop is the
+centralized one with its gains multiplied by about N/2: it depends on N, loses delay margin as N
+grows, and jumps when agents die or join. No agent may learn N from another.
+
+What each agent sees. Every agent reads the same published state (e, e_dot) and knows the
+object's mass m and inertia I. Forces are held constant in the object frame over a control
+period h (zero-order hold), so the resultant W_k = (F_x, F_y, M_z) that acted on [t_k, t_k+1)
+follows from two successive states (measured_wrench):
+
+    M_z = I (omega_k+1 - omega_k) / h                                          (A1)
+    F_xy = (m / h) (R(dtheta / 2) v_k+1 - R(-dtheta / 2) v_k),  dtheta = theta_k+1 - theta_k
+
+with v = -(e_dot_x, e_dot_y), omega = -e_dot_theta (the README's reading of e_dot) and
+dtheta = e_theta,k - e_theta,k+1. (A1) is eqs. (3)-(4) integrated over one period in the
+rotating frame: R(theta_k)^T (u_k+1 - u_k) = (1/m) int R(theta(s) - theta_k) ds F, with the
+integral's rotation taken at the half angle (exact for constant omega, relative error
+O((omega h)^2) otherwise).
+
+The law. Every agent feeds the common signal v_k = G_hat^-1 phi(e_k) to its own K_i:
+
+    f_i = sat(K_i v_k),   so   W_k = sum_j J_j K_j v_k = T v_k                  (A2)
+
+and estimates T by recursive least squares on the pairs (v_k, W_k), one 3 x 3 matrix Theta with
+a shared 3 x 3 covariance P and forgetting factor lambda = exp(-h / memory):
+
+    k = P v / (lambda + v^T P v),   Theta += (W - Theta v) k^T,   P = (P - k v^T P) / lambda
+
+then G_hat = Theta with its singular values clipped to [g_min, g_max]. If G_hat = T the
+resultant is W = T T^-1 phi = phi: the centralized response (12), for any N and formation.
+Agents with identical data (the same published states, the same starting estimate, neither
+saturated) compute the same G_hat, hence the same v_k, so (A2) holds exactly.
+
+Safety and bounds.
+- Start: Theta_0 = g_0 I with g_0 large (default 50, i.e. N up to 100 is no stiffer than the
+  centralized loop): the first commands are small at any N. With P_0 = p_0 I large the first
+  informative sample already fixes Theta along the direction it excites.
+- Freeze (no update, no forgetting) when the sample carries no information: ||phi_k|| <
+  phi_min (near the target), the agent's own force was saturated or rate limited, the two
+  states are not successive ticks (a lost state, a failsafe in between), or W is not finite.
+- Bounds: the singular values of Theta are clipped to [g_min, g_max] after every update, so
+  G_hat is always invertible and never asks for more than phi / g_min; trace(P) is capped at
+  p_max, so a long stretch of one-directional excitation cannot wind the covariance up.
+
+Assumptions, and where it fails.
+- The plant's tick period equals the agent's control period h, and the force computed from
+  state k acts on [t_k, t_k+1) (lockstep exactly). With d ticks of delay the regression pairs
+  W_k = T v_k-d with v_k: Theta is biased by about T (v_k - v_k-d) v_k^+, a few per cent for
+  d = 1 at the Table 1 gains (the signal's time constant is about 0.3 s); ``lag`` pairs W_k
+  with v_k-lag when the delay is known.
+- Other agents' saturation is invisible: while they saturate, W < T v and Theta shrinks
+  (commands grow), bounded by g_min; after it ends the loop is stiffer until the estimate
+  recovers (about one memory time of informative samples).
+- Membership changes while the object rests at the target (phi ~ 0) are not seen until the
+  next disturbance excites the loop; the estimate then re-converges within about one memory.
+- Agents that see different data (jittered real-time ticks, different saturation) hold slightly
+  different estimates; the resultant is then sum_j J_j K_j G_j^-1 phi, near phi when every
+  G_j is near T.
+- Directions of v that are never excited keep the prior g_0 there: the loop is slow (never
+  stiff) in them.
+
+Everything here works on arrays with leading batch axes (one agent, N agents, B formations):
+the firmware, the reference simulator and the batched engine call the same functions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class AdaptiveParams:
+    """The estimator's constants (see the module docstring for each symbol)."""
+
+    g0: float = 50.0  # starting scalar gain: Theta_0 = g0 I (conservative: large)
+    p0: float = 1e4  # starting covariance P_0 = p0 I
+    memory: float = 0.5  # [s] forgetting time constant: lambda = exp(-h / memory)
+    g_min: float = 0.02  # lower bound on Theta's singular values
+    g_max: float = 200.0  # upper bound on Theta's singular values
+    phi_min: float = 1e-2  # [N] below this ||phi|| a sample is not used
+    p_max: float = 3e4  # cap on trace(P)
+    p_trust: float = 1e3  # the full matrix is used once trace(P) <= p_trust
+    s0: float = 1e-4  # weight of the prior g0 in the scalar estimate
+    lag: int = 0  # ticks between the state a force is computed from and the period it acts on
+
+    def __post_init__(self) -> None:
+        for name in ("g0", "p0", "memory", "g_min", "g_max", "phi_min", "p_max", "p_trust", "s0"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"adaptive {name} must be a positive finite number, got {value!r}")
+        if not self.g_min <= self.g0 <= self.g_max:
+            raise ValueError(
+                f"adaptive g0 must lie in [g_min, g_max] = [{self.g_min}, {self.g_max}], "
+                f"got {self.g0}"
+            )
+        if isinstance(self.lag, bool) or not isinstance(self.lag, int) or self.lag < 0:
+            raise ValueError(f"adaptive lag must be an int >= 0, got {self.lag!r}")
+
+    def forgetting(self, h: float) -> float:
+        """lambda = exp(-h / memory) for control period h."""
+        return math.exp(-h / self.memory)
+
+
+def measured_wrench(
+    e0: np.ndarray,
+    e_dot0: np.ndarray,
+    e1: np.ndarray,
+    e_dot1: np.ndarray,
+    h: float,
+    m: float,
+    I: float,
+) -> np.ndarray:
+    """The object-frame resultant (F_x, F_y, M_z) held over one period h, eq. (A1).
+
+    From two successive published states (e, e_dot) (arrays (..., 3)), the period h and the
+    object's mass m and inertia I. Frame: the object frame at the first state.
+    """
+    e0, e_dot0 = np.asarray(e0, dtype=float), np.asarray(e_dot0, dtype=float)
+    e1, e_dot1 = np.asarray(e1, dtype=float), np.asarray(e_dot1, dtype=float)
+    half = 0.5 * (e0[..., 2] - e1[..., 2])  # dtheta / 2 (e_theta = theta_d - theta)
+    c, s = np.cos(half), np.sin(half)
+    vx0, vy0 = -e_dot0[..., 0], -e_dot0[..., 1]
+    vx1, vy1 = -e_dot1[..., 0], -e_dot1[..., 1]
+    # R(dtheta/2) v1 - R(-dtheta/2) v0
+    dx = (c * vx1 - s * vy1) - (c * vx0 + s * vy0)
+    dy = (s * vx1 + c * vy1) - (-s * vx0 + c * vy0)
+    dw = e_dot0[..., 2] - e_dot1[..., 2]  # omega1 - omega0
+    return np.stack([m * dx / h, m * dy / h, I * dw / h], axis=-1)
+
+
+@dataclass
+class Estimate:
+    """The estimator's state, with leading batch axes: Theta, P and the scalar sums."""
+
+    theta: np.ndarray  # (..., 3, 3) the estimate of T
+    P: np.ndarray  # (..., 3, 3) its covariance
+    s_vv: np.ndarray  # (...) forgetting sum of v.v (with the prior's weight s0)
+    s_ww: np.ndarray  # (...) forgetting sum of W.W (with the prior's g0^2 s0)
+
+    @property
+    def g_scalar(self) -> np.ndarray:
+        """The scalar estimate g_s = sqrt(s_ww / s_vv): how much |W| answers |v|.
+
+        A gain norm, not a projection: it is positive for any invertible T (v.T v is not, for
+        a lopsided formation's far-from-symmetric T), and v = phi / g_s makes |W| about |phi|.
+        """
+        return np.sqrt(self.s_ww / self.s_vv)
+
+
+def initial_estimate(params: AdaptiveParams, batch: tuple[int, ...] = ()) -> Estimate:
+    """Theta_0 = g0 I, P_0 = p0 I, g_s = g0 (prior weight s0), with leading axes ``batch``."""
+    eye = np.broadcast_to(np.eye(3), (*batch, 3, 3))
+    return Estimate(
+        theta=params.g0 * eye.copy(),
+        P=params.p0 * eye.copy(),
+        s_vv=np.full(batch, params.s0),
+        s_ww=np.full(batch, params.g0**2 * params.s0),
+    )
+
+
+def clip_singular_values(theta: np.ndarray, g_min: float, g_max: float) -> np.ndarray:
+    """Theta with its singular values clipped to [g_min, g_max] (directions kept)."""
+    u, s, vt = np.linalg.svd(theta)
+    return (u * np.clip(s, g_min, g_max)[..., None, :]) @ vt
+
+
+def rls_update(
+    est: Estimate,
+    v: np.ndarray,
+    W: np.ndarray,
+    use: np.ndarray | bool,
+    lam: float,
+    params: AdaptiveParams,
+) -> Estimate:
+    """One RLS step on (v, W) where ``use`` holds; elsewhere the estimate is kept as it is.
+
+    Shapes: v, W (..., 3); use (...) bool, broadcast to the estimate's batch.
+    """
+    use = np.broadcast_to(np.asarray(use, dtype=bool), est.s_vv.shape)
+    if not np.any(use):
+        return est
+    W = np.where(use[..., None], W, 0.0)
+    v = np.where(use[..., None], v, 0.0)
+    theta, P = est.theta, est.P
+    Pv = (P @ v[..., None])[..., 0]
+    denom = lam + np.sum(v * Pv, axis=-1)
+    k = Pv / denom[..., None]
+    resid = W - (theta @ v[..., None])[..., 0]
+    theta_new = theta + resid[..., :, None] * k[..., None, :]
+    P_new = (P - k[..., :, None] * Pv[..., None, :]) / lam
+    P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
+    tr = np.trace(P_new, axis1=-2, axis2=-1)
+    P_new = P_new * np.minimum(1.0, params.p_max / tr)[..., None, None]
+    theta_new = clip_singular_values(theta_new, params.g_min, params.g_max)
+    s_vv = lam * est.s_vv + np.sum(v * v, axis=-1)
+    s_ww = lam * est.s_ww + np.sum(W * W, axis=-1)
+    ok = (
+        use
+        & np.all(np.isfinite(theta_new), axis=(-2, -1))
+        & np.all(np.isfinite(P_new), axis=(-2, -1))
+    )
+    ok &= np.isfinite(s_ww)
+    return Estimate(
+        theta=np.where(ok[..., None, None], theta_new, theta),
+        P=np.where(ok[..., None, None], P_new, P),
+        s_vv=np.where(ok, s_vv, est.s_vv),
+        s_ww=np.where(ok, s_ww, est.s_ww),
+    )
+
+
+def informative(phi_value: np.ndarray, W: np.ndarray, params: AdaptiveParams) -> np.ndarray:
+    """Whether a sample is worth an update: ||phi|| >= phi_min and W finite (the dead zone)."""
+    return (np.linalg.norm(phi_value, axis=-1) >= params.phi_min) & np.all(np.isfinite(W), axis=-1)
+
+
+def trusted(est: Estimate, params: AdaptiveParams) -> np.ndarray:
+    """Whether Theta may be inverted: every direction learned (trace(P) <= p_trust) and its
+    smallest singular value clear of the bound g_min (a clipped Theta is no longer T's)."""
+    learned = np.trace(est.P, axis1=-2, axis2=-1) <= params.p_trust
+    s_min = np.linalg.svd(est.theta, compute_uv=False)[..., -1]
+    return learned & (s_min > 2.0 * params.g_min)
+
+
+def gain_matrix(est: Estimate, params: AdaptiveParams) -> np.ndarray:
+    """G_hat: Theta once trusted, before that g_s I (g_s clipped to [g_min, g_max])."""
+    g = np.clip(est.g_scalar, params.g_min, params.g_max)
+    scalar = g[..., None, None] * np.eye(3)
+    return np.where(trusted(est, params)[..., None, None], est.theta, scalar)
+
+
+def signal(G: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
+    """v = G_hat^-1 phi (G_hat is kept invertible by its singular-value bounds)."""
+    return np.linalg.solve(G, phi_value[..., None])[..., 0]
+
+
+class AdaptiveEstimator:
+    """One agent's estimator state between ticks: Theta, P and the last few (seq, state, v).
+
+    ``observe`` takes the newest published state (and updates Theta from it and the one before),
+    ``command`` returns the signal v to feed to K_i, ``mark_saturated`` records that the force
+    from it was clipped. Deterministic: agents given the
+    same sequence of calls hold the same Theta.
+    """
+
+    def __init__(self, params: AdaptiveParams, period: float, m: float, I: float) -> None:
+        self.params = params
+        self.period = period
+        self.m, self.I = m, I
+        self.lam = params.forgetting(period)
+        self.estimate = initial_estimate(params)
+        self._prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (seq, e, e_dot)
+        self._history: dict[int, tuple[np.ndarray, np.ndarray, bool]] = {}  # seq -> (phi, v, sat)
+        self.updates = 0
+
+    def reset_link(self) -> None:
+        """Forget the last state (after a failsafe): the next pair would span a gap."""
+        self._prev = None
+        self._history.clear()
+
+    def observe(self, seq: int, e: object, e_dot: object) -> None:
+        """Update Theta from the pair (previous state, this one) if it is informative."""
+        e_arr = np.asarray(e, dtype=float)
+        e_dot_arr = np.asarray(e_dot, dtype=float)
+        prev = self._prev
+        if prev is not None and seq == prev[0] + 1:
+            paired = self._history.get(prev[0] - self.params.lag)
+            if paired is not None:
+                phi_k, v_k, saturated = paired
+                W = measured_wrench(prev[1], prev[2], e_arr, e_dot_arr, self.period, self.m, self.I)
+                use = bool(informative(phi_k, W, self.params)) and not saturated
+                if use:
+                    self.estimate = rls_update(self.estimate, v_k, W, True, self.lam, self.params)
+                    self.updates += 1
+        if prev is None or seq != prev[0]:
+            self._prev = (seq, e_arr, e_dot_arr)
+
+    def command(self, seq: int, phi_value: np.ndarray) -> np.ndarray:
+        """v = G_hat^-1 phi for state seq, remembered for the update it will be paired with."""
+        v = signal(gain_matrix(self.estimate, self.params), phi_value)
+        self._history[seq] = (phi_value, v, False)
+        for old in [s for s in self._history if s < seq - self.params.lag - 1]:
+            del self._history[old]
+        return v
+
+    def mark_saturated(self, seq: int) -> None:
+        """The force computed from state seq was clipped: that sample must not be used."""
+        entry = self._history.get(seq)
+        if entry is not None:
+            self._history[seq] = (entry[0], entry[1], True)
+
+
+class AdaptiveBank:
+    """Many estimators stepped together, one tick at a time (the simulators' form).
+
+    ``batch`` is the leading shape of the estimators (N agents, or B formations by N agents);
+    every call to ``step`` is the next control tick, so successive calls are successive states.
+    The same logic as AdaptiveEstimator, on arrays: the reference simulator and the batched
+    engine run it, and a lockstep run over the bus equals them.
+    """
+
+    def __init__(
+        self,
+        params: AdaptiveParams,
+        period: float,
+        m: float | np.ndarray,
+        I: float | np.ndarray,
+        batch: tuple[int, ...],
+    ) -> None:
+        self.params = params
+        self.period = period
+        self.m, self.I = m, I
+        self.lam = params.forgetting(period)
+        self.estimate = initial_estimate(params, batch)
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._history: list[list[np.ndarray]] = []  # [phi, v, saturated], oldest first
+        self.updates = np.zeros(batch, dtype=int)
+
+    def step(self, e: np.ndarray, e_dot: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
+        """Update from the previous state and this one, then return v = G_hat^-1 phi."""
+        lag = self.params.lag
+        if self._prev is not None and len(self._history) > lag:
+            phi_k, v_k, saturated = self._history[-1 - lag]
+            W = measured_wrench(*self._prev, e, e_dot, self.period, self.m, self.I)
+            W = np.broadcast_to(W, v_k.shape)
+            use = informative(phi_k, W, self.params) & ~saturated
+            self.estimate = rls_update(self.estimate, v_k, W, use, self.lam, self.params)
+            self.updates += use
+        self._prev = (np.asarray(e, dtype=float), np.asarray(e_dot, dtype=float))
+        phi_b = np.broadcast_to(np.asarray(phi_value, dtype=float), (*self.estimate.s_vv.shape, 3))
+        v = signal(gain_matrix(self.estimate, self.params), phi_b)
+        self._history.append([phi_b, v, np.zeros(v.shape[:-1], dtype=bool)])
+        del self._history[: -(lag + 1)]
+        return v
+
+    def mark_saturated(self, saturated: np.ndarray) -> None:
+        """Which of the latest commands were clipped (those samples are not used)."""
+        self._history[-1][2] = np.asarray(saturated, dtype=bool) | self._history[-1][2]
