@@ -9,6 +9,13 @@ Lifecycle (cf. ros2_control's on_configure / on_activate):
     BOOT --calibrate()--> WAITING --fresh plant state--> RUNNING
     RUNNING --no fresh state within watchdog_timeout--> FAILSAFE (commands zero force)
     FAILSAFE --fresh state again--> RUNNING;   any --shutdown()--> SHUTDOWN (zero force)
+
+Controllers: "decentralized" (the paper's f_i = K_i phi(e), eq. 10), "centralized" (apply the
+coordinator's command, eq. 8) and "adaptive": f_i = K_i G_hat^-1 phi(e), where G_hat is this
+agent's own estimate of the map T (eq. 15) from the published states, its own commands and the
+object's known m and I (agent_fw/adaptive.py has the estimator, its equations, assumptions and
+failure modes). The adaptive law keeps the same saturation, watchdog and failsafe: a saturated
+force is not learned from, and a failsafe breaks the chain of successive states.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent_fw.adaptive import AdaptiveEstimator, AdaptiveParams
 from agent_fw.control_law import (
     Gains,
     Rows2x3,
@@ -26,12 +34,13 @@ from agent_fw.control_law import (
     decentralized_force_floats,
     local_gain,
     measured_attachment,
+    phi,
 )
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
-CONTROLLERS = ("decentralized", "centralized")
+CONTROLLERS = ("decentralized", "centralized", "adaptive")
 
 
 class Phase(enum.Enum):
@@ -57,6 +66,10 @@ class AgentConfig:
     index: int = 0  # this agent's noise stream: (seed, index)
     watchdog_timeout: float = 0.05  # [s] of the driving clock without fresh plant state
     controller: str = "decentralized"  # or "centralized": apply the coordinator's command
+    # The adaptive law: the object's known mass [kg] and inertia [kg m^2], its estimator.
+    mass: float = 1.0
+    inertia: float = 1.0
+    adaptive: AdaptiveParams = field(default_factory=AdaptiveParams)
 
     def __post_init__(self) -> None:
         r = as_vector(self.r_i, 2, "r_i")
@@ -69,6 +82,10 @@ class AgentConfig:
             raise ValueError(f"rate_limit must be a positive N/s, got {self.rate_limit!r}")
         if not (np.isfinite(self.watchdog_timeout) and self.watchdog_timeout > 0):
             raise ValueError(f"watchdog_timeout must be > 0 s, got {self.watchdog_timeout!r}")
+        for name in ("mass", "inertia"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
 
@@ -162,6 +179,11 @@ class Firmware:
         self._K_rows: Rows2x3 | None = None  # K_i as floats, for the per-tick law
         self.actuator = Actuator(config.f_max, config.rate_limit)
         self.counters = Counters()
+        self.estimator: AdaptiveEstimator | None = None
+        if config.controller == "adaptive":
+            self.estimator = AdaptiveEstimator(
+                config.adaptive, config.period, config.mass, config.inertia
+            )
 
     def calibrate(self) -> np.ndarray:
         """Boot-time calibration: measure r_hat_i (with sensor noise) and compute K_i once.
@@ -173,7 +195,7 @@ class Firmware:
             raise RuntimeError(f"calibrate() in phase {self.phase.value}; only at boot")
         c = self.config
         self.r_hat = measured_attachment(c.r_i, c.noise, c.seed, c.index)
-        if c.controller == "decentralized":
+        if c.controller in ("decentralized", "adaptive"):
             self.K_i = local_gain(self.r_hat)  # rows 1-2 of J_i+ (eq. 14/16), computed once
             (k0, k1) = self.K_i.tolist()
             self._K_rows = ((k0[0], k0[1], k0[2]), (k1[0], k1[1], k1[2]))
@@ -192,6 +214,8 @@ class Firmware:
             if self.phase is Phase.RUNNING:
                 self.phase = Phase.FAILSAFE
                 self.counters.failsafe_entries += 1
+                if self.estimator is not None:
+                    self.estimator.reset_link()
             if self.phase is Phase.FAILSAFE:
                 self.counters.failsafe_ticks += 1
             f_cmd, seq = (0.0, 0.0), -1
@@ -201,6 +225,8 @@ class Firmware:
         f, saturated = self.actuator.apply(now, f_cmd)
         if saturated:
             self.counters.saturated_ticks += 1
+            if self.estimator is not None and seq >= 0:
+                self.estimator.mark_saturated(seq)
         return Outputs(f, seq, self.phase, saturated)
 
     def _command(self, now: float, inputs: Inputs) -> tuple[Vec2 | None, int]:
@@ -215,8 +241,19 @@ class Firmware:
         if state is None or now - state.received_at > timeout:
             return None, -1
         assert self._K_rows is not None
+        if self.estimator is not None:
+            return self._adaptive_command(state), state.seq
         f = decentralized_force_floats(self._K_rows, state.e, state.e_dot, self.config.gains)
         return f, state.seq
+
+    def _adaptive_command(self, state: PlantSample) -> Vec2:
+        """f_i = K_i G_hat^-1 phi(e): learn from the last two states, then command."""
+        assert self.estimator is not None and self._K_rows is not None
+        self.estimator.observe(state.seq, state.e, state.e_dot)
+        v = self.estimator.command(state.seq, phi(state.e, state.e_dot, self.config.gains))
+        (a, b, c), (d, g, h) = self._K_rows
+        v0, v1, v2 = float(v[0]), float(v[1]), float(v[2])
+        return (a * v0 + b * v1 + c * v2, d * v0 + g * v1 + h * v2)
 
     def shutdown(self, now: float) -> Outputs:
         """Enter SHUTDOWN and return the zero force to publish last."""

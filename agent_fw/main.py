@@ -115,6 +115,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kd", type=float, default=Gains().K_d, help="K_d (5)")
     p.add_argument("--controller", choices=CONTROLLERS, default="decentralized")
     p.add_argument(
+        "--mass", type=float, default=1.0, help="the object's mass, for --controller adaptive [kg]"
+    )
+    p.add_argument(
+        "--inertia",
+        type=float,
+        default=1.0,
+        help="the object's moment of inertia, for --controller adaptive [kg m^2]",
+    )
+    p.add_argument(
         "--clock",
         choices=CLOCKS,
         default="realtime",
@@ -206,6 +215,8 @@ def config_from_args(
         index=args.index if index is None else index,
         watchdog_timeout=watchdog,
         controller=args.controller,
+        mass=args.mass,
+        inertia=args.inertia,
     )
 
 

@@ -605,6 +605,8 @@ class Launcher:
             cmd += ["--watchdog", repr(s.watchdog)]
         if s.rt_priority:
             cmd += ["--rt-priority", str(s.rt_priority)]
+        if s.controller == "adaptive":  # the law needs the object's known m and I
+            cmd += ["--mass", repr(s.mass), "--inertia", repr(s.inertia)]
         return cmd
 
     def start_plant(self) -> None:

@@ -74,11 +74,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--controller",
-        choices=("decentralized", "centralized"),
+        choices=("decentralized", "centralized", "adaptive"),
         default="decentralized",
         help="decentralized (default): each agent's own K_i phi(e), no communication; "
         "centralized: the paper's benchmark, a coordinator process computes J+ phi(e) from every "
-        "agent's reported attachment and commands each agent's force",
+        "agent's reported attachment and commands each agent's force; adaptive: each agent "
+        "learns how the swarm answers its signal and feeds K_i G_hat^-1 phi(e), no "
+        "communication (agent_fw/adaptive.py)",
     )
     p.add_argument(
         "--duration",

@@ -43,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--controller",
         choices=CONTROLLERS,
         default="decentralized",
-        help="decentralized (eq. 10, default) or centralized (eq. 8)",
+        help="decentralized (eq. 10, default), centralized (eq. 8) or adaptive (each agent "
+        "learns T and feeds K_i G_hat^-1 phi; needs --rate; agent_fw/adaptive.py)",
     )
     p.add_argument(
         "--rate",
@@ -126,6 +127,9 @@ def run(args: argparse.Namespace) -> int:
     # T maps phi(e) to the resultant the object feels: the gains come from the measured points
     # r_hat, the forces act at the true r (with noise, T differs from what the agents assume).
     r_hat = scenario.r_hat()
+    if scenario.controller == "adaptive":  # the T its agents learn; the loop is time-varying
+        out["T"] = _matrix(full_jacobian(scenario.r) @ decentralized_gains(r_hat).reshape(-1, 3))
+        return _print_or_json(out, scenario, args)
     if scenario.controller == "decentralized":
         T = full_jacobian(scenario.r) @ decentralized_gains(r_hat).reshape(-1, 3)
         if scenario.noise == 0:
@@ -139,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
         sampled = sampled_stability(T, scenario.gains, params.m, params.I, period)
         margin = delay_margin(T, scenario.gains, params.m, params.I, period)
         out["sampled"] = {**sampled.as_dict(), "delay_margin": margin}
+    return _print_or_json(out, scenario, args)
+
+
+def _print_or_json(out: dict[str, object], scenario: Scenario, args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
