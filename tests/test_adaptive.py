@@ -1,0 +1,128 @@
+"""agent_fw.adaptive: the measured wrench, the estimator's convergence and its bounds, and the
+adaptive law in the reference simulator under a control delay at N = 64."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent_fw.adaptive import (
+    AdaptiveEstimator,
+    AdaptiveParams,
+    gain_matrix,
+    initial_estimate,
+    measured_wrench,
+    rls_update,
+)
+from agent_fw.control_law import Gains
+from plant.model import ObjectParams, object_error, object_error_rate, rim_points, rk4_step
+from plant.reference import Scenario, simulate
+
+PARAMS = AdaptiveParams()
+LAM = PARAMS.forgetting(0.01)
+# A T of a lopsided formation (eq. 17 shape, not symmetric), invertible.
+T_KNOWN = np.array([[3.0, 0.0, -4.0], [0.0, 3.0, 6.0], [-0.3, 0.4, 3.0]])
+
+
+def test_measured_wrench_recovers_a_held_resultant_from_two_states():
+    p = ObjectParams(m=2.0, I=0.5)
+    y0 = np.array([0.1, -0.2, 0.3, 0.4, -0.1, 0.8])
+    F = np.array([1.5, -2.0, 0.7])
+    h, n_sub = 0.01, 10
+    y1 = y0
+    for _ in range(n_sub):
+        y1 = rk4_step(y1, F, h / n_sub, p)
+    target = (1.0, 1.0, 1.0)
+    W = measured_wrench(
+        object_error(y0, target),
+        object_error_rate(y0),
+        object_error(y1, target),
+        object_error_rate(y1),
+        h,
+        p.m,
+        p.I,
+    )
+    np.testing.assert_allclose(W, F, rtol=1e-4)
+
+
+def _excite(est, T, rng, n, noise=0.0, use=True):
+    for _ in range(n):
+        v = rng.standard_normal(3)
+        W = T @ v + noise * rng.standard_normal(3)
+        est = rls_update(est, v, W, use, LAM, PARAMS)
+    return est
+
+
+def test_estimator_converges_to_a_known_T_and_then_inverts_it():
+    rng = np.random.default_rng(1)
+    est = _excite(initial_estimate(PARAMS), T_KNOWN, rng, 200)
+    # what is left is the prior g0 I, weighted 1 / p0 and forgotten by lambda^200
+    np.testing.assert_allclose(est.theta, T_KNOWN, atol=1e-5)
+    G = gain_matrix(est, PARAMS)
+    np.testing.assert_allclose(T_KNOWN @ np.linalg.solve(G, np.ones(3)), np.ones(3), atol=1e-4)
+
+
+def test_scalar_gain_before_trust_is_the_gain_norm():
+    """One sample leaves two directions unknown: G_hat is g_s I with g_s = |W| / |v|."""
+    est = initial_estimate(PARAMS)
+    v = np.array([0.2, 0.1, -0.1])
+    est = rls_update(est, v, T_KNOWN @ v, True, LAM, PARAMS)
+    G = gain_matrix(est, PARAMS)
+    # the prior's weight s0 is forgotten once, as the data will be
+    expected = np.sqrt(
+        (LAM * PARAMS.g0**2 * PARAMS.s0 + np.sum((T_KNOWN @ v) ** 2)) / (LAM * PARAMS.s0 + v @ v)
+    )
+    np.testing.assert_allclose(G, expected * np.eye(3), rtol=1e-12)
+
+
+def test_no_update_without_excitation_or_when_told_not_to():
+    rng = np.random.default_rng(2)
+    est0 = _excite(initial_estimate(PARAMS), T_KNOWN, rng, 30)
+    frozen = _excite(est0, 100.0 * T_KNOWN, rng, 50, use=False)
+    np.testing.assert_array_equal(frozen.theta, est0.theta)
+    np.testing.assert_array_equal(frozen.P, est0.P)
+    # zero signal: the estimator object never updates below phi_min
+    est = AdaptiveEstimator(PARAMS, 0.01, 1.0, 1.0)
+    for k in range(200):
+        est.observe(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        est.command(k, np.zeros(3))
+    assert est.updates == 0
+    np.testing.assert_array_equal(est.estimate.theta, PARAMS.g0 * np.eye(3))
+
+
+def test_estimate_stays_bounded_under_noise_and_wrong_data():
+    rng = np.random.default_rng(3)
+    est = initial_estimate(PARAMS)
+    for _ in range(2000):
+        v = 1e-3 * rng.standard_normal(3)  # weak excitation: the covariance would wind up
+        W = rng.standard_normal(3) * 10.0  # pure noise, unrelated to v
+        est = rls_update(est, v, W, True, LAM, PARAMS)
+        s = np.linalg.svd(est.theta, compute_uv=False)
+        assert np.all(np.isfinite(est.theta)) and np.all(np.isfinite(est.P))
+        assert s.min() >= PARAMS.g_min * (1 - 1e-9) and s.max() <= PARAMS.g_max * (1 + 1e-9)
+        assert np.trace(est.P) <= PARAMS.p_max * (1 + 1e-9)
+    G = gain_matrix(est, PARAMS)
+    assert np.linalg.svd(G, compute_uv=False).min() >= PARAMS.g_min * (1 - 1e-9)
+
+
+def test_saturated_command_is_not_learned_from():
+    est = AdaptiveEstimator(PARAMS, 0.01, 1.0, 1.0)
+    est.observe(0, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    est.command(0, np.array([10.0, 10.0, 10.0]))
+    est.mark_saturated(0)
+    est.observe(1, (1.0, 1.0, 1.0), (-0.5, -0.5, -0.5))
+    assert est.updates == 0
+    est.command(1, np.array([10.0, 10.0, 10.0]))
+    est.observe(2, (1.0, 1.0, 1.0), (-1.0, -1.0, -1.0))
+    assert est.updates == 1
+
+
+def test_64_agents_one_period_late_fixed_diverges_adaptive_converges():
+    """Reference simulator (lockstep has no delay): 100 Hz, Table 1 gains, forces acting one
+    control period after the state they were computed from."""
+    r = rim_points(360.0 / 64 * np.arange(64), 0.2)
+    kw = dict(r=r, gains=Gains(10.0, 5.0), rate=100.0, delay=1)
+    fixed = simulate(Scenario(controller="decentralized", **kw), t_end=10.0, method="rk4")
+    adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    assert fixed.diverged or fixed.final_error > 1.0
+    assert adaptive.converged or adaptive.final_error < 1e-3
+    assert adaptive.settling_time is not None and adaptive.settling_time < 3.0
