@@ -28,7 +28,11 @@ a shared 3 x 3 covariance P and forgetting factor lambda = exp(-h / memory):
 
     k = P v / (lambda + v^T P v),   Theta += (W - Theta v) k^T,   P = (P - k v^T P) / lambda
 
-then G_hat = Theta with its singular values clipped to [g_min, g_max]. If G_hat = T the
+with Theta's singular values clipped to [g_min, g_max] after each step. Beside it a scalar gain
+g_s = sqrt(sum lambda^j |W_j|^2 / sum lambda^j |v_j|^2) (with the prior's weight s0). G_hat is
+g_s I until every direction is learned (trace(P) <= p_trust and sigma_min(Theta) > 2 g_min),
+Theta after: inverting a half-learned Theta of a far-from-symmetric T can ask for huge forces,
+the scalar cannot (|W| is then about |phi|, in T's direction). If G_hat = T the
 resultant is W = T T^-1 phi = phi: the centralized response (12), for any N and formation.
 Agents with identical data (the same published states, the same starting estimate, neither
 saturated) compute the same G_hat, hence the same v_k, so (A2) holds exactly.
