@@ -97,7 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "centralized: the paper's benchmark, a coordinator process computes J+ phi(e) from every "
         "agent's reported attachment and commands each agent's force; adaptive: each agent "
         "learns how the swarm answers its signal and feeds K_i G_hat^-1 phi(e), no "
-        "communication (agent_fw/adaptive.py)",
+        "communication; experimental: see docs/adaptive.md for where it fails",
     )
     p.add_argument(
         "--duration",
