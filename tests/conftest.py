@@ -10,7 +10,8 @@ chosen by ancestry only, never by name.
 
 The one process the pytest process keeps on purpose, multiprocessing's resource tracker (it
 starts with the first spawned ``multiprocessing`` child and lives until pytest exits), is
-started before the first test, so it is part of every test's "before".
+started before the first test and never counted: should a test's signal end it, multiprocessing
+starts a new one, known by the pid multiprocessing holds for it.
 """
 
 from __future__ import annotations
@@ -106,7 +107,7 @@ def no_leaked_processes(request: pytest.FixtureRequest) -> Iterator[None]:
     before = descendants(me)
     yield
     _reap_new_zombies(me, before)
-    leaked = descendants(me) - before
+    leaked = descendants(me) - before - {resource_tracker._resource_tracker._pid}
     if not leaked:
         return
     described = {pid: command_line(pid) for pid in sorted(leaked)}
