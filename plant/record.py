@@ -23,6 +23,12 @@ Channels (one schema each, see ``_channel_schemas``):
 - ``/telemetry`` agent_id plus an arbitrary flat dict of numbers and strings.
 - ``/summary``   one object at the end (settling_time, converged, final_error, ...).
 
+Beside them, three channels in Foxglove's well-known schemas, which Foxglove draws as they are
+(``/tf`` foxglove.FrameTransform, ``/scene`` foxglove.SceneUpdate, ``/log`` foxglove.Log; see
+plant/scene.py). McapFile builds them from the messages above as it writes them, so they cost
+the plant nothing where the MCAP file is written in the record writer process; the reader here
+skips them. deploy/foxglove_layout.json lays them out in Foxglove.
+
 Log times. ``log_time`` and ``publish_time`` are the message's *simulation* time in integer
 nanoseconds (``round(t * 1e9)``), not the wall clock, so a lockstep run and a real-time run of the
 same scenario line up in Foxglove. ``/scenario`` is logged at 0; ``/telemetry`` at its own ``t`` if
@@ -57,7 +63,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -69,6 +75,9 @@ from mcap.records import Channel, Footer, Message
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
+from plant.scene import SCENE_TOPICS, SceneBuilder, scene_schemas
+from plant.scene import SCHEMA_NAMES as SCENE_SCHEMA_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -250,9 +259,10 @@ class McapFile:
     The costly half of recording (the mcap writer's per-message work is pure Python, and a flush
     compresses the chunk); RunRecorder does the cheap half (JSON, log times, the flush schedule)
     and hands each message here, or to plant.record_writer's process that runs one of these.
+    With ``scene`` (the default) it also writes the drawing channels of plant/scene.py.
     """
 
-    def __init__(self, file: BinaryIO) -> None:
+    def __init__(self, file: BinaryIO, *, scene: bool = True) -> None:
         self._file = file
         # zstd chunks: Foxglove and PlotJuggler read them, and they shrink the JSON ~3.5x.
         # Message indexes stay on (the default): ~16 B a message outside the chunks, but they
@@ -271,6 +281,21 @@ class McapFile:
             self._channel_ids[topic] = self._writer.register_channel(
                 topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
             )
+        # The drawing channels (plant/scene.py), built here from the messages as they come.
+        self._scene = SceneBuilder() if scene else None
+        self._scene_sequence = dict.fromkeys(SCENE_TOPICS, 0)
+        if self._scene is not None:
+            schemas = scene_schemas()
+            for topic in SCENE_TOPICS:
+                name = SCENE_SCHEMA_NAMES[topic]
+                schema_id = self._writer.register_schema(
+                    name=name,
+                    encoding=SchemaEncoding.JSONSchema,
+                    data=json.dumps(schemas[name]).encode(),
+                )
+                self._channel_ids[topic] = self._writer.register_channel(
+                    topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+                )
 
     def add(self, topic: str, log_ns: int, sequence: int, data: bytes) -> None:
         self._writer.add_message(
@@ -280,14 +305,36 @@ class McapFile:
             publish_time=log_ns,
             sequence=sequence,
         )
+        if self._scene is not None:
+            self._add_drawing(self._scene.feed(topic, log_ns, data))
+
+    def _add_drawing(self, messages: Iterable[tuple[str, int, bytes]]) -> None:
+        """Write the drawing messages; a failure to draw stops the drawing, never the record."""
+        try:
+            drawn = list(messages)
+        except Exception:
+            log.exception("cannot draw the run's scene; the record goes on without /scene")
+            self._scene = None
+            return
+        for topic, log_ns, data in drawn:
+            self._scene_sequence[topic] += 1
+            self._writer.add_message(
+                channel_id=self._channel_ids[topic],
+                log_time=log_ns,
+                data=data,
+                publish_time=log_ns,
+                sequence=self._scene_sequence[topic],
+            )
 
     def flush(self) -> None:
         """Finish the open chunk, write it and its indexes, flush the file object."""
         self._writer.flush()
 
     def close(self) -> None:
-        """Write the footer and summary section and close the file."""
+        """Write the last scene, the footer and summary section, and close the file."""
         try:
+            if self._scene is not None:
+                self._add_drawing(self._scene.finish())
             self._writer.finish()
         finally:
             self._file.close()

@@ -4,8 +4,10 @@ Recording a tick costs the plant about 80 us of Python (mcap's writer is pure Py
 flush compresses a chunk), and in lockstep the plant's tick is the critical path of the whole
 swarm: while it records, every agent waits. So the plant keeps the cheap half of recording
 (RunRecorder: the JSON encoding, log times, the flush schedule) and sends each encoded message
-down a pipe to this process, which runs the McapFile. `WriterProcess` is the plant's end (a
-RecordSink), `main` the process (`python -m plant.record_writer FD`).
+down a pipe to this process, which runs the McapFile (and so also builds the record's
+Foxglove drawing channels, plant/scene.py, from those messages: off the plant's tick).
+`WriterProcess` is the plant's end (a RecordSink), `main` the process
+(`python -m plant.record_writer FD`).
 
 The file is opened by the plant (so a bad path fails there, at once) and inherited as file
 descriptor FD. The pipe carries frames, each a header `<BBIqI` (op, topic index in

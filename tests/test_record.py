@@ -31,6 +31,7 @@ from plant.record import (
     resolve_record_path,
 )
 from plant.record_cli import plot, register, show
+from plant.scene import SCENE_TOPICS
 
 AGENTS = ("a0", "a1", "a2", "a3")
 DT = 0.01
@@ -171,7 +172,7 @@ def test_file_is_an_indexed_mcap_with_json_channels_and_sim_time_log_times(tmp_p
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
         channels = {c.topic: c for c in summary.channels.values()}
-        assert set(channels) == set(TOPICS)
+        assert set(channels) == set(TOPICS) | set(SCENE_TOPICS)  # tests/test_scene.py
         for channel in channels.values():
             assert channel.message_encoding == "json"
             schema = summary.schemas[channel.schema_id]
