@@ -581,14 +581,20 @@ def _assemble(p: Path, raw: list[tuple[str, bytes]], complete: bool) -> RunRecor
     )
 
 
+RUNS_DIR = Path("runs")  # where `eciton run` writes runs unless --out says otherwise
+
+
 def resolve_record_path(run: str | Path) -> Path:
-    """A run given as a file, or as a directory holding run.mcap or other *.mcap (newest wins).
+    """A run given as a file, as a directory holding run.mcap or other *.mcap (newest wins), or
+    by its name alone (a run directory under ./runs, `eciton run`'s default --out).
 
     Raises FileNotFoundError if the path does not exist or the directory holds no .mcap file.
     """
     p = Path(run)
     if p.is_file():
         return p
+    if not p.exists() and len(p.parts) == 1 and (RUNS_DIR / p).is_dir():
+        p = RUNS_DIR / p
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such run (neither a .mcap file nor a directory)")
     if not p.is_dir():

@@ -3,8 +3,8 @@
 The CLI dispatcher (deploy/cli.py) calls ``register(subparsers)``; each subcommand sets
 ``func``, which takes the parsed ``argparse.Namespace`` and returns an exit code (0, or 1 with a
 one-line message on stderr when the run cannot be found or read). ``show`` and ``plot`` are plain
-functions as well, for notebooks and tests. RUN is a .mcap file or a run directory (see
-``plant.record.resolve_record_path``); a crashed run's truncated record works too.
+functions as well, for notebooks and tests. RUN is a .mcap file, a run directory or a run's name
+under ./runs (see ``plant.record.resolve_record_path``); a crashed run's truncated record works too.
 """
 
 from __future__ import annotations
@@ -30,7 +30,10 @@ EVENT_COLOURS = {"join": "tab:green", "leave": "tab:orange", "stale": "tab:red"}
 MAX_EVENT_ROWS = 100
 MAX_VALUE_CHARS = 90
 
-_RUN_HELP = "a run record (.mcap), or a run directory holding run.mcap (or the newest *.mcap)"
+_RUN_HELP = (
+    "a run record (.mcap), a run directory holding run.mcap (or the newest *.mcap), or a run's "
+    "name under ./runs"
+)
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -70,6 +73,20 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         default=None,
         help="where to write the PNG (default: next to the record, <stem>.png)",
     )
+    plot_p.add_argument(
+        "--animate",
+        metavar="GIF",
+        type=Path,
+        default=None,
+        help="instead, write the run drawn from above as an animation (.gif; .mp4 where ffmpeg "
+        "is installed): the object, agents and force arrows, the trajectory, events, a clock",
+    )
+    plot_p.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="animation frames per second of sim time (default 12; fewer: a smaller file)",
+    )
     plot_p.set_defaults(func=_plot_command)
 
 
@@ -84,7 +101,12 @@ def _show_command(args: argparse.Namespace) -> int:
 
 def _plot_command(args: argparse.Namespace) -> int:
     try:
-        out = plot(args.run, out=args.out)
+        if args.animate is not None:
+            from plant.animate import FPS, animate  # matplotlib's Agg and Pillow, only here
+
+            out = animate(args.run, args.animate, fps=args.fps or FPS)
+        else:
+            out = plot(args.run, out=args.out)
     except (FileNotFoundError, ValueError) as exc:
         print(f"eciton plot: {exc}", file=sys.stderr)
         return 1

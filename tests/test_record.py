@@ -553,3 +553,12 @@ def test_json_bytes_read_back_as_what_json_dumps_writes(msg: dict) -> None:
         assert got == expected  # never null for a non-finite float
     else:
         assert json.loads(got) == json.loads(expected)
+
+
+def test_a_run_is_found_by_its_name_under_runs(tmp_path: Path, monkeypatch) -> None:
+    record = tmp_path / "runs" / "fig3-a" / "run.mcap"
+    _write_run(record, ticks=5)
+    monkeypatch.chdir(tmp_path)
+    assert resolve_record_path("fig3-a") == Path("runs") / "fig3-a" / "run.mcap"
+    with pytest.raises(FileNotFoundError):
+        resolve_record_path("fig3-b")
