@@ -29,6 +29,7 @@ def _command_modules() -> list:
         "deploy.compare_cmd",
         "plant.record_cli",
         "deploy.bench_cmd",
+        "deploy.view",
     ):
         try:
             modules.append(__import__(name, fromlist=["register"]))
