@@ -31,6 +31,7 @@ from plant.record import (
     resolve_record_path,
 )
 from plant.record_cli import plot, register, show
+from plant.scene import SCENE_TOPICS
 
 AGENTS = ("a0", "a1", "a2", "a3")
 DT = 0.01
@@ -171,7 +172,7 @@ def test_file_is_an_indexed_mcap_with_json_channels_and_sim_time_log_times(tmp_p
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
         channels = {c.topic: c for c in summary.channels.values()}
-        assert set(channels) == set(TOPICS)
+        assert set(channels) == set(TOPICS) | set(SCENE_TOPICS)  # tests/test_scene.py
         for channel in channels.values():
             assert channel.message_encoding == "json"
             schema = summary.schemas[channel.schema_id]
@@ -552,3 +553,12 @@ def test_json_bytes_read_back_as_what_json_dumps_writes(msg: dict) -> None:
         assert got == expected  # never null for a non-finite float
     else:
         assert json.loads(got) == json.loads(expected)
+
+
+def test_a_run_is_found_by_its_name_under_runs(tmp_path: Path, monkeypatch) -> None:
+    record = tmp_path / "runs" / "fig3-a" / "run.mcap"
+    _write_run(record, ticks=5)
+    monkeypatch.chdir(tmp_path)
+    assert resolve_record_path("fig3-a") == Path("runs") / "fig3-a" / "run.mcap"
+    with pytest.raises(FileNotFoundError):
+        resolve_record_path("fig3-b")
