@@ -28,13 +28,21 @@ import numpy as np
 from agent_fw.clock import LoopStats
 from agent_fw.firmware import AgentConfig, Command, Firmware, Inputs, Outputs, Phase, PlantSample
 from bus.keys import RunKeys
-from bus.messages import AgentAttachment, AgentForce, AgentTelemetry, ForceCommand, PlantState
+from bus.messages import (
+    AgentAttachment,
+    AgentForce,
+    AgentHardware,
+    AgentTelemetry,
+    ForceCommand,
+    PlantState,
+)
 from bus.session import Bus, Latest, Publisher
 
 logger = logging.getLogger(__name__)
 
 CLOCKS = ("realtime", "lockstep")
 ATTACHMENT_WAIT = 5.0  # [s] wall: at most this long for the coordinator to be known
+HARDWARE_WAIT = 5.0  # [s] wall: at most this long for the plant's declaration subscriber
 
 
 class AgentNode:
@@ -54,6 +62,9 @@ class AgentNode:
         self.loop_stats = LoopStats(config.period)
         self.force_pub: Publisher | None = None
         self.telemetry_pub: Publisher | None = None
+        self.hardware_pub: Publisher | None = None
+        self.hardware = AgentHardware(config.agent_id, config.r_i, config.f_max)
+        self.joined = False  # the plant's `join` event for this agent has come
         self.last_seq = -1  # newest plant tick answered
         self.published = 0  # forces published
         # Ports in: the newest state and its arrival time (real time), the newest command.
@@ -86,6 +97,7 @@ class AgentNode:
         agent_id = self.config.agent_id
         self.force_pub = bus.publisher(self.keys.force(agent_id))
         self.telemetry_pub = bus.publisher(self.keys.telemetry(agent_id))
+        self.hardware_pub = bus.publisher(self.keys.hardware(agent_id))
         if self.config.controller != "centralized":
             return
         command_key = self.keys.command(agent_id)
@@ -98,8 +110,18 @@ class AgentNode:
         attachment.put(AgentAttachment(agent_id, (float(r_hat[0]), float(r_hat[1]))))
 
     def go_live(self, bus: Bus) -> None:
-        """Declare this agent's liveliness token: from now on the plant counts it in."""
+        """Declare the hardware, then the liveliness token: the plant counts this agent in once
+        it holds both (bus/PROTOCOL.md, "Joining"); ``declare_hardware`` repeats the
+        declaration until the plant's `join` event for this agent comes."""
+        assert self.hardware_pub is not None, "declare() the node's ports first"
+        self.hardware_pub.wait_for_subscribers(HARDWARE_WAIT)
+        self.declare_hardware()
         bus.declare_token(self.keys.alive(self.config.agent_id))
+
+    def declare_hardware(self) -> None:
+        """Publish this agent's AgentHardware (the plant ignores identical repeats)."""
+        assert self.hardware_pub is not None, "declare() the node's ports first"
+        self.hardware_pub.put(self.hardware)
 
     def finish(self) -> None:
         """Shut the firmware down (no tick after this) and, in real time, publish a zero force.
@@ -149,7 +171,6 @@ class AgentNode:
                 agent_id=self.config.agent_id,
                 seq=int(seq),
                 f=out.f,
-                r=self.config.r_i,
                 t_agent=now,
                 dwell=max(0.0, now - arrived) if out.seq >= 0 else 0.0,
             )
@@ -201,7 +222,6 @@ class AgentNode:
                 agent_id=self.config.agent_id,
                 seq=msg.seq,
                 f=held.f,
-                r=self.config.r_i,
                 t_agent=sent,
                 dwell=sent - started,
             )

@@ -57,6 +57,7 @@ class AgentProcess:
         self._parent = os.getppid()
         self._next_housekeeping = 0.0
         self.nodes = [AgentNode(c, self.keys, clock) for c in configs]
+        self._by_id = {node.config.agent_id: node for node in self.nodes}
         executor = RealtimeExecutor if clock == "realtime" else LockstepExecutor
         self.executor: Executor = executor(self.nodes, self.keys, self.stop)
 
@@ -68,15 +69,23 @@ class AgentProcess:
     def _on_event(self, _key: str, msg: PlantEvent) -> None:
         if msg.kind == "end":
             self.request_stop(f"plant ended the run ({msg.detail or 'end'})")
+        elif msg.kind == "join":
+            node = self._by_id.get(msg.agent_id)
+            if node is not None:
+                node.joined = True  # the plant holds its declaration: no more repeats
 
     def housekeeping(self) -> None:
-        """Once a TELEMETRY_PERIOD of wall time: every node's telemetry; is the parent alive?"""
+        """Once a TELEMETRY_PERIOD of wall time: each node's hardware declaration again until
+        the plant has counted it in, then its telemetry; is the parent alive?"""
         wall = time.monotonic()
         if wall < self._next_housekeeping:
             return
         self._next_housekeeping = wall + TELEMETRY_PERIOD
         for node in self.nodes:
-            node.publish_telemetry()
+            if node.joined:
+                node.publish_telemetry()
+            else:
+                node.declare_hardware()
         if self.exit_with_parent and os.getppid() != self._parent:
             self.request_stop("parent process exited")
 

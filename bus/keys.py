@@ -10,6 +10,7 @@ Layout (see ``bus/PROTOCOL.md``)::
     eciton/<run>/plant/progress            PlantState      plant -> monitors (sub-sampled)
     eciton/<run>/plant/events              PlantEvent      plant -> anyone
     eciton/<run>/plant/alive               liveliness token of the plant
+    eciton/<run>/agent/<id>/hardware       AgentHardware   agent -> plant (declared on joining)
     eciton/<run>/agent/<id>/force          AgentForce      agent -> plant
     eciton/<run>/agent/<id>/alive          liveliness token of the agent
     eciton/<run>/agent/<id>/telemetry      AgentTelemetry  agent -> anyone
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 PREFIX = "eciton"
 """First chunk of every Eciton key expression."""
 
-AGENT_SUFFIXES: tuple[str, ...] = ("force", "alive", "telemetry", "attachment")
+AGENT_SUFFIXES: tuple[str, ...] = ("hardware", "force", "alive", "telemetry", "attachment")
 """Last chunk of the keys under ``eciton/<run>/agent/<id>/``."""
 
 COORD_SUFFIXES: tuple[str, ...] = ("command",)
@@ -132,6 +133,10 @@ class RunKeys:
         """Key of the AgentForce published by agent ``agent_id``."""
         return self._agent(agent_id, "force")
 
+    def hardware(self, agent_id: str) -> str:
+        """Key of the AgentHardware (mounting point, rated force) declared by ``agent_id``."""
+        return self._agent(agent_id, "hardware")
+
     def alive(self, agent_id: str) -> str:
         """Key of agent ``agent_id``'s liveliness token."""
         return self._agent(agent_id, "alive")
@@ -152,6 +157,11 @@ class RunKeys:
     def all_forces(self) -> str:
         """``.../agent/*/force``: every agent's force."""
         return f"{self.root}/agent/*/force"
+
+    @property
+    def all_hardware(self) -> str:
+        """``.../agent/*/hardware``: every agent's hardware declaration."""
+        return f"{self.root}/agent/*/hardware"
 
     @property
     def all_alive(self) -> str:
@@ -176,7 +186,7 @@ class RunKeys:
     def agent_id_from_key(self, key: str) -> str:
         """The ``<id>`` chunk of a per-agent key of this run.
 
-        Accepts ``eciton/<run>/agent/<id>/{force,alive,telemetry,attachment}`` and
+        Accepts ``eciton/<run>/agent/<id>/{hardware,force,alive,telemetry,attachment}`` and
         ``eciton/<run>/coord/<id>/command``; raises ValueError for anything else, including
         another run's key and a wildcard id.
         """

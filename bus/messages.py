@@ -45,8 +45,16 @@ import msgspec
 
 from bus.keys import is_valid_agent_id
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Value of the ``"v"`` entry of every message. Bumped only for incompatible changes."""
+
+OLD_VERSIONS: Mapping[int, str] = MappingProxyType(
+    {
+        1: "schema 1 is not accepted: since schema 2 an agent declares its mounting point r "
+        "once, in AgentHardware, and AgentForce carries no r",
+    }
+)
+"""Schema versions this decoder refuses by name (``old_version``), each with why."""
 
 MAX_PAYLOAD_BYTES = 4096
 """Largest payload ``decode`` accepts and ``encode`` produces."""
@@ -56,14 +64,17 @@ REASONS: tuple[str, ...] = (
     "not_msgpack",
     "not_a_map",
     "unknown_version",
+    "old_version",
     "wrong_type",
     "missing_field",
     "bad_field_type",
     "non_finite",
     "bad_shape",
     "bad_value",
+    "removed_field",
 )
-"""Every possible ``DecodeError.reason``."""
+"""Every possible ``DecodeError.reason``. When several apply, the first check to fail names it:
+the order is bus/PROTOCOL.md section 6's."""
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -114,18 +125,33 @@ class PlantState:
 class AgentForce:
     """An agent's force answering PlantState ``seq``.
 
-    ``f`` is the force in the object frame [N]; ``r`` is the agent's true mounting point in the
-    object frame [m], where the plant applies ``f``; ``t_agent`` is the agent's own clock [s];
-    ``dwell`` is how long the agent held state ``seq`` before publishing this force [s] (0 when
-    not measured), so the plant can split its round trip into transport and the agent's wait.
+    ``f`` is the force in the object frame [N], applied at the mounting point the agent
+    declared in its AgentHardware (never more than its rated force); ``t_agent`` is the agent's
+    own clock [s]; ``dwell`` is how long the agent held state ``seq`` before publishing this
+    force [s] (0 when not measured), so the plant can split its round trip into transport and
+    the agent's wait.
     """
 
     agent_id: str
     seq: int
     f: Vec2
-    r: Vec2
     t_agent: float
     dwell: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class AgentHardware:
+    """An agent's hardware, declared once when it joins: where its motor is mounted and what it
+    is rated for.
+
+    ``r`` is the agent's true mounting point in the object frame [m]: the plant applies every
+    force of this agent there. ``f_max`` is the rated force [N] (> 0): the plant never applies
+    more (it clips |f| to it); None means unlimited.
+    """
+
+    agent_id: str
+    r: Vec2
+    f_max: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,12 +201,30 @@ class ForceCommand:
     f: Vec2
 
 
-Message = PlantState | AgentForce | AgentTelemetry | PlantEvent | AgentAttachment | ForceCommand
-M = TypeVar("M", PlantState, AgentForce, AgentTelemetry, PlantEvent, AgentAttachment, ForceCommand)
+Message = (
+    PlantState
+    | AgentForce
+    | AgentHardware
+    | AgentTelemetry
+    | PlantEvent
+    | AgentAttachment
+    | ForceCommand
+)
+M = TypeVar(
+    "M",
+    PlantState,
+    AgentForce,
+    AgentHardware,
+    AgentTelemetry,
+    PlantEvent,
+    AgentAttachment,
+    ForceCommand,
+)
 
 MESSAGE_TYPES: tuple[type, ...] = (
     PlantState,
     AgentForce,
+    AgentHardware,
     AgentTelemetry,
     PlantEvent,
     AgentAttachment,
@@ -211,6 +255,15 @@ def _check_duration(name: str, v: Any) -> float:
     v = _check_float(name, v)
     if v < 0:
         raise DecodeError("bad_value", f"{name} = {v!r} is negative")
+    return v
+
+
+def _check_rating(name: str, v: Any) -> float | None:
+    if v is None:
+        return None
+    v = _check_float(name, v)
+    if not v > 0:
+        raise DecodeError("bad_value", f"{name} = {v!r} is not positive")
     return v
 
 
@@ -315,6 +368,10 @@ def _to_float(v: Any) -> float:
     return float(v)
 
 
+def _to_rating(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
 def _to_int(v: Any) -> int:
     return _index(v)
 
@@ -363,6 +420,7 @@ _KINDS: Mapping[str, tuple[_Checker, _Coercer]] = MappingProxyType(
     {
         "float": (_check_float, _to_float),
         "duration": (_check_duration, _to_float),
+        "rating": (_check_rating, _to_rating),
         "int": (_check_int, _to_int),
         "count": (_check_count, _to_int),
         "bool": (_check_bool, _to_bool),
@@ -392,9 +450,13 @@ _FIELD_KINDS: Mapping[type, tuple[tuple[str, str], ...]] = MappingProxyType(
             ("agent_id", "agent_id"),
             ("seq", "count"),
             ("f", "vec2"),
-            ("r", "vec2"),
             ("t_agent", "float"),
             ("dwell", "duration"),
+        ),
+        AgentHardware: (
+            ("agent_id", "agent_id"),
+            ("r", "vec2"),
+            ("f_max", "rating"),
         ),
         AgentTelemetry: (
             ("agent_id", "agent_id"),
@@ -427,6 +489,11 @@ _FIELD_KINDS: Mapping[type, tuple[tuple[str, str], ...]] = MappingProxyType(
     }
 )
 
+# Fields an incompatible version removed: a message that still carries one is refused
+# (``removed_field``) rather than its entry ignored as unknown, so a sender that believes it
+# sets the field learns that it does not.
+_REMOVED_FIELDS: Mapping[type, tuple[str, ...]] = MappingProxyType({AgentForce: ("r",)})
+
 _NO_DEFAULT = object()
 
 
@@ -437,6 +504,7 @@ _WIRE_TYPES: Mapping[str, Any] = MappingProxyType(
     {
         "float": _FINITE,
         "duration": Annotated[float, msgspec.Meta(ge=0.0, le=sys.float_info.max)],
+        "rating": Annotated[float, msgspec.Meta(gt=0.0, le=sys.float_info.max)] | None,
         "int": int,
         "count": Annotated[int, msgspec.Meta(ge=0)],
         "bool": bool,
@@ -461,6 +529,10 @@ class _Spec:
     # The msgspec fast path's decoder (None if a field kind has no typed equivalent); it
     # decodes to a struct whose fields are the dataclass's, in order, then "v" and "type".
     wire_decoder: msgspec.msgpack.Decoder | None = None
+    # Removed fields (_REMOVED_FIELDS) and the msgpack bytes of their names: a payload holding
+    # those bytes anywhere goes to the Python checks, which look for the entry itself.
+    removed: tuple[str, ...] = ()
+    removed_marks: tuple[bytes, ...] = ()
 
 
 def _wire_decoder(cls: type, kinds: tuple[tuple[str, str], ...]) -> msgspec.msgpack.Decoder | None:
@@ -498,7 +570,16 @@ def _build_spec(cls: type) -> _Spec:
             default = None
         dec.append((name, checker, default))
         enc.append((name, coercer))
-    return _Spec(cls, cls.__name__, tuple(dec), tuple(enc), _wire_decoder(cls, kinds))
+    removed = _REMOVED_FIELDS.get(cls, ())
+    return _Spec(
+        cls,
+        cls.__name__,
+        tuple(dec),
+        tuple(enc),
+        _wire_decoder(cls, kinds),
+        removed,
+        tuple(msgpack.packb(name) for name in removed),
+    )
 
 
 _SPECS: Mapping[type, _Spec] = MappingProxyType({cls: _build_spec(cls) for cls in MESSAGE_TYPES})
@@ -543,7 +624,12 @@ def _unpack_map(payload: bytes | bytearray | memoryview) -> dict[Any, Any]:
         raise DecodeError("not_msgpack", f"{type(exc).__name__}: {exc}"[:200]) from None
     if type(obj) is not dict:
         raise DecodeError("not_a_map", f"top-level {type(obj).__name__}")
+    for k in obj:
+        if type(k) is not str:
+            raise DecodeError("bad_field_type", f"map key {repr(k)[:40]} is not a str")
     v = obj.get("v", _NO_DEFAULT)
+    if type(v) is int and v in OLD_VERSIONS:
+        raise DecodeError("old_version", f"v = {v}: {OLD_VERSIONS[v]}")
     if type(v) is not int or v != SCHEMA_VERSION:
         shown = "missing" if v is _NO_DEFAULT else repr(v)[:40]
         raise DecodeError("unknown_version", f"v = {shown}, this decoder knows {SCHEMA_VERSION}")
@@ -551,6 +637,13 @@ def _unpack_map(payload: bytes | bytearray | memoryview) -> dict[Any, Any]:
 
 
 def _build(spec: _Spec, obj: dict[Any, Any]) -> Any:
+    for name in spec.removed:
+        if name in obj:
+            raise DecodeError(
+                "removed_field",
+                f"{spec.name}.{name} was removed in schema {SCHEMA_VERSION} "
+                "(the mounting point is declared once, in AgentHardware)",
+            )
     values = []
     get = obj.get
     for name, check, default in spec.decode_fields:
@@ -586,6 +679,11 @@ def _decode_fast(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any | 
     fast = spec.wire_decoder
     if fast is None or len(payload) > MAX_PAYLOAD_BYTES:
         return None
+    if spec.removed_marks and type(payload) is memoryview:
+        payload = payload.tobytes()
+    for mark in spec.removed_marks:
+        if mark in payload:
+            return None  # perhaps a removed field's entry: the Python checks decide
     try:
         wire = fast.decode(payload)
     except (msgspec.ValidationError, msgspec.DecodeError):

@@ -1,8 +1,9 @@
 """The plant's physics and bookkeeping, free of processes and the bus.
 
 PlantCore owns the object's state and each agent's latest force. A force acts at the agent's true
-contact point r_i (which the agent reports: it is its physical mounting) and is held until it is
-replaced, until the agent leaves, or until it is older than the staleness timeout. The object is
+contact point r_i (the mounting point it declared when it joined, plant.presence), never larger
+than its rated force (clamp_to_rating), and is held until it is replaced, until the agent
+leaves, or until it is older than the staleness timeout. The object is
 integrated at a fixed physics step with the same model functions as the reference simulator.
 
 The forces are summed in agent-id order, whatever order they arrived in, so the same forces give
@@ -36,6 +37,24 @@ from plant.model import (
 )
 
 
+RATING_TOLERANCE = 1e-9
+"""A force within this relative margin of the rating is left as it is: an agent that clips its
+own force to f_max gets a norm a rounding away from f_max, either way, and a second clip would
+only change its last bits."""
+
+
+def clamp_to_rating(f, f_max: float | None) -> tuple[tuple[float, float], bool]:
+    """(f with |f| clipped to f_max, direction kept; whether it was clipped). None: no limit."""
+    fx, fy = float(f[0]), float(f[1])
+    if f_max is None:
+        return (fx, fy), False
+    norm = math.hypot(fx, fy)
+    if norm <= f_max * (1.0 + RATING_TOLERANCE):
+        return (fx, fy), False
+    scale = f_max / norm
+    return (fx * scale, fy * scale), True
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     params: ObjectParams = field(default_factory=ObjectParams)
@@ -61,6 +80,12 @@ class PlantConfig:
     @property
     def tick_period(self) -> float:
         return 1.0 / self.tick_rate
+
+    @property
+    def stale_ticks(self) -> int:
+        """The staleness timeout in ticks: a real-time force tagged with a state older than
+        this many ticks behind the newest is refused (``seq_stale``)."""
+        return max(1, math.ceil(self.stale_timeout * self.tick_rate - 1e-9))
 
     @property
     def substeps(self) -> int:

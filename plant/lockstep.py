@@ -1,8 +1,11 @@
 """The lockstep barrier: the plant's tick advances when every live agent has answered it.
 
-The barrier publishes tick k and waits until every live agent has answered with a force tagged
-k, or until the per-tick wall-clock deadline; only answers tagged k, received while tick k is
-open, act on tick k. An agent that dies or stalls is released by its liveliness withdrawal
+The barrier publishes tick k and waits until every member (an agent with a live token and a
+hardware declaration, plant.presence) has answered with a force tagged k, or until the per-tick
+wall-clock deadline; only answers tagged k, received while tick k is open, from members, act on
+tick k, each at its agent's declared mounting point and clipped to its rated force. An answer
+from anyone else is refused and counted (no token: an intruder; a token without declaration:
+undeclared), and a token that never declares is never waited for. An agent that dies or stalls is released by its liveliness withdrawal
 (on_leave) or by the deadline (a `barrier_timeout` event), so the run never hangs. A timed-out
 agent is not waited for again until one of its answers makes it in time (`barrier_rejoin`); its
 late answers are counted and dropped (`late_answer`). The answer that empties the set of
@@ -20,7 +23,7 @@ import threading
 import time
 
 from bus.messages import AgentForce
-from plant.core import ForceSlot, PlantCore
+from plant.core import ForceSlot, PlantCore, clamp_to_rating
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
@@ -69,6 +72,17 @@ class LockstepBarrier:
         """An answer; the one that completes the open tick runs it."""
         agent_id = msg.agent_id
         with self.cond:
+            presence = self.presence
+            if agent_id not in presence.live:
+                if agent_id in presence.left and agent_id not in presence.tokens:
+                    # Sent before its agent's token was withdrawn, but zenoh-python hands each
+                    # subscription's samples to a thread of its own, so the answer and the
+                    # leave are handled here in either order. Its tick closed without it
+                    # (dropped, bus/PROTOCOL.md section 7): not the agent's lateness.
+                    self.metrics.answers_after_leave += 1
+                else:
+                    presence.admit(agent_id, "AgentForce")  # counted: no token, or undeclared
+                return
             self.metrics.answer_received(msg, now)
             if msg.seq == self.open_tick:
                 if agent_id in self.answers:  # the first answer to a tick is the one that acts
@@ -80,12 +94,6 @@ class LockstepBarrier:
                     waiting.discard(agent_id)
                     if not waiting:
                         self.advance()
-            elif agent_id in self.presence.left:
-                # Sent before its agent's token was withdrawn, but zenoh-python hands each
-                # subscription's samples to a thread of its own, so the answer and the leave
-                # are handled here in either order. Its tick closed without it (dropped,
-                # bus/PROTOCOL.md section 7): not the agent's lateness.
-                self.metrics.answers_after_leave += 1
             else:  # tagged with a tick that is closed: never applied to another one
                 self.metrics.late_answers += 1
                 self.late_from.add(agent_id)
@@ -128,7 +136,7 @@ class LockstepBarrier:
 
     def open(self) -> None:
         """Open the current tick: whom to wait for, its deadline; publish its state."""
-        if self.presence.changes:
+        if self.presence.pending:
             self._apply_presence()
         self.open_tick = self.core.seq
         self.answers = {}
@@ -161,17 +169,18 @@ class LockstepBarrier:
         self.open_tick = -1
         self.answers = {}
         self.waiting = set()
-        if self.presence.changes:
+        if self.presence.pending:
             self._apply_presence()
         self._release(k, missing)
         self._report_late(late)
         # Only answers tagged k act on tick k (answers holds nothing else), in agent-id order.
-        core.set_forces(
-            {
-                agent_id: ForceSlot(msg.f, msg.r, k, received)
-                for agent_id, (msg, received) in sorted(answers.items())
-            }
-        )
+        hardware, slots = self.presence.hardware, {}
+        for agent_id, (msg, received) in sorted(answers.items()):
+            hw = hardware[agent_id]  # answers come from members only: declared
+            f, clamped = clamp_to_rating(msg.f, hw.f_max)
+            self.metrics.forces_clamped += clamped
+            slots[agent_id] = ForceSlot(f, hw.r, k, received)
+        core.set_forces(slots)
         for agent_id in sorted(self.released.intersection(answers)):
             self.released.discard(agent_id)
             self.events.emit("barrier_rejoin", agent_id, f"answered tick {k} in time")

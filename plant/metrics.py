@@ -49,6 +49,7 @@ class RunMetrics:
         self.answers_after_leave = 0  # lockstep: answers overtaken by their agent's leave
         self.duplicate_answers = 0  # lockstep: second answers from one agent to a tick
         self.stalls = 0  # real time: the plant fell behind wall time and re-anchored its clock
+        self.forces_clamped = 0  # forces above their agent's rated force, clipped to it
 
     def state_sent(self, seq: int, now: float) -> None:
         self.sent_at[seq] = now
@@ -92,8 +93,13 @@ class RunMetrics:
         agents_seen: list[str],
         agents_dropped: list[str],
         rejections: dict[str, int],
+        agents_gone: dict[str, str] | None = None,
+        rejected: dict[str, int] | None = None,
+        intruders: dict[str, dict[str, int]] | None = None,
+        silent_tokens: list[str] | None = None,
     ) -> dict[str, Any]:
-        """The run's summary, as the record and `eciton run` report it."""
+        """The run's summary, as the record and `eciton run` report it (its fields are listed
+        in bus/PROTOCOL.md, "Run summary")."""
         settled = core.settle.entered_at
         lat50, lat99 = percentiles_ms(list(self.latency))
         del50, del99 = percentiles_ms(list(self.control_delay))
@@ -134,4 +140,9 @@ class RunMetrics:
             "agent_overruns": int(sum(t.overruns for t in telemetry)),
             "agent_ticks": int(sum(t.ticks for t in telemetry)),
             "rejections": rejections,
+            "agents_gone": dict(agents_gone or {}),
+            "rejected": dict(rejected or {}),
+            "intruders": {a: dict(n) for a, n in (intruders or {}).items()},
+            "silent_tokens": list(silent_tokens or []),
+            "forces_clamped": self.forces_clamped,
         }

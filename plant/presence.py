@@ -1,45 +1,135 @@
-"""Who is taking part: the agents' liveliness as Zenoh reports it, and what the plant made of it.
+"""Who is taking part: the agents' tokens and hardware declarations, and who was refused.
 
-Zenoh's liveliness callback thread calls on_alive (with the plant's lock held); the driving
-loop applies the changes at a tick boundary (apply): a join is recorded, a leave drops the
-agent's force. ``dropped`` says, for each agent gone, why (it left, or its forces went stale).
+An agent takes part (is a *member*) while its liveliness token is present and the plant holds
+its hardware declaration (bus.messages.AgentHardware: mounting point r, rated force f_max). The
+declaration may arrive before the token (an agent publishes it first), after it (the two reach
+the plant on different threads) or again later (agents re-publish it until they see their
+`join`): a declaration without a token is held until its token comes, an identical repeat is
+ignored, and a different one for an id already declared is refused (`redeclared`): the first
+declaration holds for the whole run, so no process can move an agent's mounting point.
+
+Zenoh's callback threads call on_alive, on_hardware and refuse with the plant's lock held; the
+driving loop applies the changes at a tick boundary (apply): a join or a leave is recorded, a
+leave drops the agent's force, each refused id is reported once per reason (`intruder` when it
+had no live token). ``dropped`` says, for each agent gone, why (it left, or its forces went
+stale). A token that does not declare within ``declare_timeout`` is never a member: nobody waits
+for it, and it is reported once (`silent_token`).
 """
 
 from __future__ import annotations
 
 import threading
+import time
+from collections import Counter
 
+from bus.messages import AgentHardware
 from plant.core import PlantCore
 from plant.outlets import EventLog
 
+NO_TOKEN = "no_token"  # from an id whose token is not present (and never was, or came back)
+AFTER_LEAVE = "after_leave"  # from an agent whose token went: in flight when it left
+UNDECLARED = "undeclared"  # from a live token whose hardware declaration the plant has not got
+REDECLARED = "redeclared"  # a second, different declaration for an id already declared
+
 
 class Presence:
-    """The live agents and their comings and goings."""
+    """The members, the tokens, the declarations, and what was refused and why."""
 
-    def __init__(self, cond: threading.Condition, core: PlantCore, events: EventLog) -> None:
+    def __init__(
+        self,
+        cond: threading.Condition,
+        core: PlantCore,
+        events: EventLog,
+        declare_timeout: float = 1.0,
+    ) -> None:
         self.cond = cond
         self.core = core
         self.events = events
-        # Shared with the liveliness callback, guarded by cond:
-        self.live: set[str] = set()
+        self.declare_timeout = declare_timeout  # [s] wall
+        # Shared with the Zenoh callbacks, guarded by cond:
+        self.tokens: set[str] = set()  # ids whose liveliness token is present
+        self.hardware: dict[str, AgentHardware] = {}  # accepted declarations, for the run
+        self.held: dict[str, AgentHardware] = {}  # declarations waiting for their token
+        self.live: set[str] = set()  # members: token present and declared
         self.left: set[str] = set()  # agents whose token went, until they come back
-        self.changes: list[tuple[str, bool]] = []  # (agent_id, alive) not applied yet
+        self.changes: list[tuple[str, bool]] = []  # (agent_id, member) not applied yet
+        self.undeclared_since: dict[str, float] = {}  # token without declaration -> since
+        self.rejected: Counter[str] = Counter()  # reason -> messages refused
+        self.intruders: dict[str, Counter[str]] = {}  # id without token -> reason -> count
+        self._to_report: list[tuple[str, str, str]] = []  # (agent_id, reason, message type)
+        self._reported: set[tuple[str, str]] = set()
         # The loop's only:
-        self.seen: dict[str, float] = {}  # agent -> sim time first seen
+        self.seen: dict[str, float] = {}  # agent -> sim time it first joined
         self.dropped: dict[str, str] = {}  # agent -> why, while it is gone
+        self.silent: set[str] = set()  # tokens reported as never declaring
 
+    # --- Zenoh callbacks (the caller holds cond) ------------------------------------------
     def on_alive(self, agent_id: str, alive: bool) -> None:
-        """A liveliness token appeared or went (the caller holds cond)."""
+        """A liveliness token appeared or went."""
         if alive:
-            self.live.add(agent_id)
+            self.tokens.add(agent_id)
             self.left.discard(agent_id)
+            held = self.held.pop(agent_id, None)
+            if held is not None and agent_id not in self.hardware:
+                self.hardware[agent_id] = held
+            if agent_id in self.hardware:
+                self._member(agent_id, True)
+            else:
+                self.undeclared_since[agent_id] = time.monotonic()
+        else:
+            self.tokens.discard(agent_id)
+            self.undeclared_since.pop(agent_id, None)
+            self.left.add(agent_id)
+            if agent_id in self.live:
+                self._member(agent_id, False)
+
+    def on_hardware(self, msg: AgentHardware) -> None:
+        """A hardware declaration: accepted, held for its token, ignored or refused."""
+        agent_id = msg.agent_id
+        known = self.hardware.get(agent_id)
+        if known is not None:
+            if known != msg:
+                self.refuse(agent_id, REDECLARED, "AgentHardware")
+            return  # the first declaration holds; a repeat is no news
+        if agent_id not in self.tokens:
+            self.held[agent_id] = msg  # the token usually follows at once
+            return
+        self.hardware[agent_id] = msg
+        self.undeclared_since.pop(agent_id, None)
+        self._member(agent_id, True)
+
+    def admit(self, agent_id: str, what: str) -> bool:
+        """May a message (``what``: its type) of ``agent_id`` act? If not, it is counted."""
+        if agent_id in self.live:
+            return True
+        if agent_id in self.tokens:
+            self.refuse(agent_id, UNDECLARED, what)
+        elif agent_id in self.left:
+            self.refuse(agent_id, AFTER_LEAVE, what)
+        else:
+            self.refuse(agent_id, NO_TOKEN, what)
+        return False
+
+    def refuse(self, agent_id: str, reason: str, what: str) -> None:
+        """Count a refused message; reported in the record once per (id, reason)."""
+        self.rejected[reason] += 1
+        if reason == NO_TOKEN:
+            self.intruders.setdefault(agent_id, Counter())[what] += 1
+        if (agent_id, reason) not in self._reported:
+            self._reported.add((agent_id, reason))
+            self._to_report.append((agent_id, reason, what))
+
+    def _member(self, agent_id: str, member: bool) -> None:
+        if member:
+            self.live.add(agent_id)
         else:
             self.live.discard(agent_id)
-            self.left.add(agent_id)
-        self.changes.append((agent_id, alive))
+        self.changes.append((agent_id, member))
+        self.cond.notify_all()
 
+    # --- the loop ---------------------------------------------------------------------------
     def live_now(self) -> set[str]:
-        """A copy of the live set."""
+        """A copy of the members."""
         with self.cond:
             return set(self.live)
 
@@ -47,19 +137,56 @@ class Presence:
         """Apply the changes since the last call; returns the agents that left, in order."""
         with self.cond:
             changes, self.changes = self.changes, []
+            reports, self._to_report = self._to_report, []
+            hardware = dict(self.hardware)
+            silent = self._silent_tokens()
         gone = []
-        for agent_id, alive in changes:
-            if alive:
+        for agent_id, member in changes:
+            if member:
                 first = agent_id not in self.seen
                 self.seen.setdefault(agent_id, self.core.t)
                 self.dropped.pop(agent_id, None)
-                self.events.emit("join", agent_id, "first join" if first else "rejoined")
+                hw = hardware[agent_id]
+                self.events.emit(
+                    "join",
+                    agent_id,
+                    "first join" if first else "rejoined",
+                    r_x=hw.r[0],
+                    r_y=hw.r[1],
+                    f_max=hw.f_max,
+                )
             else:
                 self.core.drop(agent_id)
                 self.dropped[agent_id] = "left"
                 gone.append(agent_id)
                 self.events.emit("leave", agent_id, "liveliness token withdrawn")
+        for agent_id, reason, what in reports:
+            kind = "intruder" if reason == NO_TOKEN else "refused"
+            self.events.emit(kind, agent_id, f"{what} refused: {reason}", reason=reason, type=what)
+        for agent_id in silent:
+            self.events.emit(
+                "silent_token",
+                agent_id,
+                f"token without a hardware declaration for {self.declare_timeout:g} s: "
+                "not a member, not waited for",
+            )
         return gone
+
+    def _silent_tokens(self) -> list[str]:
+        """Tokens past the declaration bound, not reported yet (the caller holds cond)."""
+        if not self.undeclared_since:
+            return []
+        limit = time.monotonic() - self.declare_timeout
+        out = [a for a, since in sorted(self.undeclared_since.items()) if since <= limit]
+        for a in out:
+            del self.undeclared_since[a]
+        self.silent.update(out)
+        return out
+
+    @property
+    def pending(self) -> bool:
+        """Something for apply() to do (the caller holds cond)."""
+        return bool(self.changes or self._to_report or self.undeclared_since)
 
     def went_stale(self, agent_id: str, timeout: float) -> None:
         """Real time: the agent's force expired without a new one."""

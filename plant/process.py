@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.keys import RunKeys
-from bus.messages import AgentForce, AgentTelemetry
+from bus.messages import AgentForce, AgentHardware, AgentTelemetry
 from bus.scheduling import set_realtime_priority
 from bus.session import Bus, BusConfig
 from bus.signals import StopSignals
@@ -60,6 +60,8 @@ class PlantRunConfig:
     expected_agents: int = 0  # start the clock once this many agents are present
     start_timeout: float = 30.0  # [s] wall; start anyway after this, recording who is missing
     barrier_timeout: float = 1.0  # [s] wall per lockstep tick
+    # [s] wall: a token without a hardware declaration this long is reported (never awaited)
+    declare_timeout: float = 1.0
     scenario: dict = field(default_factory=dict)
     record_writer: str = "process"  # MCAP writing in a writer process, or inline in this one
 
@@ -105,7 +107,7 @@ class PlantProcess:
         with stand-in outlets. Real time reads its forces from ``inbox``."""
         cfg, core = self.config, self.core
         self.events = EventLog(core, recorder, events)
-        self.presence = Presence(self.cond, core, self.events)
+        self.presence = Presence(self.cond, core, self.events, cfg.declare_timeout)
         publisher = StatePublisher(core, self.metrics, state, progress, cfg.lockstep)
         period = cfg.plant.tick_period
         self.driver: LockstepBarrier | RealtimeStepper
@@ -142,9 +144,16 @@ class PlantProcess:
                 self.barrier.on_leave(agent_id)
             self.cond.notify_all()
 
+    def _on_hardware(self, _key: str, msg: AgentHardware) -> None:
+        with self.cond:
+            self.presence.on_hardware(msg)
+
     def _on_telemetry(self, _key: str, msg: AgentTelemetry) -> None:
         with self.cond:
-            self.metrics.on_telemetry(msg)
+            # status only: also the last one of an agent that has just left
+            presence = self.presence
+            if msg.agent_id in presence.left or presence.admit(msg.agent_id, "AgentTelemetry"):
+                self.metrics.on_telemetry(msg)
 
     def request_stop(self, reason: str) -> None:
         self.stop_reason = reason
@@ -157,7 +166,7 @@ class PlantProcess:
         n = self.config.expected_agents
         if n <= 0:
             return
-        with self.cond:
+        with self.cond:  # members only: a token counts once its declaration is in
             ok = self.cond.wait_for(
                 lambda: len(self.presence.live) >= n or self.stop.is_set(),
                 self.config.start_timeout,
@@ -192,6 +201,7 @@ class PlantProcess:
             )
             if cfg.lockstep:
                 bus.subscribe(keys.all_forces, AgentForce, self._on_force)
+            bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware)
             bus.subscribe(keys.all_telemetry, AgentTelemetry, self._on_telemetry)
             bus.watch_liveliness(keys.all_alive, self._on_alive)
             bus.declare_token(keys.plant_alive)
@@ -216,6 +226,7 @@ class PlantProcess:
         self, reason: str, sim_wall: float, wall_start: float, rejections: dict[str, int]
     ) -> dict[str, Any]:
         with self.cond:  # a lockstep answer may still be counted on a Zenoh thread
+            presence = self.presence
             return self.metrics.summary(
                 run=self.config.run,
                 clock=self.config.clock,
@@ -224,8 +235,12 @@ class PlantProcess:
                 sim_wall=sim_wall,
                 wall_start=wall_start,
                 agents_seen=sorted(self.presence.seen),
-                agents_dropped=sorted(self.presence.dropped),
+                agents_dropped=sorted(presence.dropped),
                 rejections=rejections,
+                agents_gone=dict(sorted(presence.dropped.items())),
+                rejected=dict(sorted(presence.rejected.items())),
+                intruders={a: presence.intruders[a] for a in sorted(presence.intruders)},
+                silent_tokens=sorted(presence.silent),
             )
 
 
@@ -258,7 +273,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--agents",
         type=int,
         default=0,
-        help="start the clock once this many agents are present (0: at once)",
+        help="start the clock once this many agents are present: a token with its hardware "
+        "declaration (0: at once)",
     )
     p.add_argument(
         "--start-timeout",
@@ -271,6 +287,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=1.0,
         help="lockstep: per-tick wall-clock deadline for the answers [s] (1)",
+    )
+    p.add_argument(
+        "--declare-timeout",
+        type=float,
+        default=1.0,
+        help="a liveliness token without a hardware declaration this long is reported as "
+        "silent (it is never waited for) [s] (1)",
     )
     p.add_argument("--rate", type=float, default=100.0, help="tick (state) rate [Hz]")
     p.add_argument(
@@ -344,6 +367,7 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
         expected_agents=args.agents,
         start_timeout=args.start_timeout,
         barrier_timeout=args.barrier_timeout,
+        declare_timeout=args.declare_timeout,
         scenario=scenario,
         record_writer=args.record_writer,
     )

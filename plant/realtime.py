@@ -5,10 +5,16 @@ tick just past in physics steps, and a force that arrived during it acts from th
 that starts after its arrival: the same as waking every physics step, at a tenth of the
 wake-ups. The forces wait in a Zenoh ring channel until then, each stamped by Zenoh as it
 arrived (bus.session.BusConfig.stamp_arrivals), so no Python thread wakes per force: at 64
-agents that would be 6400 thread wake-ups a second. Each agent's latest force is held and
-applied at its true contact point until it is replaced, the agent leaves, or it is older than
-the staleness timeout, judged at each tick's nominal wall time, so a late wake-up of the plant
-itself does not make every agent look stale. A plant that falls more than MAX_CATCH_UP behind
+agents that would be 6400 thread wake-ups a second.
+
+A force is admitted when it is drained: only from a member (live token and hardware declaration,
+plant.presence), tagged with a state the plant published (not ahead of the newest, ``seq_ahead``)
+and at most the staleness timeout in ticks behind it (``seq_stale``), and never tagged below the
+agent's last admitted force (``seq_backwards``); every refusal is counted by its reason. Each
+agent's latest force is held and applied at its declared mounting point, clipped to its rated
+force, until it is replaced, the agent leaves, or it is older than the staleness timeout, judged
+at each tick's nominal wall time, so a late wake-up of the plant itself does not make every
+agent look stale. A plant that falls more than MAX_CATCH_UP behind
 wall time re-anchors its clock (a `stall` event) instead of racing to catch up.
 """
 
@@ -22,7 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from bus.messages import AgentForce
-from plant.core import PlantCore
+from plant.core import PlantCore, clamp_to_rating
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
@@ -32,6 +38,9 @@ logger = logging.getLogger(__name__)
 
 MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its clock
 DIVERGED = 1e6  # ||e|| beyond which a run is ended as diverged
+SEQ_AHEAD = "seq_ahead"  # tagged with a state the plant has not published
+SEQ_STALE = "seq_stale"  # tagged with a state older than the staleness timeout in ticks
+SEQ_BACKWARDS = "seq_backwards"  # tagged below the agent's last admitted force
 
 
 class ForceInbox(Protocol):
@@ -65,6 +74,7 @@ class RealtimeStepper:
         self.events = events
         self.state = state
         self.warned_foreign_stamps = False
+        self.last_seq: dict[str, int] = {}  # agent -> seq of its last admitted force
 
     def run(self) -> str | None:
         """Step until the run ends; returns why ("settled", "duration", "diverged"), or None
@@ -129,13 +139,40 @@ class RealtimeStepper:
                 "plant reads them, up to one tick late; turn timestamping off on that router"
             )
         arrivals = []
-        for _key, msg, arrived in drained:
-            # our session's stamp on arrival (None: stamped elsewhere, see the warning)
-            received = now if arrived is None else min(arrived, now)
-            self.metrics.answer_received(msg, received)
-            arrivals.append((received, msg))
+        presence = self.presence
+        newest = self.core.seq  # the newest state published
+        oldest = newest - self.core.config.stale_ticks
+        with presence.cond:
+            for _key, msg, arrived in drained:
+                if not self._admit(msg, newest, oldest):
+                    continue
+                # our session's stamp on arrival (None: stamped elsewhere, see the warning)
+                received = now if arrived is None else min(arrived, now)
+                self.metrics.answer_received(msg, received)
+                arrivals.append((received, msg))
         return arrivals
 
+    def _admit(self, msg: AgentForce, newest: int, oldest: int) -> bool:
+        """May this force act? The first rule it breaks is its reason (the caller holds cond)."""
+        presence, agent_id, seq = self.presence, msg.agent_id, msg.seq
+        if not presence.admit(agent_id, "AgentForce"):
+            return False
+        reason = None
+        if seq > newest:
+            reason = SEQ_AHEAD
+        elif seq < oldest:
+            reason = SEQ_STALE
+        elif seq < self.last_seq.get(agent_id, -1):
+            reason = SEQ_BACKWARDS
+        if reason is not None:
+            presence.refuse(agent_id, reason, "AgentForce")
+            return False
+        self.last_seq[agent_id] = seq
+        return True
+
     def _apply(self, received: float, msg: AgentForce) -> None:
-        if self.core.receive_force(msg.agent_id, msg.f, msg.r, msg.seq, received):
+        hw = self.presence.hardware[msg.agent_id]  # admitted: declared (never removed)
+        f, clamped = clamp_to_rating(msg.f, hw.f_max)
+        self.metrics.forces_clamped += clamped
+        if self.core.receive_force(msg.agent_id, f, hw.r, msg.seq, received):
             self.presence.force_arrived(msg.agent_id)

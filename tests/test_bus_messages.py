@@ -21,6 +21,7 @@ from bus.messages import (
     SCHEMA_VERSION,
     AgentAttachment,
     AgentForce,
+    AgentHardware,
     AgentTelemetry,
     DecodeError,
     EncodeError,
@@ -58,7 +59,13 @@ MESSAGES = st.one_of(
         velocity=VEC3,
         lockstep=st.booleans(),
     ),
-    st.builds(AgentForce, agent_id=IDS, seq=COUNTS, f=VEC2, r=VEC2, t_agent=FLOATS),
+    st.builds(AgentForce, agent_id=IDS, seq=COUNTS, f=VEC2, t_agent=FLOATS),
+    st.builds(
+        AgentHardware,
+        agent_id=IDS,
+        r=VEC2,
+        f_max=st.none() | st.floats(min_value=5e-324, allow_nan=False, allow_infinity=False),
+    ),
     st.builds(
         AgentTelemetry,
         agent_id=IDS,
@@ -85,10 +92,12 @@ MESSAGES = st.one_of(
 )
 
 STATE = PlantState(7, 0.07, (0.1, 0.2, 0.3), (0.0, -1.0, 2.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
-FORCE = AgentForce("a1", 7, (1.5, -2.0), (0.3, 0.1), 12.5)
+FORCE = AgentForce("a1", 7, (1.5, -2.0), 12.5)
+HARDWARE = AgentHardware("a1", (0.3, 0.1), 2.5)
 SAMPLES: dict[type, Any] = {
     PlantState: STATE,
     AgentForce: FORCE,
+    AgentHardware: HARDWARE,
     AgentTelemetry: AgentTelemetry("a1", "run", 10, 1, 2, 3, 50.0, 900.0, 120.0, (0.3, 0.1)),
     PlantEvent: PlantEvent("join", 1.0, "a1", "joined", {"n": 3, "x": 1.5, "ok": True}),
     AgentAttachment: AgentAttachment("a1", (0.3, 0.1)),
@@ -145,12 +154,15 @@ def test_wire_map_has_version_type_and_every_field(cls: type) -> None:
 
 
 def test_encode_writes_floats_as_floats_and_coerces_numpy() -> None:
-    msg = AgentForce("a1", np.int64(3), np.array([1, 2]), (np.float32(0.5), 0), 0)  # type: ignore[arg-type]
+    msg = AgentForce("a1", np.int64(3), np.array([1, 2]), np.float32(0.5))  # type: ignore[arg-type]
     d = as_map(msg)
     assert type(d["seq"]) is int and d["seq"] == 3
     assert type(d["t_agent"]) is float
-    assert all(type(x) is float for x in d["f"] + d["r"])
-    assert decode(encode(msg), AgentForce) == AgentForce("a1", 3, (1.0, 2.0), (0.5, 0.0), 0.0)
+    assert all(type(x) is float for x in d["f"])
+    assert decode(encode(msg), AgentForce) == AgentForce("a1", 3, (1.0, 2.0), 0.5)
+    hw = AgentHardware("a1", (np.float32(0.5), 0), np.int64(3))  # type: ignore[arg-type]
+    d = as_map(hw)
+    assert all(type(x) is float for x in d["r"]) and type(d["f_max"]) is float
 
 
 def test_event_data_scalars_survive() -> None:
@@ -239,7 +251,7 @@ def test_not_a_map(obj: Any) -> None:
     assert reason_of(pack(obj), AgentForce) == "not_a_map"
 
 
-@pytest.mark.parametrize("v", ["missing", 0, 2, True, "1", 1.0, None])
+@pytest.mark.parametrize("v", ["missing", 0, 3, True, "2", 2.0, None])
 def test_unknown_version(v: Any) -> None:
     d = as_map(FORCE)
     if v == "missing":
@@ -329,7 +341,7 @@ def test_msgpack_extension_types_are_a_bad_field_type() -> None:
 
 # Every place a float sits in a message, from the codec's own field table: (type, field, index
 # of the element in a vector or None, or the key of a float in an event's data).
-SCALAR_FLOAT_KINDS = {"float", "duration"}
+SCALAR_FLOAT_KINDS = {"float", "duration", "rating"}
 VECTOR_KINDS = {"vec2": 2, "vec3": 3}
 FLOAT_SLOTS = [
     (cls, name, slot)
@@ -350,7 +362,7 @@ NON_FINITE = [math.nan, math.inf, -math.inf]
 
 def test_the_field_table_gives_every_float_typed_field_a_float_kind() -> None:
     """A float field the table called something else would escape the finiteness rule."""
-    expected = {float: SCALAR_FLOAT_KINDS, Vec2: {"vec2"}, Vec3: {"vec3"}}
+    expected = {float: SCALAR_FLOAT_KINDS, float | None: {"rating"}, Vec2: {"vec2"}, Vec3: {"vec3"}}
     checked = 0
     for cls in MESSAGE_TYPES:
         hints = get_type_hints(cls)
@@ -412,7 +424,7 @@ def test_encode_does_not_judge_but_receivers_reject_nan() -> None:
     ("cls", "name", "value"),
     [
         (AgentForce, "f", [1.0]),
-        (AgentForce, "r", [1.0, 2.0, 3.0]),
+        (AgentHardware, "r", [1.0, 2.0, 3.0]),
         (AgentForce, "f", []),
         (PlantState, "e", [0.0, 0.0]),
         (PlantState, "pose", [0.0, 0.0, 0.0, 0.0]),
@@ -602,6 +614,106 @@ def test_the_fast_path_agrees_on_every_field_set_to_every_odd_value(cls: type) -
 
 
 def test_every_hot_message_type_has_a_fast_path() -> None:
-    for cls in (PlantState, AgentForce, ForceCommand, AgentAttachment, AgentTelemetry):
+    for cls in (
+        PlantState,
+        AgentForce,
+        AgentHardware,
+        ForceCommand,
+        AgentAttachment,
+        AgentTelemetry,
+    ):
         assert _SPECS[cls].wire_decoder is not None, cls
     assert _SPECS[PlantEvent].wire_decoder is None  # its free-form data has no typed equivalent
+
+
+# --------------------------------------------------------------------------------------------
+# Schema 2: the hardware declaration, the removed mounting point, and the one-rule cases
+# --------------------------------------------------------------------------------------------
+
+
+def v1_force() -> dict[str, Any]:
+    """An AgentForce as schema 1 wrote it: v = 1 and the mounting point r in every force."""
+    return {"v": 1, "type": "AgentForce", "agent_id": "a1", "seq": 7, "f": [1.5, -2.0],
+            "r": [0.3, 0.1], "t_agent": 12.5}  # fmt: skip
+
+
+def test_a_schema_1_force_is_refused_with_the_reason_named() -> None:
+    spec = _SPECS[AgentForce]
+    payload = pack(v1_force())
+    assert _decode_fast(spec, payload) is None
+    with pytest.raises(DecodeError) as info:
+        decode(payload, AgentForce)
+    assert info.value.reason == "old_version"
+    assert "AgentHardware" in info.value.detail and "schema 2" in info.value.detail
+
+
+def test_r_in_a_schema_2_force_is_refused_not_ignored() -> None:
+    d = {**v1_force(), "v": SCHEMA_VERSION}
+    payload = pack(d)
+    spec = _SPECS[AgentForce]
+    assert _decode_fast(spec, payload) is None  # the fast path must not let it through
+    with pytest.raises(DecodeError) as info:
+        _decode_checked(spec, payload)
+    assert info.value.reason == "removed_field"
+    del d["r"]
+    assert decode(pack(d), AgentForce) == FORCE
+
+
+def test_the_bytes_of_r_elsewhere_in_a_force_do_not_refuse_it() -> None:
+    """0xa1 'r' inside a float goes to the Python checks, which accept the force."""
+    f = msgpack.unpackb(b"\xcb\x3f\xa1\x72\x00\x00\x00\x00\x00")  # a float holding a1 72
+    msg = replace(FORCE, t_agent=f)
+    assert b"\xa1r" in encode(msg)
+    assert decode(encode(msg), AgentForce) == msg
+
+
+def test_hardware_rating_is_positive_or_none_and_may_be_left_out() -> None:
+    d = as_map(HARDWARE)
+    del d["f_max"]
+    assert decode(pack(d), AgentHardware).f_max is None
+    d["f_max"] = None
+    assert decode(pack(d), AgentHardware).f_max is None
+    for bad in (0.0, -1.0, 0):
+        d["f_max"] = bad
+        assert reason_of(pack(d), AgentHardware) == "bad_value"
+        assert _decode_fast(_SPECS[AgentHardware], pack(d)) is None
+    d["f_max"] = "3"
+    assert reason_of(pack(d), AgentHardware) == "bad_field_type"
+
+
+@pytest.mark.parametrize("cls", [PlantState, AgentForce, AgentHardware, PlantEvent])
+def test_nan_in_an_unknown_field_is_ignored_by_both_decoders(cls: type) -> None:
+    """One rule: an unknown entry is ignored whatever it holds, NaN included."""
+    d = {**as_map(SAMPLES[cls]), "from_the_future": math.nan, "later": [math.inf, 1.0]}
+    payload = pack(d)
+    spec = _SPECS[cls]
+    assert _decode_checked(spec, payload) == SAMPLES[cls]
+    if spec.wire_decoder is not None:
+        assert _decode_fast(spec, payload) == SAMPLES[cls]
+    assert decode(payload, cls) == SAMPLES[cls]
+
+
+@pytest.mark.parametrize("key", [7, -1, 1.5, True, None, b"v"])
+def test_a_non_string_map_key_makes_the_message_invalid(key: Any) -> None:
+    d: dict[Any, Any] = {**as_map(FORCE), key: 1}
+    payload = msgpack.packb(d, use_bin_type=True, strict_types=False)
+    assert _decode_fast(_SPECS[AgentForce], payload) is None
+    assert reason_of(payload, AgentForce) == "bad_field_type"
+    d = as_map(SAMPLES[PlantEvent])
+    d["data"] = {key: 1}
+    assert reason_of(msgpack.packb(d, use_bin_type=True), PlantEvent) == "bad_field_type"
+
+
+def test_when_several_reasons_apply_the_first_in_the_documented_order_wins() -> None:
+    """bus/PROTOCOL.md section 6's order; the fields are checked in the table's order."""
+    d = {**v1_force(), "type": "PlantState", "seq": -1}
+    assert reason_of(pack(d), AgentForce) == "old_version"  # before wrong_type, bad_value
+    d["v"] = SCHEMA_VERSION
+    assert reason_of(pack(d), AgentForce) == "wrong_type"  # before removed_field
+    d["type"] = "AgentForce"
+    assert reason_of(pack(d), AgentForce) == "removed_field"  # before bad_value
+    del d["r"]
+    d["f"] = [math.nan]  # bad_shape of f, non_finite of it too, after seq's bad_value
+    assert reason_of(pack(d), AgentForce) == "bad_value"  # seq comes before f
+    d["seq"] = 1
+    assert reason_of(pack(d), AgentForce) == "bad_shape"  # the length before the elements

@@ -6,7 +6,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from bus.messages import AgentForce, Message
+from bus.messages import AgentForce, AgentHardware, Message
 from plant.core import PlantConfig, PlantCore
 from plant.lockstep import LockstepBarrier
 from plant.metrics import RunMetrics
@@ -72,6 +72,7 @@ class Rig:
         )
         with self.cond:
             for agent_id in live:
+                self.presence.on_hardware(AgentHardware(agent_id, R_I))
                 self.presence.on_alive(agent_id, True)
 
     def open(self) -> None:
@@ -79,7 +80,7 @@ class Rig:
             self.barrier.open()
 
     def answer(self, agent_id: str, seq: int, f: tuple[float, float]) -> None:
-        self.barrier.on_force(AgentForce(agent_id, seq, f, R_I, 0.0, 0.0), time.monotonic())
+        self.barrier.on_force(AgentForce(agent_id, seq, f, 0.0, 0.0), time.monotonic())
 
     def leave(self, agent_id: str) -> None:
         with self.cond:

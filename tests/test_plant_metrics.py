@@ -14,7 +14,7 @@ R_HAT = (0.2, 0.0)
 
 
 def answer(seq: int, dwell: float) -> AgentForce:
-    return AgentForce("a0", seq, (0.0, 0.0), (0.2, 0.0), t_agent=0.0, dwell=dwell)
+    return AgentForce("a0", seq, (0.0, 0.0), t_agent=0.0, dwell=dwell)
 
 
 def tick(seq: int, forces: dict[str, int], live: set[str], wall: float = 0.0) -> TickRecord:

@@ -23,7 +23,7 @@ import time
 from agent_fw.clock import FixedRateLoop
 from agent_fw.main import add_arguments, config_from_args, connect_endpoints
 from bus.keys import RunKeys
-from bus.messages import AgentForce, PlantEvent, PlantState
+from bus.messages import AgentForce, AgentHardware, PlantEvent, PlantState
 from bus.scheduling import check_priority, set_realtime_priority
 from bus.session import Bus, BusConfig
 from bus.signals import StopSignals
@@ -58,11 +58,14 @@ def run(args: argparse.Namespace) -> int:
 
     with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
         force_pub = bus.publisher(keys.force(agent_id))
+        hardware_pub = bus.publisher(keys.hardware(agent_id))  # declared before the token
+        hardware_pub.wait_for_subscribers(5.0)
+        hardware_pub.put(AgentHardware(agent_id, r_i, agent.f_max))
         bus.subscribe(keys.events, PlantEvent, on_event)
         if args.clock == "lockstep":
 
             def on_state(_key: str, msg: PlantState) -> None:
-                force_pub.put(AgentForce(agent_id, msg.seq, (0.0, 0.0), r_i, time.monotonic()))
+                force_pub.put(AgentForce(agent_id, msg.seq, (0.0, 0.0), time.monotonic()))
 
             bus.subscribe(keys.state, PlantState, on_state)
             bus.declare_token(keys.alive(agent_id))
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                     newest[:] = [msg]
                 if newest:
                     force_pub.put(
-                        AgentForce(agent_id, newest[0].seq, (0.0, 0.0), r_i, time.monotonic())
+                        AgentForce(agent_id, newest[0].seq, (0.0, 0.0), time.monotonic())
                     )
 
             FixedRateLoop(agent.rate).run(tick, stop)

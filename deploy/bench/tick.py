@@ -31,7 +31,7 @@ from pathlib import Path
 from agent_fw.firmware import AgentConfig
 from agent_fw.node import AgentNode
 from bus.keys import RunKeys
-from bus.messages import AgentForce, Message, PlantState, decode, encode
+from bus.messages import AgentForce, AgentHardware, Message, PlantState, decode, encode
 from bus.session import BusConfig
 from deploy import scenario_args
 from plant.core import PlantConfig
@@ -73,14 +73,14 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
         barrier = plant.barrier
         assert barrier is not None
         plant.presence.live.update(ids)
+        plant.presence.hardware.update({a: AgentHardware(a, p) for a, p in zip(ids, r, strict=True)})
         with plant.cond:
             barrier.open()
         for _ in range(REPEATS):
             # The answers are encoded before the clock starts: only the plant's work is timed.
             first = barrier.open_tick
             payloads = [
-                [encode(AgentForce(a, first + k, (0.1, 0.0), r_i, 0.0, 1e-4)) for a, r_i in
-                 zip(ids, r, strict=True)]
+                [encode(AgentForce(a, first + k, (0.1, 0.0), 0.0, 1e-4)) for a in ids]
                 for k in range(ticks)
             ]  # fmt: skip
             started = time.perf_counter()
