@@ -36,7 +36,6 @@ from plant.model import (
     rk4_step,
 )
 
-
 RATING_TOLERANCE = 1e-9
 """A force within this relative margin of the rating is left as it is: an agent that clips its
 own force to f_max gets a norm a rounding away from f_max, either way, and a second clip would

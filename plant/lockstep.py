@@ -5,10 +5,11 @@ hardware declaration, plant.presence) has answered with a force tagged k, or unt
 wall-clock deadline; only answers tagged k, received while tick k is open, from members, act on
 tick k, each at its agent's declared mounting point and clipped to its rated force. An answer
 from anyone else is refused and counted (no token: an intruder; a token without declaration:
-undeclared), and a token that never declares is never waited for. An agent that dies or stalls is released by its liveliness withdrawal
-(on_leave) or by the deadline (a `barrier_timeout` event), so the run never hangs. A timed-out
-agent is not waited for again until one of its answers makes it in time (`barrier_rejoin`); its
-late answers are counted and dropped (`late_answer`). The answer that empties the set of
+undeclared), and a token that never declares is never waited for. An agent that dies or
+stalls is released by its liveliness withdrawal (on_leave) or by the deadline (a
+`barrier_timeout` event), so the run never hangs. A timed-out agent is not waited for again
+until one of its answers makes it in time (`barrier_rejoin`); its late answers are counted and
+dropped (`late_answer`). The answer that empties the set of
 awaited agents runs the tick on the thread that delivered it, once: no thread hand-off per
 tick. Forces are applied in agent-id order (plant.core), so a lockstep run is reproducible bit
 for bit.

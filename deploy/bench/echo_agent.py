@@ -84,9 +84,7 @@ def run(args: argparse.Namespace) -> int:
                 if msg is not None:
                     newest[:] = [msg]
                 if newest:
-                    force_pub.put(
-                        AgentForce(agent_id, newest[0].seq, (0.0, 0.0), time.monotonic())
-                    )
+                    force_pub.put(AgentForce(agent_id, newest[0].seq, (0.0, 0.0), time.monotonic()))
 
             FixedRateLoop(agent.rate).run(tick, stop)
         bus.close(timeout=2.0)

@@ -73,7 +73,9 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
         barrier = plant.barrier
         assert barrier is not None
         plant.presence.live.update(ids)
-        plant.presence.hardware.update({a: AgentHardware(a, p) for a, p in zip(ids, r, strict=True)})
+        plant.presence.hardware.update(
+            {a: AgentHardware(a, p) for a, p in zip(ids, r, strict=True)}
+        )
         with plant.cond:
             barrier.open()
         for _ in range(REPEATS):
