@@ -15,7 +15,7 @@ import threading
 import pytest
 
 from bus.keys import RunKeys
-from bus.messages import AgentForce, PlantState
+from bus.messages import AgentForce, AgentHardware, PlantState
 from bus.session import Bus, BusConfig
 from plant.record import read_record
 from tests.integration.test_lockstep import FIG3
@@ -41,14 +41,17 @@ class OldTickAgent:
         self.bus = Bus(BusConfig(mode="client", connect=(endpoint,)))
         self.force = self.bus.publisher(keys.force(AGENT))
         self.bus.subscribe(keys.state, PlantState, self._on_state)
+        hardware = self.bus.publisher(keys.hardware(AGENT))
+        hardware.wait_for_subscribers(10.0)
+        hardware.put(AgentHardware(AGENT, MOUNT))  # before the token (bus/PROTOCOL.md)
         self.bus.declare_token(keys.alive(AGENT))
 
     def _on_state(self, _key: str, msg: PlantState) -> None:
         with self.lock:
             if msg.seq >= 1:
-                self.force.put(AgentForce(AGENT, msg.seq - 1, OLD_TAGGED, MOUNT, msg.t))
+                self.force.put(AgentForce(AGENT, msg.seq - 1, OLD_TAGGED, msg.t))
                 self.old_sent += 1
-            self.force.put(AgentForce(AGENT, msg.seq, ANSWER, MOUNT, msg.t))
+            self.force.put(AgentForce(AGENT, msg.seq, ANSWER, msg.t))
             self.answered += 1
 
     def close(self) -> None:
