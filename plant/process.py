@@ -150,9 +150,14 @@ class PlantProcess:
 
     def _on_telemetry(self, _key: str, msg: AgentTelemetry) -> None:
         with self.cond:
-            # status only: also the last one of an agent that has just left
-            presence = self.presence
-            if msg.agent_id in presence.left or presence.admit(msg.agent_id, "AgentTelemetry"):
+            # Status only: from any live token (also before its declaration is in) and the last
+            # one of an agent that has just left; from anyone else it is refused (no_token).
+            presence, agent_id = self.presence, msg.agent_id
+            if (
+                agent_id in presence.tokens
+                or agent_id in presence.left
+                or presence.admit(agent_id, "AgentTelemetry")
+            ):
                 self.metrics.on_telemetry(msg)
 
     def request_stop(self, reason: str) -> None:

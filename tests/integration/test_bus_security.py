@@ -35,7 +35,7 @@ WAIT = 10.0
 
 
 def force(agent_id: str, fx: float) -> AgentForce:
-    return AgentForce(agent_id, 0, (fx, 0.0), (0.2, 0.0), 0.0)
+    return AgentForce(agent_id, 0, (fx, 0.0), 0.0)
 
 
 def state(seq: int) -> PlantState:
@@ -136,12 +136,12 @@ def test_an_agent_cannot_read_another_agents_force_but_an_observer_can(secured) 
         while not (states_at_a0.items and at_viewer.items) and seq < 100:
             seq += 1  # until both of the later subscriptions are in place
             plant_state.put(state(seq))
-            a1.put(keys.force("a1"), AgentForce("a1", seq, (1.0, 0.0), (0.2, 0.0), 0.0))
+            a1.put(keys.force("a1"), AgentForce("a1", seq, (1.0, 0.0), 0.0))
             at_viewer.wait_for(lambda k, m: True, timeout=0.1)
         assert states_at_a0.items and at_viewer.items, "subscriptions never took effect"
         # The plant routes a1's force before it puts the state that follows it, on a0's link
         # in that order: once a0 has that state, a forwarded force would have come first.
-        a1.put(keys.force("a1"), AgentForce("a1", 1000, (1.0, 0.0), (0.2, 0.0), 0.0))
+        a1.put(keys.force("a1"), AgentForce("a1", 1000, (1.0, 0.0), 0.0))
         assert at_plant.wait_for(lambda k, m: m.seq == 1000)
         plant_state.put(state(1000))
         assert states_at_a0.wait_for(lambda k, m: m.seq == 1000)

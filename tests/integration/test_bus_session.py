@@ -80,7 +80,7 @@ def state(seq: int) -> PlantState:
 
 
 def force(seq: int, agent_id: str = "a1") -> AgentForce:
-    return AgentForce(agent_id, seq, (1.0, -2.0), (0.3, 0.1), 0.5)
+    return AgentForce(agent_id, seq, (1.0, -2.0), 0.5)
 
 
 def close_threads_alive() -> list[str]:
@@ -283,11 +283,13 @@ def bad_payloads() -> dict[str, bytes]:
         "not_msgpack": b"\xc1garbage",
         "not_a_map": msgpack.packb([1, 2, 3]),
         "unknown_version": tweak(v=99),
+        "old_version": tweak(v=1),
+        "removed_field": tweak(r=[0.1, 0.2]),
         "wrong_type": tweak(type="PlantState"),
         "missing_field": tweak(seq=None),
         "bad_field_type": tweak(seq=True),
         "non_finite": tweak(f=[float("nan"), 0.0]),
-        "bad_shape": tweak(r=[0.1, 0.2, 0.3]),
+        "bad_shape": tweak(f=[0.1, 0.2, 0.3]),
         "bad_value": tweak(seq=-3),
     }
     assert set(payloads) == set(REASONS)

@@ -194,7 +194,7 @@ def test_malformed_messages_are_rejected_and_counted_while_the_run_goes_on(make_
     spec = make_spec(FIG3, prefix="bad", end_on_settle=False, duration=4.0)
     launcher = launch(spec)
     keys = RunKeys(spec.run)
-    good = AgentForce("a0", 1, (0.0, 0.0), (0.2, 0.0), 0.0)
+    good = AgentForce("a0", 1, (0.0, 0.0), 0.0)
     wrong_version = msgpack.packb({**msgpack.unpackb(encode(good)), "v": 99})
     bad = {
         "not_msgpack": b"\xc1\xc1\xc1",
@@ -202,7 +202,7 @@ def test_malformed_messages_are_rejected_and_counted_while_the_run_goes_on(make_
         "unknown_version": wrong_version,
         "non_finite": encode(good).replace(msgpack.packb(0.0), msgpack.packb(float("nan")), 1),
         "oversized": b"\x00" * 10_000,
-        "missing_field": msgpack.packb({"v": 1, "type": "AgentForce", "agent_id": "a0"}),
+        "missing_field": msgpack.packb({"v": 2, "type": "AgentForce", "agent_id": "a0"}),
     }
     with Bus(BusConfig(mode="client", connect=(launcher.endpoint,))) as intruder:
         pub_key = keys.force("a0")
