@@ -33,6 +33,7 @@ from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 MODES = ("python-thread", "zenoh-thread")
 PUBLISHER_WAIT = 30.0  # [s] for the publisher to find this subscriber and send everything
 CHILD_EXIT_WAIT = 10.0  # [s] for the publisher to exit once done (then it is killed)
+STRAGGLER_WAIT = 5.0  # [s] after the end event, for states still being handed over
 
 
 @dataclass(frozen=True)
@@ -92,8 +93,8 @@ def measure(mode: str, messages: int, rate: float) -> Result:
 
 
 class _Window:
-    """What the handlers saw: messages counted, and this process's usage at the first and at
-    the end event."""
+    """What the handlers saw: messages counted, and this process's usage at the first state and
+    at the last."""
 
     def __init__(self) -> None:
         self.count = 0
@@ -103,24 +104,30 @@ class _Window:
 
 def _subscribe(mode: str, endpoint: str, run: str, messages: int) -> Result:
     keys = RunKeys(run)
-    seen, done = _Window(), threading.Event()
+    seen, all_in, ended = _Window(), threading.Event(), threading.Event()
 
+    # The window closes on the last state itself: zenoh-python hands each subscription's
+    # samples to a thread of its own, so the end event may be handled before the states.
     def on_state(_key: str, _msg: PlantState) -> None:
         if seen.start is None:
             seen.start = resource.getrusage(resource.RUSAGE_SELF)
         seen.count += 1
+        if seen.count == messages:
+            seen.end = resource.getrusage(resource.RUSAGE_SELF)
+            all_in.set()
 
     def on_event(_key: str, msg: PlantEvent) -> None:
         if msg.kind == "end":
-            seen.end = resource.getrusage(resource.RUSAGE_SELF)
-            done.set()
+            ended.set()
 
     with Bus(BusConfig(listen=(endpoint,))) as bus:
         on_zenoh_thread = mode == "zenoh-thread"
         bus.subscribe(keys.state, PlantState, on_state, on_zenoh_thread=on_zenoh_thread)
         bus.subscribe(keys.events, PlantEvent, on_event, on_zenoh_thread=on_zenoh_thread)
-        if not done.wait(PUBLISHER_WAIT + messages / 50.0):
+        if not ended.wait(PUBLISHER_WAIT + messages / 50.0):
             raise RuntimeError(f"bench callbacks: the publisher did not finish ({mode})")
+        if not all_in.wait(STRAGGLER_WAIT):  # some were lost: close the window on what came
+            seen.end = resource.getrusage(resource.RUSAGE_SELF)
         bus.close(timeout=2.0)
     start, end, counted = seen.start, seen.end, seen.count - 1  # from the first message on
     if start is None or end is None or counted < 1:
