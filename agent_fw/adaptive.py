@@ -90,10 +90,12 @@ class AdaptiveParams:
     p_max: float = 3e4  # cap on trace(P)
     p_trust: float = 1e3  # the full matrix is used once trace(P) <= p_trust
     s0: float = 1e-4  # weight of the prior g0 in the scalar estimate
-    lag: int = 0  # ticks between the state a force is computed from and the period it acts on
+    max_lag: int = 2  # lag candidates 0..max_lag [ticks], each with its own estimate
+    sat_hold: float = 0.2  # [s] after its own saturation an agent uses the scalar gain
 
     def __post_init__(self) -> None:
-        for name in ("g0", "p0", "memory", "g_min", "g_max", "phi_min", "p_max", "p_trust", "s0"):
+        names = ("g0", "p0", "memory", "g_min", "g_max", "phi_min", "p_max", "p_trust", "s0")
+        for name in (*names, "sat_hold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"adaptive {name} must be a positive finite number, got {value!r}")
@@ -102,12 +104,17 @@ class AdaptiveParams:
                 f"adaptive g0 must lie in [g_min, g_max] = [{self.g_min}, {self.g_max}], "
                 f"got {self.g0}"
             )
-        if isinstance(self.lag, bool) or not isinstance(self.lag, int) or self.lag < 0:
-            raise ValueError(f"adaptive lag must be an int >= 0, got {self.lag!r}")
+        lag = self.max_lag
+        if isinstance(lag, bool) or not isinstance(lag, int) or not 0 <= lag <= 10:
+            raise ValueError(f"adaptive max_lag must be an int in [0, 10], got {lag!r}")
 
     def forgetting(self, h: float) -> float:
         """lambda = exp(-h / memory) for control period h."""
         return math.exp(-h / self.memory)
+
+    def hold_ticks(self, h: float) -> int:
+        """sat_hold in control periods h (at least one)."""
+        return max(1, round(self.sat_hold / h))
 
 
 def measured_wrench(
@@ -139,12 +146,15 @@ def measured_wrench(
 
 @dataclass
 class Estimate:
-    """The estimator's state, with leading batch axes: Theta, P and the scalar sums."""
+    """The estimator's state, with leading batch axes: Theta, P and the scalar sums.
+
+    In the law the last batch axis is the lag candidate d = 0..max_lag (AdaptiveBank)."""
 
     theta: np.ndarray  # (..., 3, 3) the estimate of T
     P: np.ndarray  # (..., 3, 3) its covariance
     s_vv: np.ndarray  # (...) forgetting sum of v.v (with the prior's weight s0)
     s_ww: np.ndarray  # (...) forgetting sum of W.W (with the prior's g0^2 s0)
+    s_rr: np.ndarray  # (...) forgetting sum of the a priori residual |W - Theta v|^2
 
     @property
     def g_scalar(self) -> np.ndarray:
@@ -164,6 +174,7 @@ def initial_estimate(params: AdaptiveParams, batch: tuple[int, ...] = ()) -> Est
         P=params.p0 * eye.copy(),
         s_vv=np.full(batch, params.s0),
         s_ww=np.full(batch, params.g0**2 * params.s0),
+        s_rr=np.zeros(batch),
     )
 
 
@@ -203,17 +214,19 @@ def rls_update(
     theta_new = clip_singular_values(theta_new, params.g_min, params.g_max)
     s_vv = lam * est.s_vv + np.sum(v * v, axis=-1)
     s_ww = lam * est.s_ww + np.sum(W * W, axis=-1)
+    s_rr = lam * est.s_rr + np.sum(resid * resid, axis=-1)
     ok = (
         use
         & np.all(np.isfinite(theta_new), axis=(-2, -1))
         & np.all(np.isfinite(P_new), axis=(-2, -1))
     )
-    ok &= np.isfinite(s_ww)
+    ok &= np.isfinite(s_ww) & np.isfinite(s_rr)
     return Estimate(
         theta=np.where(ok[..., None, None], theta_new, theta),
         P=np.where(ok[..., None, None], P_new, P),
         s_vv=np.where(ok, s_vv, est.s_vv),
         s_ww=np.where(ok, s_ww, est.s_ww),
+        s_rr=np.where(ok, s_rr, est.s_rr),
     )
 
 
@@ -230,11 +243,32 @@ def trusted(est: Estimate, params: AdaptiveParams) -> np.ndarray:
     return learned & (s_min > 2.0 * params.g_min)
 
 
-def gain_matrix(est: Estimate, params: AdaptiveParams) -> np.ndarray:
-    """G_hat: Theta once trusted, before that g_s I (g_s clipped to [g_min, g_max])."""
+def gain_matrix(
+    est: Estimate, params: AdaptiveParams, held: np.ndarray | bool = False
+) -> np.ndarray:
+    """G_hat: Theta once trusted and not ``held``, otherwise g_s I (clipped to [g_min, g_max])."""
     g = np.clip(est.g_scalar, params.g_min, params.g_max)
     scalar = g[..., None, None] * np.eye(3)
-    return np.where(trusted(est, params)[..., None, None], est.theta, scalar)
+    use_theta = trusted(est, params) & ~np.asarray(held, dtype=bool)
+    return np.where(use_theta[..., None, None], est.theta, scalar)
+
+
+def select_lag(est: Estimate, ready: np.ndarray | None = None) -> Estimate:
+    """The lag candidate (last batch axis) whose a priori residual sum is smallest, per agent.
+
+    Only candidates ``ready`` (updated at least once: a candidate not yet updated has no
+    residual to compare) compete; ties, and the start, go to the smallest lag."""
+    s_rr = est.s_rr if ready is None else np.where(ready, est.s_rr, np.inf)
+    d = np.argmin(s_rr, axis=-1)
+
+    def take(a: np.ndarray, tail: int) -> np.ndarray:
+        axis = a.ndim - 1 - tail
+        idx = d.reshape(d.shape + (1,) * (1 + tail))
+        return np.take_along_axis(a, idx, axis=axis).squeeze(axis=axis)
+
+    return Estimate(
+        take(est.theta, 2), take(est.P, 2), take(est.s_vv, 0), take(est.s_ww, 0), take(est.s_rr, 0)
+    )
 
 
 def signal(G: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
@@ -242,69 +276,22 @@ def signal(G: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
     return np.linalg.solve(G, phi_value[..., None])[..., 0]
 
 
-class AdaptiveEstimator:
-    """One agent's estimator state between ticks: Theta, P and the last few (seq, state, v).
-
-    ``observe`` takes the newest published state (and updates Theta from it and the one before),
-    ``command`` returns the signal v to feed to K_i, ``mark_saturated`` records that the force
-    from it was clipped. Deterministic: agents given the
-    same sequence of calls hold the same Theta.
-    """
-
-    def __init__(self, params: AdaptiveParams, period: float, m: float, I: float) -> None:
-        self.params = params
-        self.period = period
-        self.m, self.I = m, I
-        self.lam = params.forgetting(period)
-        self.estimate = initial_estimate(params)
-        self._prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (seq, e, e_dot)
-        self._history: dict[int, tuple[np.ndarray, np.ndarray, bool]] = {}  # seq -> (phi, v, sat)
-        self.updates = 0
-
-    def reset_link(self) -> None:
-        """Forget the last state (after a failsafe): the next pair would span a gap."""
-        self._prev = None
-        self._history.clear()
-
-    def observe(self, seq: int, e: object, e_dot: object) -> None:
-        """Update Theta from the pair (previous state, this one) if it is informative."""
-        e_arr = np.asarray(e, dtype=float)
-        e_dot_arr = np.asarray(e_dot, dtype=float)
-        prev = self._prev
-        if prev is not None and seq == prev[0] + 1:
-            paired = self._history.get(prev[0] - self.params.lag)
-            if paired is not None:
-                phi_k, v_k, saturated = paired
-                W = measured_wrench(prev[1], prev[2], e_arr, e_dot_arr, self.period, self.m, self.I)
-                use = bool(informative(phi_k, W, self.params)) and not saturated
-                if use:
-                    self.estimate = rls_update(self.estimate, v_k, W, True, self.lam, self.params)
-                    self.updates += 1
-        if prev is None or seq != prev[0]:
-            self._prev = (seq, e_arr, e_dot_arr)
-
-    def command(self, seq: int, phi_value: np.ndarray) -> np.ndarray:
-        """v = G_hat^-1 phi for state seq, remembered for the update it will be paired with."""
-        v = signal(gain_matrix(self.estimate, self.params), phi_value)
-        self._history[seq] = (phi_value, v, False)
-        for old in [s for s in self._history if s < seq - self.params.lag - 1]:
-            del self._history[old]
-        return v
-
-    def mark_saturated(self, seq: int) -> None:
-        """The force computed from state seq was clipped: that sample must not be used."""
-        entry = self._history.get(seq)
-        if entry is not None:
-            self._history[seq] = (entry[0], entry[1], True)
-
-
 class AdaptiveBank:
-    """Many estimators stepped together, one tick at a time (the simulators' form).
+    """The law's estimators with leading shape ``batch`` (one agent: (), N agents, B by N).
 
-    ``batch`` is the leading shape of the estimators (N agents, or B formations by N agents);
-    every call to ``step`` is the next control tick, so successive calls are successive states.
-    The same logic as AdaptiveEstimator, on arrays: the reference simulator and the batched
-    engine run it, and a lockstep run over the bus equals them.
+    Each agent keeps one estimate per lag candidate d = 0..max_lag (the ticks between the
+    state a force is computed from and the period it acts on), each updated from the pairs
+    (v_k-d, W_k), and commands from the candidate that predicts W best (select_lag): in
+    lockstep that is d = 0, in real time (the plant applies a force from state k from tick
+    k + 1) d = 1, with no configuration. After its own saturation (or rate limit) an agent
+    uses the scalar gain for sat_hold: saturated, the scalar law's forces point as the fixed
+    law's do, whatever a stale Theta says.
+
+    Calls per control tick: ``observe(seq, e, e_dot)`` (learn from the previous state and this
+    one when they are successive ticks), ``command(seq, phi)`` -> v, ``mark_saturated(seq,
+    mask)``; ``step`` does the first two for the simulators, whose calls are successive ticks.
+    Deterministic: agents given the same calls hold the same estimate, so a lockstep run over
+    the bus equals the reference simulator.
     """
 
     def __init__(
@@ -313,34 +300,82 @@ class AdaptiveBank:
         period: float,
         m: float | np.ndarray,
         I: float | np.ndarray,
-        batch: tuple[int, ...],
+        batch: tuple[int, ...] = (),
     ) -> None:
         self.params = params
         self.period = period
         self.m, self.I = m, I
         self.lam = params.forgetting(period)
-        self.estimate = initial_estimate(params, batch)
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None
-        self._history: list[list[np.ndarray]] = []  # [phi, v, saturated], oldest first
-        self.updates = np.zeros(batch, dtype=int)
+        self.batch = batch
+        self.lags = params.max_lag + 1
+        self.estimate = initial_estimate(params, (*batch, self.lags))
+        self._prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (seq, e, e_dot)
+        self._history: dict[int, list[np.ndarray]] = {}  # seq -> [phi, v, saturated]
+        self._hold_until = np.full(batch, -1, dtype=np.int64)  # scalar gain while seq < this
+        self._seq = 0  # step()'s tick counter
+        self.updates = np.zeros((*batch, self.lags), dtype=int)
 
-    def step(self, e: np.ndarray, e_dot: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
-        """Update from the previous state and this one, then return v = G_hat^-1 phi."""
-        lag = self.params.lag
-        if self._prev is not None and len(self._history) > lag:
-            phi_k, v_k, saturated = self._history[-1 - lag]
-            W = measured_wrench(*self._prev, e, e_dot, self.period, self.m, self.I)
-            W = np.broadcast_to(W, v_k.shape)
-            use = informative(phi_k, W, self.params) & ~saturated
-            self.estimate = rls_update(self.estimate, v_k, W, use, self.lam, self.params)
+    def reset_link(self) -> None:
+        """Forget the last state and commands (after a failsafe): the next pair spans a gap."""
+        self._prev = None
+        self._history.clear()
+
+    def observe(self, seq: int, e: np.ndarray, e_dot: np.ndarray) -> None:
+        """Update every lag candidate from (previous state, this one) where informative."""
+        e = np.asarray(e, dtype=float)
+        e_dot = np.asarray(e_dot, dtype=float)
+        prev = self._prev
+        if prev is not None and seq == prev[0] + 1:
+            W = measured_wrench(prev[1], prev[2], e, e_dot, self.period, self.m, self.I)
+            W = np.broadcast_to(W, (*self.batch, 3))
+            v = np.zeros((*self.batch, self.lags, 3))
+            use = np.zeros((*self.batch, self.lags), dtype=bool)
+            for d in range(self.lags):
+                paired = self._history.get(prev[0] - d)
+                if paired is None:
+                    continue
+                phi_k, v_k, saturated = paired
+                v[..., d, :] = v_k
+                use[..., d] = informative(phi_k, W, self.params) & ~saturated
+            self.estimate = rls_update(
+                self.estimate, v, W[..., None, :], use, self.lam, self.params
+            )
             self.updates += use
-        self._prev = (np.asarray(e, dtype=float), np.asarray(e_dot, dtype=float))
-        phi_b = np.broadcast_to(np.asarray(phi_value, dtype=float), (*self.estimate.s_vv.shape, 3))
-        v = signal(gain_matrix(self.estimate, self.params), phi_b)
-        self._history.append([phi_b, v, np.zeros(v.shape[:-1], dtype=bool)])
-        del self._history[: -(lag + 1)]
+        if prev is None or seq != prev[0]:
+            self._prev = (seq, e, e_dot)
+
+    def command(self, seq: int, phi_value: np.ndarray) -> np.ndarray:
+        """v = G_hat^-1 phi for state seq, remembered for the updates it will be paired with."""
+        phi_b = np.broadcast_to(np.asarray(phi_value, dtype=float), (*self.batch, 3))
+        ready = self.updates > 0
+        G = gain_matrix(select_lag(self.estimate, ready), self.params, seq < self._hold_until)
+        # The prior g0 I until every candidate has a sample: a delayed plant first shows W = 0,
+        # which the lag-0 candidate would read as T = 0 (the largest commands).
+        G = np.where(np.all(ready, axis=-1)[..., None, None], G, self.params.g0 * np.eye(3))
+        v = signal(G, phi_b)
+        old = self._history.get(seq)
+        saturated = old[2] if old is not None else np.zeros(self.batch, dtype=bool)
+        self._history[seq] = [phi_b, v, saturated]
+        for s in [s for s in self._history if s < seq - self.params.max_lag]:
+            del self._history[s]
         return v
 
-    def mark_saturated(self, saturated: np.ndarray) -> None:
-        """Which of the latest commands were clipped (those samples are not used)."""
-        self._history[-1][2] = np.asarray(saturated, dtype=bool) | self._history[-1][2]
+    def mark_saturated(self, seq: int, saturated: np.ndarray | bool = True) -> None:
+        """Which of the commands from state seq were clipped: not learned from, and the scalar
+        gain for the next sat_hold."""
+        sat = np.broadcast_to(np.asarray(saturated, dtype=bool), self.batch)
+        entry = self._history.get(seq)
+        if entry is not None:
+            entry[2] = entry[2] | sat
+        until = seq + 1 + self.params.hold_ticks(self.period)
+        self._hold_until = np.where(sat, np.maximum(self._hold_until, until), self._hold_until)
+
+    def step(self, e: np.ndarray, e_dot: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
+        """The next tick (the simulators' form): observe this state, return v."""
+        self._seq += 1
+        self.observe(self._seq, e, e_dot)
+        return self.command(self._seq, phi_value)
+
+    def mark_step_saturated(self, saturated: np.ndarray) -> None:
+        """mark_saturated for the latest step."""
+        self.mark_saturated(self._seq, saturated)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent_fw.adaptive import AdaptiveEstimator, AdaptiveParams
+from agent_fw.adaptive import AdaptiveBank, AdaptiveParams
 from agent_fw.control_law import (
     Gains,
     Rows2x3,
@@ -179,9 +179,9 @@ class Firmware:
         self._K_rows: Rows2x3 | None = None  # K_i as floats, for the per-tick law
         self.actuator = Actuator(config.f_max, config.rate_limit)
         self.counters = Counters()
-        self.estimator: AdaptiveEstimator | None = None
+        self.estimator: AdaptiveBank | None = None
         if config.controller == "adaptive":
-            self.estimator = AdaptiveEstimator(
+            self.estimator = AdaptiveBank(
                 config.adaptive, config.period, config.mass, config.inertia
             )
 

@@ -5,7 +5,7 @@ Every run is the reference simulator's sampled loop (plant.reference, RK4 at 1 m
 over the control period) at --rate, Table 1 gains unless given; the centralized response is
 sampled the same way, so the distance measures the law, not the sampling. Families: the 18-degree
 arcs N = 2..20 (Fig. 4), evenly spaced N = 4..64, and --per-n seeded random formations for
-N = 4..20 (Fig. 7's, deploy.paper_cmd.fig7_formations). --noise and --delay (control periods)
+N = 4..20 (Fig. 7's, deploy.paper_sweeps.fig7_formations). --noise and --delay (control periods)
 probe robustness. Prints one line per run and, per family, the worst N >= 4.
 """
 
@@ -17,7 +17,7 @@ import sys
 import numpy as np
 
 from agent_fw.control_law import Gains
-from deploy.paper_cmd import fig7_formations
+from deploy.paper_sweeps import fig7_formations
 from plant.model import rim_points
 from plant.reference import Scenario, simulate
 

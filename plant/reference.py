@@ -120,7 +120,7 @@ def adaptive_law(scenario: Scenario) -> Callable[[np.ndarray], np.ndarray]:
         v = bank.step(e, e_dot, phi(e, e_dot, gains))  # (N, 3)
         f = np.einsum("nij,nj->ni", K, v)
         if f_max is not None:
-            bank.mark_saturated(np.linalg.norm(f, axis=-1) > f_max)
+            bank.mark_step_saturated(np.linalg.norm(f, axis=-1) > f_max)
         return saturate(f, f_max)
 
     return forces

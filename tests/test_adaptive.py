@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent_fw.adaptive import (
-    AdaptiveEstimator,
+    AdaptiveBank,
     AdaptiveParams,
     gain_matrix,
     initial_estimate,
@@ -81,12 +81,12 @@ def test_no_update_without_excitation_or_when_told_not_to():
     np.testing.assert_array_equal(frozen.theta, est0.theta)
     np.testing.assert_array_equal(frozen.P, est0.P)
     # zero signal: the estimator object never updates below phi_min
-    est = AdaptiveEstimator(PARAMS, 0.01, 1.0, 1.0)
+    est = AdaptiveBank(PARAMS, 0.01, 1.0, 1.0)
     for k in range(200):
         est.observe(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         est.command(k, np.zeros(3))
-    assert est.updates == 0
-    np.testing.assert_array_equal(est.estimate.theta, PARAMS.g0 * np.eye(3))
+    assert np.all(est.updates == 0)
+    np.testing.assert_array_equal(est.estimate.theta[0], PARAMS.g0 * np.eye(3))
 
 
 def test_estimate_stays_bounded_under_noise_and_wrong_data():
@@ -105,24 +105,52 @@ def test_estimate_stays_bounded_under_noise_and_wrong_data():
 
 
 def test_saturated_command_is_not_learned_from():
-    est = AdaptiveEstimator(PARAMS, 0.01, 1.0, 1.0)
+    est = AdaptiveBank(AdaptiveParams(max_lag=0), 0.01, 1.0, 1.0)
     est.observe(0, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
     est.command(0, np.array([10.0, 10.0, 10.0]))
     est.mark_saturated(0)
     est.observe(1, (1.0, 1.0, 1.0), (-0.5, -0.5, -0.5))
-    assert est.updates == 0
+    assert est.updates[0] == 0
     est.command(1, np.array([10.0, 10.0, 10.0]))
     est.observe(2, (1.0, 1.0, 1.0), (-1.0, -1.0, -1.0))
-    assert est.updates == 1
+    assert est.updates[0] == 1
 
 
-def test_64_agents_one_period_late_fixed_diverges_adaptive_converges():
-    """Reference simulator (lockstep has no delay): 100 Hz, Table 1 gains, forces acting one
-    control period after the state they were computed from."""
+def _rms_pose(a: np.ndarray, b: np.ndarray) -> float:
+    assert a.shape == b.shape, "a run stopped early (diverged)"
+    d = a[:, :3] - b[:, :3]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def test_64_agents_one_period_late_fixed_diverges_adaptive_tracks_the_centralized_response():
+    """Reference simulator: 100 Hz, Table 1 gains, forces acting one control period after the
+    state they were computed from. No lag is configured: the agents find it (lag candidates)."""
     r = rim_points(360.0 / 64 * np.arange(64), 0.2)
     kw = dict(r=r, gains=Gains(10.0, 5.0), rate=100.0, delay=1)
     fixed = simulate(Scenario(controller="decentralized", **kw), t_end=10.0, method="rk4")
     adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
     assert fixed.diverged or fixed.final_error > 1.0
     assert adaptive.converged or adaptive.final_error < 1e-3
     assert adaptive.settling_time is not None and adaptive.settling_time < 3.0
+    # paired with the wrong v (lag 0) this was 0.25
+    assert _rms_pose(adaptive.y, central.y) < 0.02
+
+
+def test_two_periods_late_at_24_agents_the_lag_is_found():
+    """Lag 0 pairing diverged here; the candidate that predicts W best (lag 2) is used."""
+    r = rim_points(360.0 / 24 * np.arange(24), 0.2)
+    kw = dict(r=r, gains=Gains(10.0, 5.0), rate=100.0, delay=2)
+    adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
+    assert _rms_pose(adaptive.y, central.y) < 0.03
+
+
+def test_saturation_lock_up_fig3_six_newton():
+    """Fig. 3 formation, f_max 6 N, noise 0.01, seed 3: every agent saturates, and a Theta
+    learned while others were saturated (invisible to it) once kept the object running away
+    with every estimate frozen (||e|| = 20 at 10 s)."""
+    r = rim_points(np.array([0.0, 90.0, 100.0, 220.0]), 0.2)
+    sc = Scenario(r=r, controller="adaptive", f_max=6.0, noise=0.01, seed=3, rate=100.0)
+    res = simulate(sc, t_end=10.0, method="rk4")
+    assert res.settling_time is not None and res.final_error < 1e-3
