@@ -6,7 +6,8 @@ over the control period) at --rate, Table 1 gains unless given; the centralized 
 sampled the same way, so the distance measures the law, not the sampling. Families: the 18-degree
 arcs N = 2..20 (Fig. 4), evenly spaced N = 4..64, and --per-n seeded random formations for
 N = 4..20 (Fig. 7's, deploy.paper_sweeps.fig7_formations). --noise and --delay (control periods)
-probe robustness. Prints one line per run and, per family, the worst N >= 4.
+probe robustness. Prints a markdown table (one row per run: RMS and settling times [s],
+"-" where a run does not settle) and, per family, the worst N >= 4.
 """
 
 from __future__ import annotations
@@ -54,6 +55,10 @@ def one(angles: np.ndarray, args: argparse.Namespace) -> dict[str, float | None]
     return out
 
 
+def _seconds(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
 def families(per_n: int, seed: int) -> list[tuple[str, int, np.ndarray]]:
     fam = [("arc18", N, 18.0 * np.arange(N)) for N in range(2, 21)]
     fam += [("even", N, 360.0 / N * np.arange(N)) for N in (4, 6, 8, 12, 16, 24, 32, 48, 64)]
@@ -73,20 +78,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--family", choices=("arc18", "even", "random"), action="append")
     args = p.parse_args(argv)
     worst: dict[str, tuple[float, float]] = {}
+    print(f"noise {args.noise} m, delay {args.delay} periods, rate {args.rate} Hz\n")
+    print("| family | N | RMS fixed | RMS adaptive | ts centralized | ts fixed | ts adaptive |")
+    print("|---|---|---|---|---|---|---|")
     for fam, N, angles in families(args.per_n, args.seed):
         if args.family and fam not in args.family:
             continue
         row = one(angles, args)
-        print(
-            f"{fam:7s} N={N:3d}  fixed {row['dec_rms']:.4f}  adaptive {row['ada_rms']:.4f}  "
-            f"ts cen {row['cen_ts']}  fixed {row['dec_ts']}  adaptive {row['ada_ts']}",
-            flush=True,
-        )
+        ts = " | ".join(_seconds(row[k]) for k in ("cen_ts", "dec_ts", "ada_ts"))
+        print(f"| {fam} | {N} | {row['dec_rms']:.4f} | {row['ada_rms']:.4f} | {ts} |", flush=True)
         if N >= 4:
             w = worst.get(fam, (0.0, 0.0))
             worst[fam] = (max(w[0], row["dec_rms"]), max(w[1], row["ada_rms"]))
     for fam, (d, a) in worst.items():
-        print(f"worst N >= 4, {fam}: fixed {d:.4f}, adaptive {a:.4f}")
+        print(f"\nworst N >= 4, {fam}: fixed {d:.4f}, adaptive {a:.4f}")
     return 0
 
 

@@ -154,3 +154,20 @@ def test_saturation_lock_up_fig3_six_newton():
     sc = Scenario(r=r, controller="adaptive", f_max=6.0, noise=0.01, seed=3, rate=100.0)
     res = simulate(sc, t_end=10.0, method="rk4")
     assert res.settling_time is not None and res.final_error < 1e-3
+
+
+def test_after_its_own_saturation_an_agent_uses_the_scalar_gain_for_sat_hold():
+    """A trusted Theta is set aside for sat_hold (0.05 s = 5 ticks here) after a clipped force:
+    v = phi / g_s, then Theta^-1 phi again."""
+    params = AdaptiveParams(max_lag=0, sat_hold=0.05)
+    bank = AdaptiveBank(params, 0.01, 1.0, 1.0)
+    rng = np.random.default_rng(4)
+    bank.estimate = _excite(bank.estimate, T_KNOWN[None], rng, 200)
+    bank.updates[:] = 1
+    phi_value = np.array([0.3, -0.2, 0.5])
+    np.testing.assert_allclose(T_KNOWN @ bank.command(0, phi_value), phi_value, atol=1e-4)
+    bank.mark_saturated(0)
+    g_s = float(bank.estimate.g_scalar[0])
+    for seq in range(1, 6):
+        np.testing.assert_allclose(bank.command(seq, phi_value), phi_value / g_s, rtol=1e-12)
+    np.testing.assert_allclose(T_KNOWN @ bank.command(6, phi_value), phi_value, atol=1e-4)
