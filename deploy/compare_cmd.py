@@ -1,16 +1,19 @@
-"""`eciton compare`: the decentralized law against the paper's centralized benchmark, over the bus.
+"""`eciton compare`: the decentralized laws against the paper's centralized benchmark, over the bus.
 
-For each N both controllers run in lockstep on the same formation (same seed, same noise) and
-the table puts side by side what the paper only claims: settling time, the RMS distance between
-the two trajectories, messages and bytes per tick on the bus (the centralized one pays for its
-attachment reports and per-agent commands), and compute time per tick — the coordinator's
-J+ phi(e) for all N agents against one agent's K_i phi(e), timed in-process on the same
+For each N three controllers run in lockstep on the same formation (same seed, same noise): the
+paper's fixed decentralized law (10), its centralized benchmark (8) and the adaptive
+decentralized law (docs/adaptive.md). The table puts side by side what the paper only claims:
+settling time, the RMS distance of each decentralized trajectory to the centralized one,
+messages and bytes per tick on the bus (the centralized one pays for its attachment reports and
+per-agent commands), and compute time per tick — the coordinator's J+ phi(e) for all N agents
+against one agent's K_i phi(e) and one adaptive agent's step, timed in-process on the same
 functions the processes run (so the figure is not drowned in bus noise).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -27,12 +30,13 @@ from deploy.launcher import Launcher, RunSpec, rim_agents
 from plant.record import read_record
 
 FORMATIONS = ("random", "even")
+CONTROLLERS = ("decentralized", "centralized", "adaptive")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "compare",
-        help="decentralized vs centralized over the bus, side by side, as N grows",
+        help="fixed and adaptive decentralized vs centralized over the bus, as N grows",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -55,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=scenario_args.positive_float,
         default=8.0,
         metavar="S",
-        help="sim seconds per run, the same for both controllers (8)",
+        help="sim seconds per run, the same for every controller (8)",
     )
     p.add_argument("--out", default="runs", metavar="DIR")
     p.add_argument("--json", action="store_true", help="print the table as JSON")
@@ -70,8 +74,11 @@ def formation(n: int, kind: str, seed: int) -> list[float]:
     return list(np.random.default_rng([seed, n]).uniform(0.0, 360.0, n))
 
 
-def compute_times_us(r: np.ndarray, gains: Gains, repeats: int = 2000) -> tuple[float, float]:
-    """Median time of one tick's control computation: (coordinator for all N, one agent)."""
+def compute_times_us(
+    r: np.ndarray, gains: Gains, repeats: int = 2000
+) -> tuple[float, float, float]:
+    """Median time of one tick's control computation: (coordinator for all N, one agent, one
+    adaptive agent: its estimator's update from successive states and its command)."""
     law = CentralizedLaw(gains)
     for i, r_i in enumerate(r):
         law.set_attachment(f"a{i}", r_i)
@@ -92,7 +99,11 @@ def compute_times_us(r: np.ndarray, gains: Gains, repeats: int = 2000) -> tuple[
 
     coordinator = median_us(lambda: law.forces(e, e_dot))
     agent = median_us(lambda: fw.step(0.0, Inputs(sample)))
-    return coordinator, agent
+    ada = Firmware(AgentConfig("a0", tuple(r[0]), gains=gains, controller="adaptive"))
+    ada.calibrate()
+    seqs = itertools.count()
+    adaptive = median_us(lambda: ada.step(0.0, Inputs(PlantSample(next(seqs), e, e_dot, 0.0))))
+    return coordinator, agent, adaptive
 
 
 def rms_distance(rec_a, rec_b) -> float:
@@ -118,7 +129,7 @@ def compare_one(n: int, args: argparse.Namespace, stamp: str) -> dict:
     )
     row: dict = {"N": n, "angles_deg": [round(a, 3) for a in angles]}
     records = {}
-    for controller in ("decentralized", "centralized"):
+    for controller in CONTROLLERS:
         spec = replace(
             base, run=base.run.replace("-dec", f"-{controller[:3]}"), controller=controller
         )
@@ -133,11 +144,13 @@ def compare_one(n: int, args: argparse.Namespace, stamp: str) -> dict:
         row[f"{key}_bytes_per_tick"] = summary["bus_bytes_per_tick"]
         row[f"{key}_real_time_factor"] = summary["real_time_factor"]
     row["rms_distance"] = rms_distance(records["decentralized"], records["centralized"])
-    coord_us, agent_us = compute_times_us(
+    row["ada_rms_distance"] = rms_distance(records["adaptive"], records["centralized"])
+    coord_us, agent_us, ada_us = compute_times_us(
         rim_points_of(angles, args.radius), Gains(K_p=args.kp, K_d=args.kd)
     )
     row["coordinator_compute_us"] = coord_us
     row["agent_compute_us"] = agent_us
+    row["ada_agent_compute_us"] = ada_us
     return row
 
 
@@ -151,17 +164,18 @@ def _f(v, spec=".3f") -> str:
 
 def print_table(rows: list[dict]) -> None:
     print(
-        f"{'N':>3} | {'settle dec':>10} {'settle cen':>10} | {'RMS dist':>8} | "
+        f"{'N':>3} | {'settle dec':>10} {'cen':>6} {'ada':>6} | {'RMS dec':>7} {'ada':>7} | "
         f"{'msg/tick dec':>12} {'cen':>6} | {'B/tick dec':>10} {'cen':>7} | "
-        f"{'compute us coord':>16} {'agent':>6}"
+        f"{'compute us coord':>16} {'agent':>6} {'ada':>6}"
     )
     for r in rows:
         print(
-            f"{r['N']:>3} | {_f(r['dec_settling_time']):>10} {_f(r['cen_settling_time']):>10} | "
-            f"{_f(r['rms_distance'], '.4f'):>8} | {r['dec_msgs_per_tick']:>12.1f} "
+            f"{r['N']:>3} | {_f(r['dec_settling_time']):>10} {_f(r['cen_settling_time']):>6} "
+            f"{_f(r['ada_settling_time']):>6} | {_f(r['rms_distance'], '.4f'):>7} "
+            f"{_f(r['ada_rms_distance'], '.4f'):>7} | {r['dec_msgs_per_tick']:>12.1f} "
             f"{r['cen_msgs_per_tick']:>6.1f} | {r['dec_bytes_per_tick']:>10.0f} "
             f"{r['cen_bytes_per_tick']:>7.0f} | {r['coordinator_compute_us']:>16.1f} "
-            f"{r['agent_compute_us']:>6.1f}"
+            f"{r['agent_compute_us']:>6.1f} {r['ada_agent_compute_us']:>6.1f}"
         )
     if len(rows) >= 2:
         a, b = rows[0], rows[-1]

@@ -1,4 +1,4 @@
-"""`eciton compare`: both controllers in lockstep over the bus, on the same formation."""
+"""`eciton compare`: the three controllers in lockstep over the bus, on the same formation."""
 
 from __future__ import annotations
 
@@ -28,7 +28,12 @@ def test_compare_runs_both_controllers_and_measures_the_cost_of_communication(tm
         assert row["cen_bytes_per_tick"] > row["dec_bytes_per_tick"], row
         # Over the bus in lockstep, each controller matches the reference simulator.
         r = rim_points(formation(n, "random", 0), 0.2)
-        for key, controller in (("dec", "decentralized"), ("cen", "centralized")):
+        assert row["ada_msgs_per_tick"] == pytest.approx(n + 1, abs=0.5), row
+        for key, controller in (
+            ("dec", "decentralized"),
+            ("cen", "centralized"),
+            ("ada", "adaptive"),
+        ):
             ref = simulate(
                 Scenario(r=r, controller=controller, params=ObjectParams(), rate=100.0),
                 t_end=3.0,
@@ -37,7 +42,9 @@ def test_compare_runs_both_controllers_and_measures_the_cost_of_communication(tm
             )
             assert row[f"{key}_settling_time"] == pytest.approx(ref.settling_time, abs=0.011), row
         assert np.isfinite(row["rms_distance"]) and row["rms_distance"] > 0
+        assert np.isfinite(row["ada_rms_distance"]) and row["ada_rms_distance"] > 0
         assert row["coordinator_compute_us"] > 0 and row["agent_compute_us"] > 0
+        assert row["ada_agent_compute_us"] > 0
 
 
 def test_compare_refuses_a_single_agent(capsys):
