@@ -50,13 +50,13 @@ Safety and bounds.
 
 Assumptions, and where it fails.
 - The plant's tick period equals the agent's control period h, and the force computed from
-  state k acts on [t_k, t_k+1) (lockstep exactly). With d ticks of delay the regression pairs
-  W_k = T v_k-d with v_k: Theta is biased by about T (v_k - v_k-d) v_k^+, a few per cent for
-  d = 1 at the Table 1 gains (the signal's time constant is about 0.3 s); ``lag`` pairs W_k
-  with v_k-lag when the delay is known.
+  state k acts on [t_k+d, t_k+d+1) for one d in 0..max_lag. Each lag candidate d learns from
+  (v_k-d, W_k); the one with the smallest a priori residual is used (AdaptiveBank). Paired with
+  the wrong v, Theta is biased by about T (v_k - v_k-d) v_k^+, enough to destabilise large N.
+  Delays beyond max_lag are not modelled.
 - Other agents' saturation is invisible: while they saturate, W < T v and Theta shrinks
-  (commands grow), bounded by g_min; after it ends the loop is stiffer until the estimate
-  recovers (about one memory time of informative samples).
+  (commands grow), bounded by g_min. An agent whose own force is clipped uses the scalar gain
+  for sat_hold: saturated, its force then points where the fixed law's does.
 - Membership changes while the object rests at the target (phi ~ 0) are not seen until the
   next disturbance excites the loop; the estimate then re-converges within about one memory.
 - Agents that see different data (jittered real-time ticks, different saturation) hold slightly
