@@ -22,10 +22,11 @@ import time
 import numpy as np
 
 from agent_fw.control_law import DegenerateFormationError, Gains, centralized_pinv, phi
+from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentAttachment, ForceCommand, PlantEvent, PlantState
 from bus.scheduling import check_priority, set_realtime_priority
-from bus.session import Bus, BusConfig
+from bus.session import Bus, BusConfig, BusError
 from bus.signals import StopSignals
 
 logger = logging.getLogger(__name__)
@@ -159,20 +160,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--rt-priority", type=int, default=0, metavar="P", help="SCHED_FIFO at P (0: time-sharing)"
     )
+    security_options.add_client_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
+        security = security_options.client_fields(args, "coordinator")
         set_realtime_priority(check_priority(args.rt_priority))  # before any thread starts
     except ValueError as exc:
         print(f"coordinator: error: {exc}", file=sys.stderr)
         return 2
     coordinator = CoordinatorProcess(
         args.run,
-        BusConfig(mode="client", connect=tuple(args.connect), connect_timeout_ms=20000),
+        BusConfig(mode="client", connect=tuple(args.connect), connect_timeout_ms=20000, **security),
         Gains(K_p=args.kp, K_d=args.kd),
     )
-    with StopSignals(lambda _name: coordinator.stop.set()):
-        summary = coordinator.run()
+    try:
+        with StopSignals(lambda _name: coordinator.stop.set()):
+            summary = coordinator.run()
+    except BusError as exc:
+        msg = security_options.open_error("coordinator", security, tuple(args.connect), exc)
+        print(f"coordinator: error: {msg}", file=sys.stderr)
+        return 4
     print(json.dumps(summary), flush=True)
     return 0
 

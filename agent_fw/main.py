@@ -24,10 +24,14 @@ from agent_fw.control_law import Gains
 from agent_fw.firmware import CONTROLLERS, AgentConfig
 from agent_fw.node import CLOCKS
 from agent_fw.process import AgentProcess
+from bus import security_options
 from bus.keys import validate_agent_id
 from bus.scheduling import check_priority, set_realtime_priority
-from bus.session import BusConfig
+from bus.security import Credentials, RunSecrets
+from bus.session import BusConfig, BusError
 from bus.signals import StopSignals
+
+EXIT_NO_BUS = 4  # the session could not open: the run is unreachable or refused this agent
 
 __all__ = ["AgentProcess", "add_arguments", "config_from_args", "connect_endpoints", "main"]
 
@@ -153,6 +157,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run this firmware SCHED_FIFO at real-time priority P (1-98), as firmware runs "
         "its loop; needs root, CAP_SYS_NICE or `ulimit -r` >= P (0: time-sharing, default)",
     )
+    security_options.add_client_arguments(p)
     p.add_argument(
         "--exit-with-parent",
         action="store_true",
@@ -171,6 +176,40 @@ def connect_endpoints(args: argparse.Namespace) -> tuple[str, ...]:
         )
     info = json.loads(run_file.read_text())
     return tuple(info["connect"])
+
+
+def credentials_from_args(args: argparse.Namespace) -> Path | None:
+    """This agent's credentials file: --credentials, else a spare one of a secured local run.
+
+    A run started by `eciton run` leaves spare agent credentials in RUNS_DIR/RUN/secrets; an
+    agent given neither --credentials nor --connect claims one (its agent id is the
+    credential's user, so --id, if given, must name a spare). An agent of an unsecured run, or
+    one given --connect to a run elsewhere without --credentials, connects without any.
+    """
+    if args.credentials is not None:
+        return Path(args.credentials)
+    secrets = RunSecrets(security_options.run_secrets_dir(args.runs_dir, args.run))
+    if args.connect or not secrets.users_file.is_file():
+        return None
+    if args.members is not None:
+        raise ValueError("--members in a secured run needs --credentials FILE (its group's)")
+    return secrets.claim_spare(args.agent_id)
+
+
+def check_role(args: argparse.Namespace, credentials: Path | None) -> None:
+    """With one agent and credentials, its id is the credential's user (what the run's rules
+    let it publish as); --id defaults to it and must match it if given."""
+    if credentials is None or args.members is not None:
+        return
+    user = Credentials.read(credentials).user
+    if args.agent_id is None:
+        args.agent_id = user
+    elif args.agent_id != user:
+        raise ValueError(
+            f"--id {args.agent_id} but --credentials {credentials} are user {user!r}: the run "
+            f"lets this user publish only as agent {user!r}; pass --id {user} or its own "
+            "credentials"
+        )
 
 
 def configs_from_args(args: argparse.Namespace) -> list[AgentConfig]:
@@ -211,12 +250,19 @@ def config_from_args(
 
 def run_from_args(args: argparse.Namespace) -> int:
     try:
+        connect = connect_endpoints(args)
+        credentials = credentials_from_args(args)
+        check_role(args, credentials)
         configs = configs_from_args(args)
+        security = security_options.client_fields(
+            argparse.Namespace(**{**vars(args), "connect": connect}), "agent", credentials
+        )
         bus_config = BusConfig(
             mode=args.mode,
-            connect=connect_endpoints(args),
+            connect=connect,
             lease_ms=args.lease_ms,
             connect_timeout_ms=int(args.connect_timeout * 1000),
+            **security,
         )
         set_realtime_priority(check_priority(args.rt_priority))  # before any thread starts
     except ValueError as exc:
@@ -224,8 +270,15 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 2
     agent = AgentProcess(configs, args.run, bus_config, args.clock)
     agent.exit_with_parent = args.exit_with_parent
-    with StopSignals(agent.request_stop):  # SIGTERM / SIGINT stop it, off the main thread
-        return agent.run()
+    try:
+        with StopSignals(agent.request_stop):  # SIGTERM / SIGINT stop it, off the main thread
+            return agent.run()
+    except BusError as exc:
+        print(
+            f"eciton agent: error: {security_options.open_error('agent', security, connect, exc)}",
+            file=sys.stderr,
+        )
+        return EXIT_NO_BUS
 
 
 def main(argv: list[str] | None = None) -> int:

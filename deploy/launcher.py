@@ -58,6 +58,7 @@ from bus.scheduling import (
     not_permitted_message,
     realtime_permitted,
 )
+from bus.security import COORDINATOR_USER, OBSERVER_USER, RunSecrets, group_user
 from bus.session import BusError, free_loopback_port, loopback_endpoint
 from deploy.agent_host_client import (
     HOST_READY_TIMEOUT,
@@ -146,6 +147,15 @@ class Launcher:
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
         self._logs: list[Any] = []
         self.child_env = child_environment()
+        self.secrets: RunSecrets | None = None  # the run's credentials, with spec.secure
+
+    def _credentials(self, user: str) -> str | None:
+        """The credentials file of ``user`` in a secured run (None in an unsecured one)."""
+        return None if self.secrets is None else str(self.secrets.credentials(user))
+
+    def _credentials_args(self, user: str) -> list[str]:
+        path = self._credentials(user)
+        return [] if path is None else ["--credentials", path]
 
     # --- starting -------------------------------------------------------------------------
     def __enter__(self) -> Launcher:
@@ -164,10 +174,18 @@ class Launcher:
         if spec.rt_priority and not realtime_permitted(spec.rt_priority + 1):
             raise SchedulingError(not_permitted_message(spec.rt_priority + 1))
         spec.run_dir.mkdir(parents=True, exist_ok=True)
-        write_atomically(
-            spec.run_dir / "run.json",
-            json.dumps({"run": spec.run, "connect": [self.endpoint], "pid": os.getpid()}),
-        )
+        if spec.secure:
+            groups = spec.agent_processes()
+            self.secrets = RunSecrets.create(
+                spec.secrets_dir,
+                [g[0].agent_id if len(g) == 1 else [a.agent_id for a in g] for g in groups]
+                + [j.agent.agent_id for j in spec.joins],
+                spare=spec.join_slots,
+            )
+        info = {"run": spec.run, "connect": [self.endpoint], "pid": os.getpid()}
+        if spec.listen:
+            info["listen"] = list(spec.listen)
+        write_atomically(spec.run_dir / "run.json", json.dumps(info))
         self.launched_at = time.monotonic()
         self.start_plant()
         for side in self.side_processes:
@@ -175,7 +193,9 @@ class Launcher:
         if self.uses_agent_host:
             self.start_agent_host()  # its imports overlap the plant's start
         try:
-            self.monitor = Monitor(self.keys, self.endpoint, self.count_traffic)
+            self.monitor = Monitor(
+                self.keys, self.endpoint, self.count_traffic, self._credentials(OBSERVER_USER)
+            )
             up = self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT)
         except BusError:
             up = False
@@ -241,6 +261,14 @@ class Launcher:
             cmd.append("--no-end-on-settle")
         if s.rt_priority:
             cmd += ["--rt-priority", str(s.rt_priority + 1)]  # above the agents
+        for ep in s.listen:
+            cmd += ["--listen", ep]
+        if s.tls_certificate is not None and s.tls_private_key is not None:
+            cmd += ["--tls-cert", s.tls_certificate, "--tls-key", s.tls_private_key]
+        if self.secrets is not None:
+            cmd += ["--secrets", str(self.secrets.directory)]
+        elif s.listen:
+            cmd.append("--insecure")  # RunSpec checked that this is what was asked for
         return cmd + list(s.extra_plant_args)
 
     def agent_command(self, agents: AgentSpec | list[AgentSpec]) -> list[str]:
@@ -253,9 +281,11 @@ class Launcher:
                 f"--r={agents.r_i[0]!r},{agents.r_i[1]!r}",  # '=': a leading minus is no option
                 "--index", str(agents.index),
             ]  # fmt: skip
+            cmd += self._credentials_args(agents.agent_id)
         else:
             members = [{"id": a.agent_id, "r": list(a.r_i), "index": a.index} for a in agents]
             cmd += ["--members", json.dumps(members)]
+            cmd += self._credentials_args(group_user([a.agent_id for a in agents]))
         cmd += [
             "--run", s.run,
             "--rate", repr(s.rate),
@@ -286,7 +316,7 @@ class Launcher:
         self.coordinator = self._spawn(
             [self.python, "-m", "agent_fw.coordinator", "--run", s.run,
              "--connect", self.endpoint, "--kp", repr(s.kp), "--kd", repr(s.kd),
-             "--rt-priority", str(s.rt_priority)],
+             "--rt-priority", str(s.rt_priority), *self._credentials_args(COORDINATOR_USER)],
             "coordinator",
         )  # fmt: skip
 

@@ -20,7 +20,13 @@ class Monitor:
     ``plant/state``: a monitor woken at every tick would compete with the run for the CPUs.
     """
 
-    def __init__(self, keys: RunKeys, endpoint: str, count_traffic: bool = False) -> None:
+    def __init__(
+        self,
+        keys: RunKeys,
+        endpoint: str,
+        count_traffic: bool = False,
+        credentials_file: str | None = None,
+    ) -> None:
         self.keys = keys
         self.lock = threading.Lock()
         self.t = 0.0
@@ -35,6 +41,7 @@ class Monitor:
                 mode="client",
                 connect=(endpoint,),
                 connect_timeout_ms=int(PLANT_READY_TIMEOUT * 1000),
+                credentials_file=credentials_file,  # a secured run's observer: reads only
             )
         )
         self.bus.subscribe(keys.progress, PlantState, self._on_state)

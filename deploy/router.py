@@ -4,6 +4,12 @@ No zenohd binary is needed: a session opened in router mode routes between every
 connects to it (and between routers it is connected to). A typical layout: the plant's host
 runs the plant listening on its address; each further host runs one router that connects to
 the plant and listens on its own address; that host's agents connect to their local router.
+
+In a secured run the router logs in to the plant as the run's router user (``--credentials``,
+or RUNS_DIR/RUN/secrets/router.cred), and holds the run's users file and rules itself
+(``--secrets``, or that same directory): every agent that connects to it logs in, and each
+may publish only on its own keys. Off loopback it listens with TLS only (``--tls-cert``,
+``--tls-key``) unless told ``--insecure``, and checks the plant's certificate with ``--tls-ca``.
 """
 
 from __future__ import annotations
@@ -11,8 +17,11 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+from pathlib import Path
 
-from bus.session import Bus, BusConfig
+from bus import security_options
+from bus.security import ROUTER_USER, RunSecrets
+from bus.session import Bus, BusConfig, BusError
 from bus.signals import StopSignals
 
 
@@ -28,30 +37,74 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="append",
         required=True,
         metavar="ENDPOINT",
-        help="where this router accepts connections, e.g. tcp/10.0.0.2:7448",
+        help="where this router accepts connections, e.g. tls/10.0.0.2:7448",
     )
     p.add_argument(
         "--connect",
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="other routers or the plant to connect to, e.g. tcp/10.0.0.1:7447",
+        help="other routers or the plant to connect to, e.g. tls/10.0.0.1:7447",
     )
+    p.add_argument(
+        "--run",
+        default=None,
+        help="the run it serves (its rules are per run); its secrets are read from "
+        "RUNS_DIR/RUN/secrets unless --secrets / --credentials say otherwise",
+    )
+    p.add_argument("--runs-dir", default="runs", help="where `eciton run` writes runs (./runs)")
+    p.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        help="Zenoh link lease of this router's links [ms] (Zenoh's default: 10000)",
+    )
+    security_options.add_listener_arguments(p)
+    security_options.add_client_arguments(p)
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    stop = threading.Event()
-    config = BusConfig(
+def config_from_args(args: argparse.Namespace) -> BusConfig:
+    """The router's BusConfig; ValueError naming the option to fix."""
+    if args.secrets is None and args.run is not None:
+        found = security_options.run_secrets_dir(args.runs_dir, args.run)
+        if RunSecrets(found).users_file.is_file():
+            args.secrets = str(found)
+    credentials = args.credentials
+    if credentials is None and args.secrets is not None:
+        own = RunSecrets(Path(args.secrets)).credentials(ROUTER_USER)
+        credentials = str(own) if own.is_file() else None
+    listen = tuple(args.listen)
+    return BusConfig(
         mode="router",
-        listen=tuple(args.listen),
+        listen=listen,
         connect=tuple(args.connect),
         connect_timeout_ms=20000 if args.connect else None,
+        lease_ms=args.lease_ms,
+        **security_options.listener_fields(args, args.run, listen, "router", role="router"),
+        **security_options.client_fields(args, "router", credentials),
     )
-    with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        print(f"eciton router: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    try:
+        bus = Bus(config)
+    except BusError as exc:
+        fields = {"credentials_file": config.credentials_file, "tls_root_ca": config.tls_root_ca}
+        msg = security_options.open_error("router", fields, config.connect, exc)
+        print(f"eciton router: error: {msg}", file=sys.stderr)
+        return 4
+    with StopSignals(lambda _name: stop.set()), bus:
         print(
             f"router up: listening on {', '.join(args.listen)}"
-            + (f", connected to {', '.join(args.connect)}" if args.connect else ""),
+            + (f", connected to {', '.join(args.connect)}" if args.connect else "")
+            + (" (secured)" if config.secured else ""),
             file=sys.stderr,
             flush=True,
         )

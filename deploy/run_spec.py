@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from bus.scheduling import check_priority
+from bus.security import check_exposure
 
 
 @dataclass(frozen=True)
@@ -90,9 +91,30 @@ class RunSpec:
     # > 0: every agent process (and the coordinator) runs SCHED_FIFO at this priority and the
     # plant at one above it (bus/scheduling.py); 0: Linux's time-sharing, the default.
     rt_priority: int = 0
+    # Security (docs/security.md). secure: the run has credentials, one user per party, and
+    # the plant holds the rules by role; join_slots spare agent credentials are left for
+    # agents joined by hand. listen: endpoints the plant listens on besides the launcher's
+    # loopback one (off loopback: tls/ with tls_certificate and tls_private_key, unless
+    # insecure, which also turns the credentials off).
+    secure: bool = True
+    join_slots: int = 3
+    listen: tuple[str, ...] = ()
+    tls_certificate: str | None = None
+    tls_private_key: str | None = None
 
     def __post_init__(self) -> None:
         check_priority(self.rt_priority)
+        object.__setattr__(self, "listen", tuple(self.listen))
+        j = self.join_slots
+        if isinstance(j, bool) or not isinstance(j, int) or j < 0:
+            raise ValueError(f"join_slots must be an int >= 0, got {j!r}")
+        check_exposure(
+            self.listen,
+            tls=self.tls_certificate is not None and self.tls_private_key is not None,
+            credentials=self.secure,
+            insecure=not self.secure,
+            who="eciton run",
+        )
         k = self.agents_per_process
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
@@ -102,6 +124,15 @@ class RunSpec:
     @property
     def run_dir(self) -> Path:
         return self.out_dir / self.run
+
+    @property
+    def secrets_dir(self) -> Path:
+        return self.run_dir / "secrets"
+
+    def agent_processes(self) -> list[list[AgentSpec]]:
+        """The starting agents as the launcher starts them, ``agents_per_process`` each."""
+        k, a = self.agents_per_process, self.agents
+        return [list(a[i : i + k]) for i in range(0, len(a), k)]
 
     @property
     def record_path(self) -> Path:

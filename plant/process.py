@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentTelemetry
 from bus.scheduling import set_realtime_priority
@@ -315,6 +316,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="process: the MCAP writing runs in a writer process beside the plant, off the "
         "tick (default); inline: in the plant's own tick",
     )
+    security_options.add_listener_arguments(p)
 
 
 def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
@@ -337,7 +339,13 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
     )
     return PlantRunConfig(
         run=args.run,
-        bus=BusConfig(mode=args.mode, listen=tuple(args.listen)),
+        bus=BusConfig(
+            mode=args.mode,
+            listen=tuple(args.listen),
+            **security_options.listener_fields(
+                args, args.run, tuple(args.listen), "plant", role="plant"
+            ),
+        ),
         record_path=args.record,
         plant=plant,
         clock=args.clock,
