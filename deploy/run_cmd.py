@@ -163,6 +163,29 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run name, also its Zenoh namespace (default: run-<time>)",
     )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
+    p.add_argument(
+        "--join-slots",
+        type=int,
+        default=3,
+        metavar="K",
+        help="spare agent credentials left in OUT/RUN/secrets for agents joined by hand (3)",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="also listen here for agents on other hosts, e.g. tls/10.0.0.1:7447 (needs "
+        "--tls-cert and --tls-key off loopback)",
+    )
+    p.add_argument("--tls-cert", default=None, metavar="PEM", help="the plant's TLS certificate")
+    p.add_argument("--tls-key", default=None, metavar="PEM", help="its private key")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no credentials and no access control, and --listen allowed off loopback without "
+        "TLS: anyone who can reach the plant's port can then push the object and read the run",
+    )
     p.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     scenario_args.add_object_args(p)
@@ -226,6 +249,11 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         extra_plant_args=physics_args,
         agents_per_process=args.agents_per_process,
         rt_priority=args.rt_priority,
+        secure=not args.insecure,
+        join_slots=args.join_slots,
+        listen=tuple(args.listen),
+        tls_certificate=args.tls_cert,
+        tls_private_key=args.tls_key,
     )
 
 

@@ -108,6 +108,13 @@ class RunSpec:
         j = self.join_slots
         if isinstance(j, bool) or not isinstance(j, int) or j < 0:
             raise ValueError(f"join_slots must be an int >= 0, got {j!r}")
+        for name in ("tls_certificate", "tls_private_key"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                flag = "--tls-cert" if name == "tls_certificate" else "--tls-key"
+                raise ValueError(f"eciton run: {flag}: no such file: {path}")
+        if any(ep.startswith("tls/") for ep in self.listen) and self.tls_certificate is None:
+            raise ValueError("eciton run: a tls/ --listen endpoint needs --tls-cert and --tls-key")
         check_exposure(
             self.listen,
             tls=self.tls_certificate is not None and self.tls_private_key is not None,

@@ -1,9 +1,13 @@
-"""Agents on another "host" joined through a Zenoh router, in network namespaces.
+"""Agents on other "hosts" joined through a Zenoh router, in network namespaces.
 
-Two namespaces joined by a veth pair stand for two hosts: the plant listens on host A's
-address; host B runs `eciton router`, connected to the plant, and its agents connect to that
-local router only. Needs root and iproute2 (as on this project's machines and CI); skipped
-otherwise. The namespaces and every process are removed at the end, also on failure.
+Namespaces joined by veth pairs stand for hosts. First: the plant listens on host A's address;
+host B runs `eciton router`, connected to the plant, and its agents connect to that local router
+only. Second, secured: host A runs the plant (with the run's secrets) and a router that listens
+with TLS on A's addresses; the agents of hosts B and C log in to it over TLS with their own
+credentials; cutting B's link drives B's agents to failsafe and the plant drops them (1 s
+lease), healing it brings them back, and the run converges. Needs root and iproute2 (as on this
+project's machines and CI); skipped otherwise. The namespaces and every process are removed at
+the end, also on failure.
 """
 
 from __future__ import annotations
@@ -133,4 +137,144 @@ def test_agents_on_another_host_through_a_router(two_hosts, tmp_path: Path):
     assert summary["converged"], summary
     np.testing.assert_allclose(summary["final_pose"], [1.0, 1.0, 1.0], atol=0.02)
     assert read_record(record).complete
+    assert not [p.pid for p in procs if pid_alive(p.pid)]
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def star_hosts():
+    """Host A joined to hosts B and C by one veth pair each."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("network namespaces need root and iproute2")
+    tag = f"{os.getpid() % 10000}"
+    names = {h: f"es{h}{tag}" for h in "abc"}
+    subnet = 100 + os.getpid() % 100
+    if _ip("netns", "add", names["a"]).returncode != 0:
+        pytest.skip("cannot create network namespaces here")
+    try:
+        hosts = {}
+        for h, net in (("b", 78), ("c", 79)):
+            assert _ip("netns", "add", names[h]).returncode == 0
+            a_end, h_end = f"v{h}a{tag}", f"v{h}{h}{tag}"
+            addr_a, addr_h = f"10.{subnet}.{net}.1", f"10.{subnet}.{net}.2"
+            for cmd in (
+                ["link", "add", a_end, "type", "veth", "peer", "name", h_end],
+                ["link", "set", a_end, "netns", names["a"]],
+                ["link", "set", h_end, "netns", names[h]],
+                ["-n", names["a"], "addr", "add", f"{addr_a}/24", "dev", a_end],
+                ["-n", names[h], "addr", "add", f"{addr_h}/24", "dev", h_end],
+                ["-n", names["a"], "link", "set", a_end, "up"],
+                ["-n", names[h], "link", "set", h_end, "up"],
+                ["-n", names[h], "link", "set", "lo", "up"],
+            ):
+                result = _ip(*cmd)
+                assert result.returncode == 0, (cmd, result.stderr)
+            hosts[h] = {"ns": names[h], "router_addr": addr_a, "link": h_end}
+        assert _ip("-n", names["a"], "link", "set", "lo", "up").returncode == 0
+        hosts["a"] = {"ns": names["a"]}
+        yield hosts
+    finally:
+        for name in names.values():
+            _ip("netns", "del", name)
+
+
+def _wait_for(pred, timeout: float) -> bool:
+    """Poll a condition on files another process writes (no event to wait on across netns)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
+def test_a_secured_run_over_tls_survives_a_cut_link(star_hosts, tmp_path: Path):
+    from bus.security import RunSecrets
+
+    hosts = star_hosts
+    run = unique_run("netsec")
+    certs = tmp_path / "certs"
+    sans = [f"IP:{hosts[h]['router_addr']}" for h in "bc"]
+    subprocess.run(
+        ["bash", str(ROOT / "deploy" / "make_certs.sh"), str(certs), *sans],
+        check=True, timeout=60, capture_output=True,
+    )  # fmt: skip
+    ids = {"b": ["b0", "b1"], "c": ["c0", "c1"]}
+    secrets = RunSecrets.create(tmp_path / "secrets", [*ids["b"], *ids["c"]])
+    record, summary_file = tmp_path / "run.mcap", tmp_path / "summary.json"
+    py = sys.executable
+    procs: list[subprocess.Popen] = []
+
+    def start(ns: str, *argv: str, log: str) -> subprocess.Popen:
+        with open(tmp_path / f"{log}.log", "wb") as out:
+            proc = subprocess.Popen(
+                ["ip", "netns", "exec", ns, py, *argv],
+                stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            )  # fmt: skip
+        procs.append(proc)
+        return proc
+
+    def log(name: str) -> str:
+        return (tmp_path / f"{name}.log").read_text(errors="replace")
+
+    tls = ["--tls-cert", str(certs / "server.pem"), "--tls-key", str(certs / "server.key")]
+    router_eps = {h: f"tls/{hosts[h]['router_addr']}:7448" for h in "bc"}
+    try:
+        plant = start(
+            hosts["a"]["ns"], "-m", "plant", "--run", run, "--listen", "tcp/127.0.0.1:7447",
+            "--secrets", str(secrets.directory), "--record", str(record),
+            "--summary-out", str(summary_file), "--agents", "4", "--duration", "12",
+            "--no-end-on-settle", "--stale-timeout", "0.1", log="plant",
+        )  # fmt: skip
+        start(
+            hosts["a"]["ns"], "-m", "deploy.router", "--run", run,
+            "--secrets", str(secrets.directory), "--listen", router_eps["b"],
+            "--listen", router_eps["c"], "--connect", "tcp/127.0.0.1:7447",
+            "--lease-ms", "1000", *tls, log="router",
+        )  # fmt: skip
+        for h in "bc":
+            for k, agent_id in enumerate(ids[h]):
+                angle = {"b": 0.0, "c": 180.0}[h] + 90.0 * k
+                start(
+                    hosts[h]["ns"], "-m", "agent_fw", "--run", run, "--id", agent_id,
+                    "--angle", repr(angle), "--connect", router_eps[h],
+                    "--credentials", str(secrets.credentials(agent_id)),
+                    "--tls-ca", str(certs / "ca.pem"), "--lease-ms", "1000",
+                    log=f"agent-{agent_id}",
+                )  # fmt: skip
+        assert _wait_for(lambda: record.exists() and record.stat().st_size > 4096, 30), log("plant")
+        cut = _ip("-n", hosts["b"]["ns"], "link", "set", hosts["b"]["link"], "down")
+        assert cut.returncode == 0, cut.stderr
+        _wait_for(lambda: False, 3.0)  # the link stays cut for 3 s
+        heal = _ip("-n", hosts["b"]["ns"], "link", "set", hosts["b"]["link"], "up")
+        assert heal.returncode == 0, heal.stderr
+        plant.wait(timeout=60)
+        assert plant.returncode == 0, log("plant")
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+    summary = json.loads(summary_file.read_text())
+    events = read_record(record).events
+    leaves = {e["agent_id"]: e["t"] for e in events if e["kind"] == "leave"}
+    rejoins = [e["agent_id"] for e in events if e["kind"] == "join" and e["detail"] == "rejoined"]
+    print("netns events:", [(e["kind"], e["agent_id"], round(e["t"], 2)) for e in events])
+    assert set(ids["b"]) <= set(leaves), events  # the plant dropped B's agents ...
+    assert not set(ids["c"]) & set(leaves), events  # ... and only them
+    assert set(ids["b"]) <= set(rejoins), events  # healing brought them back
+    for agent_id in ids["b"]:
+        status = json.loads(log(f"agent-{agent_id}").strip().splitlines()[-1])
+        assert status["failsafe_entries"] >= 1, status
+    assert summary["converged"], summary
+    np.testing.assert_allclose(summary["final_pose"], [1.0, 1.0, 1.0], atol=0.02)
     assert not [p.pid for p in procs if pid_alive(p.pid)]
