@@ -32,11 +32,18 @@ def unique_run(prefix: str) -> str:
 
 @pytest.fixture
 def make_spec(tmp_path: Path) -> Callable[..., RunSpec]:
-    """RunSpec factory: make_spec(angles=[...], **RunSpec fields)."""
+    """RunSpec factory: make_spec(angles=[...], **RunSpec fields).
+
+    Unsecured unless a test says ``secure=True``: many tests watch or disturb a run with
+    their own bare Zenoh clients. tests/integration/test_run_security.py runs secured ones.
+    """
 
     def make(angles=(0.0, 90.0, 100.0, 220.0), prefix: str = "it", **kw) -> RunSpec:
         spec = RunSpec(
-            run=unique_run(prefix), agents=rim_agents(list(angles), 0.2), out_dir=tmp_path / "runs"
+            run=unique_run(prefix),
+            agents=rim_agents(list(angles), 0.2),
+            out_dir=tmp_path / "runs",
+            secure=False,
         )
         return replace(spec, **kw)
 

@@ -101,10 +101,19 @@ def test_agents_on_another_host_through_a_router(two_hosts, tmp_path: Path):
             "2",
             "--duration",
             "20",
+            "--insecure",  # this layout's links are plain tcp/ (the secured one is below)
             log="plant",
         )
         start(
-            ns_b, "-m", "deploy.router", "--listen", router_ep, "--connect", plant_ep, log="router"
+            ns_b,
+            "-m",
+            "deploy.router",
+            "--listen",
+            router_ep,
+            "--connect",
+            plant_ep,
+            "--insecure",
+            log="router",
         )
         for i, (x, y) in enumerate(rim_points([0.0, 180.0], 0.2)):
             start(

@@ -27,7 +27,14 @@ from plant.record import read_record
 from tests.integration.conftest import pid_alive
 
 ROOT = Path(__file__).resolve().parents[2]
-LOCKSTEP = {"clock": "lockstep", "noise": 0.01, "seed": 3, "f_max": 3.0, "duration": 30.0}
+LOCKSTEP = {
+    "secure": True,
+    "clock": "lockstep",
+    "noise": 0.01,
+    "seed": 3,
+    "f_max": 3.0,
+    "duration": 30.0,
+}
 
 
 def record_digest(path: Path) -> str:
@@ -105,7 +112,9 @@ def test_attacks_on_a_secured_lockstep_run_change_nothing(make_spec, launch) -> 
 
 
 def test_a_hand_joined_agent_with_a_spare_credential_acts(make_spec, launch, tmp_path) -> None:
-    spec = make_spec(prefix="hand", angles=(0.0, 180.0), duration=6.0, end_on_settle=False)
+    spec = make_spec(
+        prefix="hand", angles=(0.0, 180.0), duration=6.0, end_on_settle=False, secure=True
+    )
     launcher = launch(spec)
     log = tmp_path / "hand.log"
     with open(log, "wb") as out:
