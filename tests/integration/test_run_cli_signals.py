@@ -66,7 +66,15 @@ def wait_until_ticking(run: str, run_file: Path, t: float) -> None:
         if msg.t >= t:
             reached.set()
 
-    with Bus(BusConfig(mode="client", connect=connect, connect_timeout_ms=10000)) as bus:
+    # `eciton run` secures the run: watch it as its observer (the monitor's credentials).
+    observer = run_file.parent / "secrets" / "monitor.cred"
+    config = BusConfig(
+        mode="client",
+        connect=connect,
+        connect_timeout_ms=10000,
+        credentials_file=str(observer),
+    )
+    with Bus(config) as bus:
         bus.subscribe(RunKeys(run).state, PlantState, on_state)
         assert reached.wait(WAIT), f"the run did not reach t = {t} s within {WAIT:g} s"
 
