@@ -133,13 +133,17 @@ class Presence:
         with self.cond:
             return set(self.live)
 
-    def apply(self) -> list[str]:
-        """Apply the changes since the last call; returns the agents that left, in order."""
+    def apply(self, final: bool = False) -> list[str]:
+        """Apply the changes since the last call; returns the agents that left, in order.
+
+        ``final`` (once the run is over): every token still without a declaration is silent,
+        however recent, since it never took part.
+        """
         with self.cond:
             changes, self.changes = self.changes, []
             reports, self._to_report = self._to_report, []
             hardware = dict(self.hardware)
-            silent = self._silent_tokens()
+            silent = self._silent_tokens(final)
         gone = []
         for agent_id, member in changes:
             if member:
@@ -167,16 +171,18 @@ class Presence:
             self.events.emit(
                 "silent_token",
                 agent_id,
-                f"token without a hardware declaration for {self.declare_timeout:g} s: "
-                "not a member, not waited for",
+                "token without a hardware declaration"
+                + ("" if final else f" for {self.declare_timeout:g} s")
+                + ": not a member, not waited for",
             )
         return gone
 
-    def _silent_tokens(self) -> list[str]:
-        """Tokens past the declaration bound, not reported yet (the caller holds cond)."""
+    def _silent_tokens(self, final: bool = False) -> list[str]:
+        """Tokens past the declaration bound (all of them if ``final``), not reported yet (the
+        caller holds cond)."""
         if not self.undeclared_since:
             return []
-        limit = time.monotonic() - self.declare_timeout
+        limit = float("inf") if final else time.monotonic() - self.declare_timeout
         out = [a for a, since in sorted(self.undeclared_since.items()) if since <= limit]
         for a in out:
             del self.undeclared_since[a]

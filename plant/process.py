@@ -217,7 +217,7 @@ class PlantProcess:
             sim_wall_start = time.monotonic()
             reason = self.driver.run() or self.stop_reason or "stopped"
             sim_wall = time.monotonic() - sim_wall_start
-            self.presence.apply()
+            self.presence.apply(final=True)
             summary = self.summary(reason, sim_wall, wall_start, bus.rejections.snapshot())
             self.events.emit("end", detail=reason)
             with self.cond:

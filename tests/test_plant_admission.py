@@ -148,6 +148,18 @@ def test_a_silent_token_is_reported_once_after_the_declaration_bound():
     assert rig.presence.silent == {"mute"}
 
 
+def test_at_the_end_of_a_run_every_token_still_undeclared_is_silent():
+    """A run shorter than the declaration bound still names the token that never declared."""
+    rig = Rig([])
+    rig.presence.declare_timeout = 3600.0
+    token(rig, "mute")
+    rig.presence.apply()
+    assert rig.presence.silent == set()  # within the bound: not yet
+    rig.presence.apply(final=True)
+    assert rig.event_kinds("mute") == ["silent_token"]
+    assert rig.presence.silent == {"mute"}
+
+
 # --- real time --------------------------------------------------------------------------------
 
 
