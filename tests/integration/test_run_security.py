@@ -91,7 +91,7 @@ def test_attacks_on_a_secured_lockstep_run_change_nothing(make_spec, launch) -> 
             seq = 0
             while not stop.is_set():
                 seq += 1
-                rogue.put(keys.force("a0"), AgentForce("a0", seq, (1e3, 1e3), (0.2, 0.0), 0.0))
+                rogue.put(keys.force("a0"), AgentForce("a0", seq, (1e3, 1e3), 0.0))
                 zero = (0.0, 0.0, 0.0)
                 rogue.put(keys.state, PlantState(seq, 0.01 * seq, zero, zero, zero, zero))
                 rogue.put(keys.events, PlantEvent(kind="end", t=0.0, detail="forged"))
