@@ -243,8 +243,11 @@ def test_a_secured_run_over_tls_survives_a_cut_link(star_hosts, tmp_path: Path):
             hosts["a"]["ns"], "-m", "deploy.router", "--run", run,
             "--secrets", str(secrets.directory), "--listen", router_eps["b"],
             "--listen", router_eps["c"], "--connect", "tcp/127.0.0.1:7447",
-            "--lease-ms", "1000", *tls, log="router",
+            *tls, log="router",
         )  # fmt: skip
+        # Only the agents' links have the short lease (the router drops a silent agent within
+        # about a second); the router's own link to the plant keeps Zenoh's default, so a
+        # loaded machine that stalls the router for a second does not drop every agent.
         for h in "bc":
             for k, agent_id in enumerate(ids[h]):
                 angle = {"b": 0.0, "c": 180.0}[h] + 90.0 * k
