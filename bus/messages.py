@@ -41,7 +41,7 @@ import sys
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from types import MappingProxyType
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import msgpack
 import msgspec
@@ -224,15 +224,7 @@ M = TypeVar(
     ForceCommand,
 )
 
-MESSAGE_TYPES: tuple[type, ...] = (
-    PlantState,
-    AgentForce,
-    AgentHardware,
-    AgentTelemetry,
-    PlantEvent,
-    AgentAttachment,
-    ForceCommand,
-)
+MESSAGE_TYPES: tuple[type, ...] = get_args(Message)  # in the order of the union above
 
 
 # --------------------------------------------------------------------------------------------
