@@ -17,12 +17,16 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+import time
 from pathlib import Path
 
 from bus import security_options
+from bus.keys import RunKeys
 from bus.security import ROUTER_USER, RunSecrets
 from bus.session import Bus, BusConfig, BusError
 from bus.signals import StopSignals
+
+PLANT_WAIT = 10.0  # [s] before the router says it has not reached the plant
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,6 +62,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         help="Zenoh link lease of this router's links [ms] (Zenoh's default: 10000)",
+    )
+    p.add_argument(
+        "--plant-wait",
+        type=float,
+        default=PLANT_WAIT,
+        metavar="S",
+        help="with --run and --connect: say so if the run's plant is not reached within S "
+        f"seconds, naming what to check, and keep trying ({PLANT_WAIT:g})",
     )
     security_options.add_listener_arguments(p)
     security_options.add_client_arguments(p)
@@ -108,10 +120,42 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
+        if args.run is not None and args.connect:
+            _report_the_plant(bus, config, args, stop)
         while not stop.wait(0.5):
             pass
         bus.close(timeout=2.0)
     return 0
+
+
+def _report_the_plant(
+    bus: Bus, config: BusConfig, args: argparse.Namespace, stop: threading.Event
+) -> None:
+    """Say whether the run's plant was reached. A router cannot tell a plant that is not up yet
+    from one that refuses its login (Zenoh retries both), so past ``--plant-wait`` it says what
+    to check and goes on: a plant started later is still joined. Stops waiting on a signal."""
+    plant = RunKeys(args.run).plant_alive
+    deadline = time.monotonic() + args.plant_wait
+    warned = False
+    while not stop.is_set():
+        if bus.wait_for_liveliness(plant, 0.5):
+            print("router: reached the run's plant", file=sys.stderr, flush=True)
+            return
+        if not warned and time.monotonic() >= deadline:
+            warned = True
+            hint = ""
+            if config.credentials_file is not None or config.tls_root_ca is not None:
+                hint = (
+                    f"; if it is up, check that --credentials {config.credentials_file} is the "
+                    f"run's router credential and that --tls-ca {config.tls_root_ca} signed its "
+                    "certificate"
+                )
+            print(
+                f"router: no plant of run {args.run} reached through {', '.join(args.connect)} "
+                f"within {args.plant_wait:g} s{hint}; still trying",
+                file=sys.stderr,
+                flush=True,
+            )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -183,7 +183,8 @@ def tls_plant(tmp_path: Path, certs):
         tls_certificate=str(certs["good"] / "server.pem"),
         tls_private_key=str(certs["good"] / "server.key"),
     )
-    with Bus(config):
+    with Bus(config) as plant:
+        plant.declare_token(RunKeys(run).plant_alive)
         yield {"run": run, "endpoint": endpoint, "secrets": secrets, "certs": certs}
 
 
@@ -226,3 +227,56 @@ def test_a_wrong_role_is_named(tls_plant) -> None:
     r = run_cli(*agent_argv(tls_plant, "--id", "a1", "--credentials", creds, "--tls-ca", ca))
     assert r.returncode == 2, r.stderr
     assert "--id a1 but --credentials" in r.stderr and "pass --id a0" in r.stderr
+
+
+def router_says(p: dict, credentials: Path, expected: str, plant_wait: float) -> str:
+    """Start a router for the run, read its stderr until ``expected`` (bounded), end it."""
+    import select
+    import time
+
+    ca = str(p["certs"]["good"] / "ca.pem")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.router", "--run", p["run"], "--insecure",
+         "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", p["endpoint"],
+         "--credentials", str(credentials), "--tls-ca", ca, "--plant-wait", repr(plant_wait)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    seen = ""
+    try:
+        deadline = time.monotonic() + 60
+        while expected not in seen and time.monotonic() < deadline:
+            ready, _, _ = select.select([proc.stderr], [], [], 1.0)
+            if ready:
+                line = proc.stderr.readline()
+                if not line:
+                    break
+                seen += line
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+        proc.stderr.close()
+    assert not pid_alive(proc.pid)
+    return seen
+
+
+def free_port() -> int:
+    from bus.session import free_loopback_port
+
+    return free_loopback_port()
+
+
+def test_a_router_with_the_runs_credential_reaches_the_plant(tls_plant) -> None:
+    creds = tls_plant["secrets"].credentials("router")
+    out = router_says(tls_plant, creds, "reached the run's plant", plant_wait=30.0)
+    assert "reached the run's plant" in out and "no plant" not in out, out
+
+
+def test_a_router_with_a_wrong_password_says_what_to_check(tls_plant, tmp_path: Path) -> None:
+    wrong = write_credentials_file(tmp_path / "wrong.cred", Credentials("router", "not-it"))
+    out = router_says(tls_plant, wrong, "still trying", plant_wait=1.0)
+    assert f"check that --credentials {wrong} is the run's router credential" in out, out
+    assert "reached the run's plant" not in out, out
