@@ -11,6 +11,15 @@ the same resultant to the last bit (a lockstep run is reproducible bit for bit).
 and the error of the current state are cached until the forces or the state change: the plant's
 loop asks for them several times per tick.
 
+Besides the ForceSlot of each agent (what the record writes), each held force is a row of one
+numpy array indexed by agent slot (f_x, f_y, r_x, r_y, received_at; a slot per agent id for the
+run), so that a real-time plant, whose forces change between physics steps, sums them and judges
+their staleness as vector operations: a new force is one row write, with no Python loop over
+the swarm. The vector sum is the plain-float one (model.resultant_floats) to the bit: the rows
+are taken in agent-id order, each moment r_x f_y - r_y f_x is the same two products and one
+difference, and the running sums are cumulative sums from 0.0 (np.cumsum adds in order, unlike
+np.sum's pairwise summation).
+
 Physics step. In real time the plant integrates at physics_dt (1 ms by default) on the wall
 clock, and a force acts from the step after it arrives. In lockstep every force is held for the
 whole tick (zero-order hold, as in the reference simulator's sampled control), so the step only
@@ -100,6 +109,23 @@ class ForceSlot(NamedTuple):
     received_at: float  # plant clock when it arrived
 
 
+ROW_FX, ROW_FY, ROW_RX, ROW_RY, ROW_RECEIVED = range(5)  # columns of PlantCore's force rows
+
+
+def resultant_rows(rows: np.ndarray) -> np.ndarray:
+    """(F_x, F_y, M_z) of force rows (f_x, f_y, r_x, r_y, ...), summed in the rows' order.
+
+    Bit for bit model.resultant_floats of the same forces in the same order (see the module
+    docstring): a cumulative sum from a leading 0.0, as the plain-float loop starts from.
+    """
+    fx, fy = rows[:, ROW_FX], rows[:, ROW_FY]
+    terms = np.zeros((len(rows) + 1, 3))
+    terms[1:, 0] = fx
+    terms[1:, 1] = fy
+    terms[1:, 2] = rows[:, ROW_RX] * fy - rows[:, ROW_RY] * fx
+    return np.cumsum(terms, axis=0)[-1]
+
+
 class SettleTracker:
     """The paper's settling time, followed live: the last entry into ||e|| <= threshold."""
 
@@ -134,6 +160,11 @@ class PlantCore:
         self.t = 0.0
         self.seq = 0  # current tick
         self.forces: dict[str, ForceSlot] = {}
+        # The held forces as rows indexed by agent slot (see the module docstring):
+        self._slot_of: dict[str, int] = {}  # agent -> its row, for the run
+        self._rows = np.zeros((16, 5))  # grown by doubling
+        self._rows_valid = True  # False after set_forces: rebuilt from forces when asked
+        self._order: np.ndarray | None = None  # rows of the held forces in agent-id order
         self.settle = SettleTracker()
         self._resultant: tuple[int | None, np.ndarray] | None = None  # (only_seq, F) cache
         self._observed: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
@@ -144,34 +175,75 @@ class PlantCore:
         slot = self.forces.get(agent_id)
         if slot is not None and seq < slot.seq:
             return False
-        self.forces[agent_id] = ForceSlot(
-            (float(f[0]), float(f[1])), (float(r[0]), float(r[1])), int(seq), now
-        )
+        fx, fy, rx, ry = float(f[0]), float(f[1]), float(r[0]), float(r[1])
+        self.forces[agent_id] = ForceSlot((fx, fy), (rx, ry), int(seq), now)
+        if slot is None:
+            self._order = None  # one more force held
+        if self._rows_valid:
+            row = self._slot(agent_id)  # first: it may grow the array
+            self._rows[row] = (fx, fy, rx, ry, now)
         self._resultant = None
         return True
+
+    def _slot(self, agent_id: str) -> int:
+        """The agent's row, given on first sight and kept for the run (rows grow by doubling)."""
+        row = self._slot_of.get(agent_id)
+        if row is None:
+            row = self._slot_of[agent_id] = len(self._slot_of)
+            if row >= len(self._rows):
+                self._rows = np.concatenate([self._rows, np.zeros_like(self._rows)])
+        return row
+
+    def _held_rows(self) -> np.ndarray:
+        """The rows of the held forces, in agent-id order (sorted again only when the set of
+        agents with a force changed)."""
+        if not self._rows_valid:
+            for agent_id, s in self.forces.items():
+                row = self._slot(agent_id)  # first: it may grow the array
+                self._rows[row] = (*s.f, *s.r, s.received_at)
+            self._rows_valid = True
+        if self._order is None:
+            slot_of = self._slot_of
+            self._order = np.fromiter(
+                (slot_of[a] for a in sorted(self.forces)), dtype=np.intp, count=len(self.forces)
+            )
+        return self._order
 
     def set_forces(self, slots: dict[str, ForceSlot]) -> None:
         """Replace every force at once (lockstep: exactly the answers of one tick)."""
         self.forces = slots
+        self._rows_valid = False
+        self._order = None
         self._resultant = None
 
     def drop(self, agent_id: str) -> bool:
         self._resultant = None
-        return self.forces.pop(agent_id, None) is not None
+        dropped = self.forces.pop(agent_id, None) is not None
+        if dropped:
+            self._order = None
+        return dropped
 
     def clear_forces(self) -> None:
         """Drop every force; the old dict is left as it was (a record may still hold it)."""
         self.forces = {}
+        self._order = None
         self._resultant = None
 
     def expire(self, now: float) -> list[str]:
-        """Remove forces older than the staleness timeout; returns who was dropped."""
-        limit = self.config.stale_timeout
-        stale = [a for a, s in self.forces.items() if now - s.received_at > limit]
+        """Remove forces older than the staleness timeout; returns who was dropped, in agent-id
+        order."""
+        if not self.forces:
+            return []
+        received = self._rows[self._held_rows(), ROW_RECEIVED]
+        too_old = now - received > self.config.stale_timeout
+        if not too_old.any():
+            return []
+        ids = sorted(self.forces)  # the order of the held rows
+        stale = [ids[i] for i in np.flatnonzero(too_old)]
         for a in stale:
             del self.forces[a]
-        if stale:
-            self._resultant = None
+        self._order = None
+        self._resultant = None
         return stale
 
     def resultant(self, only_seq: int | None = None) -> np.ndarray:
@@ -182,7 +254,11 @@ class PlantCore:
         cached = self._resultant
         if cached is not None and cached[0] == only_seq:
             return cached[1]
-        slots = [s for _, s in sorted(self.forces.items()) if only_seq is None or s.seq == only_seq]
+        if only_seq is None:
+            F = resultant_rows(self._rows[self._held_rows()])
+            self._resultant = (None, F)
+            return F
+        slots = [s for _, s in sorted(self.forces.items()) if s.seq == only_seq]
         F = np.array(resultant_floats([s.f for s in slots], [s.r for s in slots]))
         self._resultant = (only_seq, F)
         return F

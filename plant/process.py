@@ -47,7 +47,18 @@ CLOCKS = ("realtime", "lockstep")
 RECORD_WRITERS = ("process", "inline")  # where the MCAP writing runs (plant.record_writer)
 RECORD_BATCH = 25  # lockstep ticks recorded together
 REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
-FORCE_INBOX_TICKS = 32  # real time: forces kept per agent between two drains (a stalled plant)
+# Real time: forces kept per agent between two drains. The plant drains once a tick, so a few
+# ticks' worth covers a late wake-up; a plant further behind than that needs only each agent's
+# newest force. The bound is also the memory bound: a sample waiting in Zenoh's ring keeps the
+# link receive buffer it arrived in (up to 64 kB: about 48 kB per waiting sample measured with
+# zenoh 1.10), so a ring of 32 ticks at 256 agents held some 400 MB.
+FORCE_INBOX_TICKS = 4
+FORCE_INBOX_MIN = 256
+
+
+def force_inbox_capacity(expected_agents: int) -> int:
+    """Samples the real-time plant's force ring keeps between two drains (oldest dropped)."""
+    return max(FORCE_INBOX_TICKS * expected_agents, FORCE_INBOX_MIN)
 
 
 @dataclass(frozen=True)
@@ -195,7 +206,7 @@ class PlantProcess:
             keys = self.keys
             inbox = None
             if not cfg.lockstep:
-                capacity = max(FORCE_INBOX_TICKS * cfg.expected_agents, 1024)
+                capacity = force_inbox_capacity(cfg.expected_agents)
                 inbox = bus.inbox(keys.all_forces, AgentForce, capacity=capacity)
             self.wire(
                 recorder,

@@ -16,13 +16,22 @@ force, until it is replaced, the agent leaves, or it is older than the staleness
 at each tick's nominal wall time, so a late wake-up of the plant itself does not make every
 agent look stale. A plant that falls more than MAX_CATCH_UP behind
 wall time re-anchors its clock (a `stall` event) instead of racing to catch up.
+
+The forces waiting for their physics step are kept in arrival order (ArrivalQueue): Zenoh's
+stamps on one session come in order, so a tick's arrivals are appended, not sorted in, and the
+work per force does not grow with what is waiting. What waits is bounded by the forces of
+MAX_CATCH_UP of wall time (beyond that the clock is re-anchored and everything waiting acts at
+once), and the Zenoh ring holding the forces between two drains by its capacity
+(plant.process): nothing is kept per message beyond those bounds.
 """
 
 from __future__ import annotations
 
+import bisect
 import logging
 import threading
 import time
+from collections.abc import Iterable
 from typing import Protocol
 
 import numpy as np
@@ -49,6 +58,56 @@ class ForceInbox(Protocol):
     foreign_stamps: int
 
     def drain_stamped(self) -> list[tuple[str, AgentForce, float | None]]: ...
+
+
+def _arrived(arrival: tuple[float, AgentForce]) -> float:
+    return arrival[0]
+
+
+class ArrivalQueue:
+    """Admitted forces waiting for the first physics step that starts after their arrival,
+    oldest first; a force out of order (rare: Zenoh stamps one session's samples in order) is
+    inserted at its place."""
+
+    def __init__(self) -> None:
+        self._items: list[tuple[float, AgentForce]] = []
+        self._head = 0  # items before it have been taken
+
+    def __len__(self) -> int:
+        return len(self._items) - self._head
+
+    @property
+    def kept(self) -> int:
+        """Entries held in memory, the taken ones not yet compacted away included."""
+        return len(self._items)
+
+    def add(self, arrivals: Iterable[tuple[float, AgentForce]]) -> None:
+        items = self._items
+        for arrival in arrivals:
+            if len(items) > self._head and arrival[0] < items[-1][0]:
+                bisect.insort(items, arrival, lo=self._head, key=_arrived)
+            else:
+                items.append(arrival)
+
+    def take_until(self, t: float) -> list[tuple[float, AgentForce]]:
+        """The forces that arrived at or before t, in order, taken off the queue."""
+        items, head = self._items, self._head
+        end = bisect.bisect_right(items, t, lo=head, key=_arrived)
+        out = items[head:end]
+        if end == len(items):
+            items.clear()
+            self._head = 0
+        elif end > 1024 and end > len(items) // 2:
+            del items[:end]  # compact: the taken ones are not kept
+            self._head = 0
+        else:
+            self._head = end
+        return out
+
+    def drop_agents(self, gone: set[str]) -> None:
+        """Forget the waiting forces of agents that are no longer members."""
+        self._items = [a for a in self._items[self._head :] if a[1].agent_id not in gone]
+        self._head = 0
 
 
 class RealtimeStepper:
@@ -83,7 +142,8 @@ class RealtimeStepper:
         dt, substeps, period = cfg.physics_dt, cfg.substeps, cfg.tick_period
         self.state.publish()
         t0 = time.monotonic()
-        pending: list[tuple[float, AgentForce]] = []
+        pending = ArrivalQueue()
+        live = self.presence.live_now()
         while not self.stop.is_set():
             tick_start = t0 + core.seq * period  # wall time of the current tick's start
             wait = tick_start + period - time.monotonic()
@@ -98,16 +158,18 @@ class RealtimeStepper:
                 tick_start = t0 + core.seq * period
             self.presence.apply()
             arrivals = self.take_arrivals()
-            live = self.presence.live_now()
+            was_live, live = live, self.presence.live_now()
+            pending.add(a for a in arrivals if a[1].agent_id in live)
             # Also drop what is still pending from an agent that has just left: a force that
             # arrived in the last physics step of the previous tick waits here, and applied
             # after the leave it would bring the departed agent back until it went stale.
-            pending = [a for a in [*pending, *arrivals] if a[1].agent_id in live]
-            pending.sort(key=lambda arrival: arrival[0])
+            gone = was_live - live
+            if gone and pending:
+                pending.drop_agents(gone)
+            apply = self._apply
             for j in range(substeps):
-                step_start = tick_start + j * dt
-                while pending and pending[0][0] <= step_start:
-                    self._apply(*pending.pop(0))
+                for arrival in pending.take_until(tick_start + j * dt):
+                    apply(*arrival)
                 core.physics_step(core.resultant())
             core.seq += 1
             core.t = core.seq * period
