@@ -48,7 +48,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -125,12 +125,14 @@ class Launcher:
         python: str = sys.executable,
         count_traffic: bool = False,
         side_processes: Sequence[SideProcess] = (),
+        on_plant_up: Callable[[Launcher], None] | None = None,
     ) -> None:
         names = [p.name for p in side_processes]
         if len(set(names)) != len(names):
             raise ValueError(f"side process names must differ: {names}")
         self.count_traffic = count_traffic
         self.side_processes = tuple(side_processes)
+        self.on_plant_up = on_plant_up  # called once the plant is up, before any agent starts
         self.spec = spec
         self.python = python
         self.keys = RunKeys(spec.run)
@@ -201,6 +203,8 @@ class Launcher:
             up = False
         if not up:
             raise RuntimeError(f"the plant did not come up: {self._plant_log_tail()}")
+        if self.on_plant_up is not None:
+            self.on_plant_up(self)
         if spec.controller == "centralized":
             self.start_coordinator()
             if not self._await(self.monitor.coordinator_up, PLANT_READY_TIMEOUT):

@@ -53,6 +53,9 @@ __all__ = [
 ]
 
 
+VIEW_PORT = 8766
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "run",
@@ -188,6 +191,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="no credentials and no access control, and --listen allowed off loopback without "
         "TLS: anyone who can reach the plant's port can then push the object and read the run",
     )
+    p.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=VIEW_PORT,
+        default=None,
+        metavar="PORT",
+        help=f"watch the run live in a browser at http://127.0.0.1:PORT/ ({VIEW_PORT}; 0: a free "
+        "port); see docs/view.md",
+    )
     p.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     scenario_args.add_object_args(p)
@@ -288,8 +301,18 @@ def run(args: argparse.Namespace) -> int:
             f"join it with: eciton agent --run {spec.run} --angle DEG --runs-dir {args.out}",
             file=sys.stderr,
         )
+    view = None
+    if args.view is not None:
+        from deploy.live_view import LiveView
+
+        try:
+            view = LiveView(args.view)
+        except OSError as exc:
+            print(f"eciton run: error: --view: {exc}", file=sys.stderr)
+            return 2
+        print(f"live view: {view.url}", file=sys.stderr, flush=True)
     try:
-        with Launcher(spec) as launcher:
+        with Launcher(spec, on_plant_up=None if view is None else view.attach) as launcher:
             launcher.start()
             steal = StealWindow.begin()
             summary = launcher.wait(progress=not args.json)
@@ -297,6 +320,9 @@ def run(args: argparse.Namespace) -> int:
     except (RuntimeError, TimeoutError) as exc:
         print(f"eciton run: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if view is not None:
+            view.close()
     if not args.no_plot:
         from plant.record_cli import plot
 

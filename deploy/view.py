@@ -1,12 +1,17 @@
-"""`eciton view RUN`: serve a recorded run to the Foxglove app over Foxglove's WebSocket server.
+"""`eciton view RUN`: a recorded run in the browser, or in the Foxglove app over its WebSocket.
 
-The server is foxglove-sdk's (``pip install 'eciton[view]'``), bound to 127.0.0.1 only. Every
-channel of the record, its own and its drawing channels (/tf, /scene, /log: plant/scene.py), is
-advertised with the schema stored in the file and its messages are played at sim-time pace
-(``--speed``), then the replay stops or starts over (``--loop``). The SDK keeps a bounded queue
-per client and drops the oldest messages when a client cannot keep up, so a slow viewer loses
-frames and never slows the sender. Open Foxglove, "Open connection", ws://127.0.0.1:PORT, and
-import deploy/foxglove_layout.json for the 3D scene, the ||e|| and pose plots and the log.
+By default the record is played into deploy/live_view.py's page (http://127.0.0.1:PORT/, canvas
+2D, no external script, works offline; the same page as ``eciton run --view``) at sim-time pace
+(``--speed``), and its last frame stays on the page until Ctrl-C (``--loop``: starts over).
+
+With ``--foxglove`` the server is foxglove-sdk's WebSocket (``pip install 'eciton[view]'``),
+bound to 127.0.0.1 only. Every channel of the record, its own and its drawing channels (/tf,
+/scene, /log: plant/scene.py), is advertised with the schema stored in the file and its
+messages are played at sim-time pace, then the replay stops or starts over. The SDK keeps a
+bounded queue per client and drops the oldest messages when a client cannot keep up, so a slow
+viewer loses frames and never slows the sender. Open Foxglove, "Open connection",
+ws://127.0.0.1:PORT, and import deploy/foxglove_layout.json for the 3D scene, the ||e|| and
+pose plots and the log.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ log = logging.getLogger(__name__)
 
 HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
+PAGE_PORT = 8766
 BACKLOG = 256  # messages queued per client before the oldest are dropped
 INSTALL_HINT = "the live view needs foxglove-sdk: pip install 'eciton[view]'"
 
@@ -152,23 +158,71 @@ class RecordServer:
             self._server = None
 
 
+def record_messages(path: Path) -> list[tuple[int, str, bytes]]:
+    """The record's own messages the browser page is drawn from, as (log_ns, topic, data)."""
+    wanted = ("/scenario", "/state", "/forces", "/events")
+    return [
+        (log_ns, ch.topic, data)
+        for ch in read_channels(path)
+        if ch.topic in wanted
+        for log_ns, data in ch.messages
+    ]
+
+
+def serve_page(path: Path, port: int, speed: float, loop: bool) -> int:
+    """Play the record into the browser page until Ctrl-C; returns the frames published."""
+    from deploy.live_view import FrameSlot, RecordFeed, ViewServer
+
+    if speed <= 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    slot = FrameSlot()
+    feed = RecordFeed(record_messages(path), slot)
+    server = ViewServer(slot, port=port, title=f"eciton {path.parent.name}")
+    server.start()
+    print(f"serving {path} on {server.url} (open it in a browser); Ctrl-C to stop", flush=True)
+    try:
+        published = feed.play(speed=speed, loop=loop)
+        print(f"played {published} frames; the last stays on the page", flush=True)
+        threading.Event().wait()  # until Ctrl-C
+    except KeyboardInterrupt:
+        pass
+    finally:
+        feed.stop()
+        server.stop()
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = subparsers.add_parser(
         "view",
-        help="serve a recorded run to the Foxglove app (WebSocket, 127.0.0.1)",
+        help="a recorded run in the browser (or the Foxglove app: --foxglove), on 127.0.0.1",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run", metavar="RUN", help="a run record, run directory, or run name")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"({DEFAULT_PORT}; 0: free)")
+    p.add_argument(
+        "--port", type=int, default=None, help=f"({PAGE_PORT}; --foxglove: {DEFAULT_PORT}; 0: free)"
+    )
+    p.add_argument(
+        "--foxglove", action="store_true", help="serve Foxglove's WebSocket, not the page"
+    )
     p.add_argument("--speed", type=float, default=1.0, help="playback speed (1: sim time)")
     p.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
     p.set_defaults(func=_view_command)
 
 
 def _view_command(args: argparse.Namespace) -> int:
+    if not args.foxglove:
+        try:
+            path = resolve_record_path(args.run)
+            port = PAGE_PORT if args.port is None else args.port
+            return serve_page(path, port, args.speed, args.loop)
+        except (FileNotFoundError, ValueError, OSError) as exc:
+            print(f"eciton view: {exc}", file=sys.stderr)
+            return 1
     try:
-        server = RecordServer(resolve_record_path(args.run), port=args.port, speed=args.speed)
+        port = DEFAULT_PORT if args.port is None else args.port
+        server = RecordServer(resolve_record_path(args.run), port=port, speed=args.speed)
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"eciton view: {exc}", file=sys.stderr)
         return 1

@@ -389,3 +389,43 @@ class SceneBuilder:
                 }
             )
         return entity
+
+
+def page_frame(transform: dict, scene: dict) -> dict[str, Any]:
+    """One frame of the browser view (deploy/live_view.py) from a /tf and a /scene message.
+
+    The page draws what Foxglove draws, read back from the same messages: ``pose`` (x, y,
+    theta of the object in the world), ``R``, ``target`` (x, y, theta, or None) and per agent
+    its ``id``, mounting point ``r`` (object frame), force ``f`` (object frame, N) and
+    ``state``; ``force_scale`` is the arrow length per newton.
+    """
+    q = transform["rotation"]
+    pose = [
+        float(transform["translation"]["x"]),
+        float(transform["translation"]["y"]),
+        2.0 * math.atan2(float(q["z"]), float(q["w"])),
+    ]
+    frame: dict[str, Any] = {
+        "pose": pose,
+        "R": None,
+        "target": None,
+        "agents": [],
+        "force_scale": FORCE_SCALE,
+    }
+    for entity in scene.get("entities", []):
+        meta = {m["key"]: m["value"] for m in entity.get("metadata", [])}
+        if entity["id"] == "object":
+            frame["R"] = float(meta["R"])
+        elif entity["id"] == "target":
+            frame["target"] = json.loads(meta["target"])
+        elif "agent_id" in meta:
+            position = entity["spheres"][0]["pose"]["position"]
+            frame["agents"].append(
+                {
+                    "id": meta["agent_id"],
+                    "r": [float(position["x"]), float(position["y"])],
+                    "f": json.loads(meta["f"]),
+                    "state": meta["state"],
+                }
+            )
+    return frame
