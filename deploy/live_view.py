@@ -60,6 +60,7 @@ class FrameComposer:
     def __init__(self, scenario: dict | None = None) -> None:
         self.builder = SceneBuilder()
         self.transform: dict | None = None
+        self._pending_tf: dict | None = None
         self.state: dict | None = None
         self.history: list[list[float]] = []
         self.events: collections.deque[str] = collections.deque(maxlen=EVENTS_KEPT)
@@ -69,19 +70,28 @@ class FrameComposer:
 
     def feed(self, topic: str, log_ns: int, data: bytes) -> dict | None:
         """Feed one record message; returns a frame when the scene builder drew one."""
+        out = list(self.builder.feed(topic, log_ns, data))  # the last tick's scene first
+        frame = self._take(out)
         if topic == "/state":
             self.state = json.loads(data)
-        return self._take(self.builder.feed(topic, log_ns, data))
+            frame = self._take_later(frame)
+        return frame
 
     def flush(self) -> dict | None:
         """The frame of the last tick fed, forced out."""
         return self._take(self.builder.finish())
 
+    def _take_later(self, frame: dict | None) -> dict | None:
+        """Apply the /tf of a new tick, held back until its own state is known."""
+        if self._pending_tf is not None:
+            self.transform, self._pending_tf = self._pending_tf, None
+        return frame
+
     def _take(self, out: Iterable[tuple[str, int, bytes]]) -> dict | None:
         frame = None
         for topic, _, data in out:
             if topic == TOPIC_TF:
-                self.transform = json.loads(data)
+                self._pending_tf = json.loads(data)
             elif topic == TOPIC_LOG:
                 self.events.append(json.loads(data)["message"])
             elif topic == TOPIC_SCENE and self.transform is not None:
