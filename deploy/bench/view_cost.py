@@ -1,0 +1,89 @@
+"""The live view's cost to the plant's tick: lockstep runs with and without ``--view``.
+
+The same lockstep scenario is run ``--repeats`` times each way, interleaved (off, on, off, on,
+...) so that a machine's load drifts over both alike; each run's wall time per tick comes from
+its own summary (1 / (rate x real_time_factor)). With the view, deploy/live_view.py's LiveView
+follows the run and one client reads its SSE stream as a browser would. Prints a markdown table
+(``python -m deploy.bench.view_cost [--agents 4] [--duration 5] [--repeats 3]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from deploy.launcher import Launcher, RunSpec, rim_agents
+from deploy.live_view import LiveView
+
+
+def _reader(port: int, stop: threading.Event) -> None:
+    """A browser's share of the work: read the SSE stream until told to stop."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    conn.request("GET", "/frames")
+    resp = conn.getresponse()
+    while not stop.is_set():
+        try:
+            if not resp.readline():
+                break
+        except TimeoutError:
+            continue
+    conn.close()
+
+
+def one_run(agents: int, duration: float, view: bool, out: Path) -> float:
+    """One lockstep run; returns its wall time per tick [ms]."""
+    spec = RunSpec(
+        run=f"view-cost-{'on' if view else 'off'}-{time.monotonic_ns()}",
+        agents=rim_agents([360.0 * k / agents for k in range(agents)], 0.2),
+        out_dir=out,
+        clock="lockstep",
+        duration=duration,
+        end_on_settle=False,
+    )
+    live = LiveView(0) if view else None
+    stop = threading.Event()
+    reader = None
+    if live is not None:
+        reader = threading.Thread(target=_reader, args=(live.server.port, stop), daemon=True)
+        reader.start()
+    try:
+        with Launcher(spec, on_plant_up=None if live is None else live.attach) as launcher:
+            launcher.start()
+            summary = launcher.wait(timeout=duration * 50 + 60)
+    finally:
+        stop.set()
+        if live is not None:
+            live.close()
+        if reader is not None:
+            reader.join(timeout=10)
+    return 1000.0 / (spec.rate * summary["real_time_factor"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deploy.bench.view_cost", description=__doc__)
+    p.add_argument("--agents", type=int, default=4)
+    p.add_argument("--duration", type=float, default=5.0, help="sim seconds per run (5)")
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+    times: dict[bool, list[float]] = {False: [], True: []}
+    with tempfile.TemporaryDirectory(prefix="view-cost-") as tmp:
+        for _ in range(args.repeats):
+            for view in (False, True):
+                times[view].append(one_run(args.agents, args.duration, view, Path(tmp)))
+    print(f"lockstep, {args.agents} agents, {args.duration:g} sim s, {args.repeats} runs each\n")
+    print("| view | wall per tick [ms], median | runs [ms] |")
+    print("| ---- | -------------------------- | --------- |")
+    for view in (False, True):
+        runs = ", ".join(f"{v:.3f}" for v in times[view])
+        name = "on (LiveView + one SSE reader)" if view else "off"
+        print(f"| {name} | {statistics.median(times[view]):.3f} | {runs} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
