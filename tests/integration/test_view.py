@@ -1,10 +1,10 @@
-"""`eciton view RUN` (deploy/view.py): a record served over Foxglove's WebSocket server.
+"""`eciton view RUN --foxglove` (deploy/view.py): a record served over Foxglove's WebSocket.
 
 A WebSocket client written here (the handshake and text frames of RFC 6455, nothing more)
 connects as the Foxglove app does and checks that the server, bound to 127.0.0.1, advertises the
-record's channels with their schemas, the drawing ones under Foxglove's well-known names. The
-browser test the issue asks for (Foxglove's web app in headless chromium) needs the app, which
-is not installable here: skipped with a message.
+record's channels with their schemas, the drawing ones under Foxglove's well-known names.
+Foxglove's app itself is not installable here; the browser page (`eciton view RUN` without
+``--foxglove``) is tested in headless Chromium by tests/integration/test_view_browser.py.
 """
 
 from __future__ import annotations
