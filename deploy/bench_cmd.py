@@ -20,6 +20,7 @@ _SUB_BENCHES = (
     ("deploy.bench.lockstep", False),
     ("deploy.bench.tick", False),
     ("deploy.bench.callbacks", False),
+    ("deploy.bench.view_cost", False),
 )
 
 

@@ -4,7 +4,7 @@ The same lockstep scenario is run ``--repeats`` times each way, interleaved (off
 ...) so that a machine's load drifts over both alike; each run's wall time per tick comes from
 its own summary (1 / (rate x real_time_factor)). With the view, deploy/live_view.py's LiveView
 follows the run and one client reads its SSE stream as a browser would. Prints a markdown table
-(``python -m deploy.bench.view_cost [--agents 4] [--duration 5] [--repeats 3]``).
+(``eciton bench view [--agents 4] [--duration 5] [--repeats 3]``).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import http.client
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -64,12 +65,16 @@ def one_run(agents: int, duration: float, view: bool, out: Path) -> float:
     return 1000.0 / (spec.rate * summary["real_time_factor"])
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m deploy.bench.view_cost", description=__doc__)
-    p.add_argument("--agents", type=int, default=4)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--agents", type=int, default=4, help="agents on the rim (4)")
     p.add_argument("--duration", type=float, default=5.0, help="sim seconds per run (5)")
-    p.add_argument("--repeats", type=int, default=3)
-    args = p.parse_args(argv)
+    p.add_argument("--repeats", type=int, default=3, help="runs each way, interleaved (3)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.agents < 1 or args.duration <= 0 or args.repeats < 1:
+        print("eciton bench view: --agents >= 1, --duration > 0, --repeats >= 1", file=sys.stderr)
+        return 2
     times: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory(prefix="view-cost-") as tmp:
         for _ in range(args.repeats):
@@ -83,6 +88,23 @@ def main(argv: list[str] | None = None) -> int:
         name = "on (LiveView + one SSE reader)" if view else "off"
         print(f"| {name} | {statistics.median(times[view]):.3f} | {runs} |")
     return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "view",
+        help="the live view's cost to the lockstep tick: runs with and without --view",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deploy.bench.view_cost", description=__doc__)
+    add_arguments(p)
+    return run(p.parse_args(argv))
 
 
 if __name__ == "__main__":
