@@ -82,7 +82,7 @@ def test_every_bench_has_the_option_and_it_writes_what_the_bench_printed(
 ) -> None:
     parser = argparse.ArgumentParser()
     bench_cmd.register(parser.add_subparsers())
-    for bench in ("paper", "runtime", "lockstep", "tick", "callbacks"):
+    for bench in ("paper", "runtime", "lockstep", "tick", "callbacks", "view"):
         args = parser.parse_args(["bench", bench, "--markdown", "f.md"])
         assert args.markdown == "f.md", bench
 
