@@ -33,7 +33,14 @@ from bus.signals import StopSignals
 
 EXIT_NO_BUS = 4  # the session could not open: the run is unreachable or refused this agent
 
-__all__ = ["AgentProcess", "add_arguments", "config_from_args", "connect_endpoints", "main"]
+__all__ = [
+    "AgentProcess",
+    "add_arguments",
+    "bus_config_from_args",
+    "config_from_args",
+    "connect_endpoints",
+    "main",
+]
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -259,22 +266,29 @@ def config_from_args(
     )
 
 
+def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
+    """The agent's BusConfig from its options, its credentials included; ValueError naming the
+    option to fix. Any program that speaks for an agent (the benches' echo agent too) joins a
+    run this way."""
+    connect = connect_endpoints(args)
+    credentials = credentials_from_args(args)
+    check_role(args, credentials)
+    security = security_options.client_fields(
+        argparse.Namespace(**{**vars(args), "connect": connect}), "agent", credentials
+    )
+    return BusConfig(
+        mode=args.mode,
+        connect=connect,
+        lease_ms=args.lease_ms,
+        connect_timeout_ms=int(args.connect_timeout * 1000),
+        **security,
+    )
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     try:
-        connect = connect_endpoints(args)
-        credentials = credentials_from_args(args)
-        check_role(args, credentials)
+        bus_config = bus_config_from_args(args)
         configs = configs_from_args(args)
-        security = security_options.client_fields(
-            argparse.Namespace(**{**vars(args), "connect": connect}), "agent", credentials
-        )
-        bus_config = BusConfig(
-            mode=args.mode,
-            connect=connect,
-            lease_ms=args.lease_ms,
-            connect_timeout_ms=int(args.connect_timeout * 1000),
-            **security,
-        )
         set_realtime_priority(check_priority(args.rt_priority))  # before any thread starts
     except ValueError as exc:
         print(f"eciton agent: error: {exc}", file=sys.stderr)
@@ -286,7 +300,16 @@ def run_from_args(args: argparse.Namespace) -> int:
             return agent.run()
     except BusError as exc:
         print(
-            f"eciton agent: error: {security_options.open_error('agent', security, connect, exc)}",
+            "eciton agent: error: "
+            + security_options.open_error(
+                "agent",
+                {
+                    "credentials_file": bus_config.credentials_file,
+                    "tls_root_ca": bus_config.tls_root_ca,
+                },
+                bus_config.connect,
+                exc,
+            ),
             file=sys.stderr,
         )
         return EXIT_NO_BUS

@@ -21,11 +21,11 @@ import threading
 import time
 
 from agent_fw.clock import FixedRateLoop
-from agent_fw.main import add_arguments, config_from_args, connect_endpoints
+from agent_fw.main import add_arguments, bus_config_from_args, config_from_args
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, PlantEvent, PlantState
 from bus.scheduling import check_priority, set_realtime_priority
-from bus.session import Bus, BusConfig
+from bus.session import Bus
 from bus.signals import StopSignals
 
 PARENT_POLL = 0.5  # [s] how often a lockstep echo agent looks for its parent
@@ -41,12 +41,7 @@ def run(args: argparse.Namespace) -> int:
     set_realtime_priority(check_priority(args.rt_priority))  # as the firmware does
     agent_id, r_i = agent.agent_id, agent.r_i
     stop = threading.Event()
-    config = BusConfig(
-        mode="client",
-        connect=connect_endpoints(args),
-        lease_ms=args.lease_ms,
-        connect_timeout_ms=int(args.connect_timeout * 1000),
-    )
+    config = bus_config_from_args(args)  # as the firmware joins: endpoints and credentials
     parent = os.getppid()
 
     def parent_gone() -> bool:

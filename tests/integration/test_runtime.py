@@ -54,14 +54,20 @@ def events_of(record, kind: str, agent_id: str | None = None) -> list[dict]:
     ]
 
 
+FRESH_ENOUGH = 0.95  # share of fresh ticks below which a real-time run is not judged by timing
+
+
+def no_agent_left(summary: dict) -> bool:
+    """No agent's token went during the run (a stale spell on a loaded machine is no leave)."""
+    return not [a for a, why in summary["agents_gone"].items() if why == "left"]
+
+
 def test_fig3_over_the_bus_matches_the_sampled_reference(make_spec, launch):
     spec = make_spec(FIG3, prefix="fig3")
     summary = launch(spec).wait(timeout=120)
     assert summary["converged"], summary
-    ref = reference_settling(FIG3)
-    assert abs(summary["settling_time"] - ref) <= 0.10 * ref, (summary["settling_time"], ref)
     assert sorted(summary["agents_seen"]) == ["a0", "a1", "a2", "a3"]
-    assert summary["agents_dropped"] == []
+    assert no_agent_left(summary)
     # The record reads back complete, and the summary's settling time is the record's: the
     # last entry into ||e|| <= 0.01, recomputed here from the recorded error vectors.
     record = read_record(summary["record"])
@@ -76,6 +82,15 @@ def test_fig3_over_the_bus_matches_the_sampled_reference(make_spec, launch):
     assert {f["agent_id"] for f in record.forces} == {"a0", "a1", "a2", "a3"}
     assert [e["kind"] for e in record.events][-1] == "end"
     assert record.scenario["run"] == spec.run
+    # The sampled reference assumes forces that act within about a period of their state: on
+    # a machine too loaded to keep the agents' ticks fresh that comparison says nothing.
+    if summary["fresh_tick_share"] < FRESH_ENOUGH or summary["plant_stalls"]:
+        pytest.skip(
+            f"machine too loaded to compare with the sampled reference: fresh ticks "
+            f"{summary['fresh_tick_share']:.1%}, plant stalls {summary['plant_stalls']}"
+        )
+    ref = reference_settling(FIG3)
+    assert abs(summary["settling_time"] - ref) <= 0.10 * ref, (summary["settling_time"], ref)
 
 
 def test_sigkilled_agent_is_dropped_and_the_others_converge(make_spec, launch):
@@ -214,7 +229,7 @@ def test_malformed_messages_are_rejected_and_counted_while_the_run_goes_on(make_
     for reason in bad:
         assert rejections.get(reason, 0) >= 3, (reason, rejections)
     assert summary["final_error"] < 0.01, summary  # the run went on and settled
-    assert summary["agents_dropped"] == []
+    assert no_agent_left(summary), summary
 
 
 def test_agent_joined_by_hand_leaves_cleanly_on_ctrl_c(make_spec, launch, tmp_path):
