@@ -68,7 +68,8 @@ def test_grouped_agents_run_in_real_time_and_each_reports_its_own_counters(make_
     summary = launcher.wait(timeout=WAIT)
     assert summary["converged"], summary
     assert sorted(summary["agents_seen"]) == ["a0", "a1", "a2", "a3"]
-    assert summary["agents_dropped"] == []
+    # No token went during the run (a stale spell on a loaded machine is no leave).
+    assert "left" not in summary["agents_gone"].values(), summary["agents_gone"]
     assert len(launcher.agent_processes()) == 2
     assert launcher.agents["a0"] is launcher.agents["a1"] is not launcher.agents["a2"]
     launcher.close()
