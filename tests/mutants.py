@@ -114,8 +114,8 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant(
         "plant-staleness-expiry-20x-late",
         "plant/core.py",
-        "stale = [a for a, s in self.forces.items() if now - s.received_at > limit]",
-        "stale = [a for a, s in self.forces.items() if now - s.received_at > 20 * limit]",
+        "too_old = now - received > self.config.stale_timeout",
+        "too_old = now - received > 20 * self.config.stale_timeout",
         ("tests/test_plant_core.py", "tests/integration/test_runtime.py", "-k", "frozen"),
     ),
     Mutant(
@@ -128,8 +128,8 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant(
         "plant-resultant-ignores-only_seq",
         "plant/core.py",
-        "if only_seq is None or s.seq == only_seq]",
-        "if only_seq is None or s.seq >= only_seq - 1]",
+        "slots = [s for _, s in sorted(self.forces.items()) if s.seq == only_seq]",
+        "slots = [s for _, s in sorted(self.forces.items()) if s.seq >= only_seq - 1]",
         ("tests/test_plant_core.py",),
     ),
     Mutant(
