@@ -49,6 +49,20 @@ class Mutant:
 
 MUTANTS: tuple[Mutant, ...] = (
     Mutant(
+        "plant-applies-forces-above-the-rating",
+        "plant/core.py",
+        "    if norm <= f_max * (1.0 + RATING_TOLERANCE):",
+        "    if True:",
+        ("tests/test_plant_admission.py",),
+    ),
+    Mutant(
+        "acl-lets-an-agent-publish-on-every-agents-keys",
+        "bus/security.py",
+        '[f"{keys.root}/agent/{a}/**" for a in ids],',
+        '[f"{keys.root}/agent/**" for a in ids],',
+        ("tests/integration/test_bus_security.py",),
+    ),
+    Mutant(
         "agent-stamps-state-with-its-own-clock",
         "agent_fw/node.py",
         "PlantSample(state.seq, state.e, state.e_dot, arrived)",

@@ -86,6 +86,8 @@ def test_a_force_above_the_rating_acts_clipped_to_it_with_its_direction_kept():
     assert np.linalg.norm(f) == pytest.approx(2.0, rel=1e-12)
     assert f == pytest.approx(np.array([0.6, 0.8]) * 2.0, rel=1e-12)
     assert rig.metrics.forces_clamped == 1
+    rig.answer("a0", 1, (0.0, 3.0))  # just above the rating: clipped too
+    assert rig.acted(1)["a0"] == pytest.approx((0.0, 2.0), rel=1e-12)
 
 
 def test_a_force_within_the_rating_acts_unchanged():
