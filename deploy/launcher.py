@@ -257,6 +257,8 @@ class Launcher:
         ]  # fmt: skip
         if s.stale_timeout is not None:
             cmd += ["--stale-timeout", repr(s.stale_timeout)]
+        if s.physics_dt is not None:
+            cmd += ["--physics-dt", repr(s.physics_dt)]
         if not s.end_on_settle:
             cmd.append("--no-end-on-settle")
         if s.rt_priority:

@@ -80,7 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=scenario_args.positive_float,
         default=100.0,
         metavar="HZ",
-        help="control rate of every agent and tick rate of the plant (100)",
+        help="control rate of every agent and tick rate of the plant, 1-1000 (100)",
     )
     p.add_argument(
         "--clock",
@@ -114,8 +114,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=scenario_args.positive_float,
         default=None,
         metavar="S",
-        help="the plant's fixed integration step [s] (default: one tick in lockstep, where "
-        "forces are held for the whole tick; 1 ms in real time)",
+        help="the plant's fixed integration step [s], 1e-5 to one tick (default: one tick in "
+        "lockstep, where forces are held for the whole tick; 1 ms in real time)",
     )
     p.add_argument(
         "--rate-limit",
@@ -136,7 +136,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=[],
         metavar="DEG@T",
-        help="start an extra agent at DEG on the rim at sim time T",
+        help="start an extra agent at DEG (0 <= DEG < 360) on the rim at sim time T; joined "
+        "agents are j0, j1, ... (--kill j0@T stops one)",
     )
     p.add_argument(
         "--agents-per-process",
@@ -195,14 +196,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _at(text: str, what: str) -> tuple[str, float]:
+def _at(text: str, what: str, meta: str) -> tuple[str, float]:
+    """Split ``X@T`` into X and the number T, or say which part is wrong."""
     name, sep, t = text.partition("@")
+    if not sep or not name:
+        raise ValueError(f"{what} must look like {meta}@T, got {text!r}")
     try:
-        if not sep:
-            raise ValueError
-        return name, float(t)
+        value = float(t)
     except ValueError:
-        raise ValueError(f"{what} must look like X@T, got {text!r}") from None
+        raise ValueError(f"{what} {text}: the time {t!r} is not a number") from None
+    if not np.isfinite(value):
+        raise ValueError(f"{what} {text}: the time {t!r} is not a finite number")
+    return name, value
+
+
+def _join_angle(text: str, deg: str) -> float:
+    """A --join angle: a number in [0, 360) degrees."""
+    try:
+        a = float(deg)
+    except ValueError:
+        raise ValueError(f"--join {text}: the angle {deg!r} is not a number of degrees") from None
+    if not 0.0 <= a < 360.0:
+        raise ValueError(f"--join {text}: the angle {deg} deg is outside [0, 360) deg")
+    return a
 
 
 def spec_from_args(args: argparse.Namespace) -> RunSpec:
@@ -218,23 +234,16 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
     else:
         angles = list(args.angles or scenario_args.FIG3_ANGLES)
     agents = rim_agents(angles, R)
-    ids = {a.agent_id for a in agents}
-    faults = []
-    for text in args.kill:
-        agent_id, t = _at(text, "--kill")
-        if agent_id not in ids:
-            raise ValueError(f"--kill names {agent_id!r}, but the agents are {sorted(ids)}")
-        faults.append(Fault(t, agent_id))
+    faults = [Fault(t, agent_id) for agent_id, t in (_at(k, "--kill", "ID") for k in args.kill)]
     joins = []
     for k, text in enumerate(args.join):
-        deg, t = _at(text, "--join")
-        a = np.deg2rad(float(deg))
+        deg, t = _at(text, "--join", "DEG")
+        a = np.deg2rad(_join_angle(text, deg))
         joins.append(
             Join(
                 t, AgentSpec(f"j{k}", (R * float(np.cos(a)), R * float(np.sin(a))), len(agents) + k)
             )
         )
-    physics_args = () if args.physics_dt is None else ("--physics-dt", repr(args.physics_dt))
     return RunSpec(
         run=args.run_name or time.strftime("run-%Y%m%d-%H%M%S"),
         agents=agents,
@@ -248,7 +257,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         end_on_settle=not args.no_end_on_settle,
         faults=tuple(faults),
         joins=tuple(joins),
-        extra_plant_args=physics_args,
+        physics_dt=args.physics_dt,
         agents_per_process=args.agents_per_process,
         rt_priority=args.rt_priority,
         secure=not args.insecure,

@@ -7,6 +7,7 @@ The launcher (deploy/launcher.py) turns a RunSpec into processes.
 
 from __future__ import annotations
 
+import math
 import signal
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +17,25 @@ import numpy as np
 
 from bus.scheduling import check_priority
 from bus.security import check_exposure
+
+# What a run may ask for; RunSpec refuses anything outside, naming the value and the limit.
+RATE_MIN, RATE_MAX = 1.0, 1000.0  # [Hz] what a fixed-rate loop on a time-shared OS can keep
+PHYSICS_DT_MIN = 1e-5  # [s] below this a tick is more than 100000 integration steps at 1 Hz
+
+
+class RunSpecError(ValueError):
+    """A run specification outside its limits (the message names the value and the limit)."""
+
+
+def _finite(name: str, v: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise RunSpecError(f"{name} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _positive(name: str, v: float) -> None:
+    if _finite(name, v) <= 0:
+        raise RunSpecError(f"{name} must be > 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -82,6 +102,7 @@ class RunSpec:
     watchdog: float | None = None
     faults: tuple[Fault, ...] = ()
     joins: tuple[Join, ...] = ()
+    physics_dt: float | None = None  # [s] the plant's step (None: the plant's default)
     extra_plant_args: tuple[str, ...] = field(default=())
     agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
     agents_per_process: int = 1  # >1: the starting agents share processes (agent_fw/group.py)
@@ -104,6 +125,8 @@ class RunSpec:
 
     def __post_init__(self) -> None:
         check_priority(self.rt_priority)
+        self._check_limits()
+        self._check_schedule()
         object.__setattr__(self, "listen", tuple(self.listen))
         j = self.join_slots
         if isinstance(j, bool) or not isinstance(j, int) or j < 0:
@@ -127,6 +150,57 @@ class RunSpec:
             raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
         if k > 1 and self.agent_program != "agent_fw":
             raise ValueError(f"{self.agent_program} runs one agent per process")
+
+    def _check_limits(self) -> None:
+        """Every number a run is started with, against what the processes can do with it."""
+        rate = _finite("--rate", self.rate)
+        if not RATE_MIN <= rate <= RATE_MAX:
+            raise RunSpecError(
+                f"--rate {rate:g} Hz is outside {RATE_MIN:g}-{RATE_MAX:g} Hz, what a fixed-rate "
+                f"control loop can keep"
+            )
+        if self.physics_dt is not None:
+            dt, tick = _finite("--physics-dt", self.physics_dt), 1.0 / rate
+            if not PHYSICS_DT_MIN <= dt <= tick:
+                raise RunSpecError(
+                    f"--physics-dt {dt:g} s is outside {PHYSICS_DT_MIN:g} s to one tick "
+                    f"({tick:g} s at --rate {rate:g})"
+                )
+        _positive("--duration", self.duration)
+        _positive("--kp (the gain K_p)", self.kp)
+        _positive("--kd (the gain K_d)", self.kd)
+        for name, v in (("--mass", self.mass), ("--inertia", self.inertia)):
+            _positive(name, v)
+        _positive("--radius", self.radius)
+        if self.f_max is not None:
+            _positive("--fmax", self.f_max)
+        if self.rate_limit is not None:
+            _positive("--rate-limit", self.rate_limit)
+        if _finite("--noise", self.noise) < 0:
+            raise RunSpecError(f"--noise must be >= 0, got {self.noise!r}")
+        for v in self.target:
+            _finite("--target", v)
+
+    def _check_schedule(self) -> None:
+        """Faults and joins inside [0, duration], faults on agents the run has."""
+        ids = [a.agent_id for a in self.agents] + [j.agent.agent_id for j in self.joins]
+        if len(set(ids)) != len(ids):
+            raise RunSpecError(f"agent ids must differ, got {ids}")
+        for what, t, who in [("--kill", f.t, f.agent_id) for f in self.faults] + [
+            ("--join", j.t, j.agent.agent_id) for j in self.joins
+        ]:
+            t = _finite(f"{what} {who}: its time", t)
+            if not 0.0 <= t <= self.duration:
+                raise RunSpecError(
+                    f"{what} {who}@{t:g}: the time must be within 0-{self.duration:g} s "
+                    f"(--duration {self.duration:g}), or it never fires"
+                )
+        for f in self.faults:
+            if f.agent_id not in ids:
+                raise RunSpecError(
+                    f"--kill {f.agent_id}@{f.t:g}: the run has no agent {f.agent_id!r} "
+                    f"(its agents: {', '.join(ids)})"
+                )
 
     @property
     def run_dir(self) -> Path:

@@ -163,3 +163,80 @@ def test_the_summary_shows_the_barrier_figures_in_lockstep_only(
     run_cmd.print_summary(summary_of("realtime"))
     realtime = capsys.readouterr().out
     assert "barrier" not in realtime and "plant stalls: 0" in realtime
+
+
+def cli_exit(tmp_path, *argv: str) -> int:
+    """`eciton run ARGV` through the CLI's entry point: its exit code (argparse's too)."""
+    from deploy import cli
+
+    try:
+        return cli.main(["run", "--no-plot", "--out", str(tmp_path / "runs"), *argv])
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--kill", "a0@-1"], "--kill a0@-1: the time must be within 0-30 s"),
+        (["--kill", "a1@50"], "--kill a1@50: the time must be within 0-30 s (--duration 30)"),
+        (["--kill", "a1@5", "--duration", "4"], "within 0-4 s (--duration 4)"),
+        (["--kill", "a9@1"], "the run has no agent 'a9' (its agents: a0, a1, a2, a3)"),
+        (["--kill", "a0@x"], "--kill a0@x: the time 'x' is not a number"),
+        (["--kill", "a0"], "--kill must look like ID@T, got 'a0'"),
+        (["--join", "400@1"], "--join 400@1: the angle 400 deg is outside [0, 360) deg"),
+        (["--join=-1@1"], "the angle -1 deg is outside [0, 360) deg"),
+        (["--join", "abc@1"], "--join abc@1: the angle 'abc' is not a number of degrees"),
+        (["--join", "90@40"], "--join j0@40: the time must be within 0-30 s"),
+        (["--rate", "1e9"], "--rate 1e+09 Hz is outside 1-1000 Hz"),
+        (["--rate", "0.5"], "--rate 0.5 Hz is outside 1-1000 Hz"),
+        (["--physics-dt", "1e-9"], "--physics-dt 1e-09 s is outside 1e-05 s to one tick"),
+        (["--physics-dt", "0.02"], "outside 1e-05 s to one tick (0.01 s at --rate 100)"),
+        (["--kp", "-10"], "argument --kp: expected a positive number, got '-10'"),
+        (["--kd", "0"], "argument --kd: expected a positive number, got '0'"),
+        (["--duration", "0"], "argument --duration: expected a positive number, got '0'"),
+        (["--duration", "-5"], "argument --duration: expected a positive number, got '-5'"),
+        (["--fmax", "0"], "argument --fmax: expected a positive number, got '0'"),
+        (["--noise", "-0.1"], "argument --noise: expected a number >= 0, got '-0.1'"),
+    ],
+)
+def test_bad_input_is_refused_before_anything_starts(
+    tmp_path, capsys: pytest.CaptureFixture[str], argv: list[str], message: str
+) -> None:
+    assert cli_exit(tmp_path, *argv) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # no run directory: nothing was started
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--kill", "a0@0", "--kill", "a3@30"],  # the ends of the duration are inside it
+        ["--join", "0@1", "--join", "359.5@2", "--kill", "j1@3"],  # joined agents are j0, j1
+        ["--rate", "1", "--physics-dt", "1"],
+        ["--rate", "1000", "--physics-dt", "1e-5"],
+    ],
+)
+def test_input_at_the_limits_is_accepted(argv: list[str]) -> None:
+    spec = run_cmd.spec_from_args(parse(*argv))
+    assert spec.faults or spec.joins or spec.physics_dt is not None
+
+
+def test_run_spec_checks_its_limits_for_every_caller(tmp_path) -> None:
+    """Benches and `eciton compare` build a RunSpec directly: the same limits hold there."""
+    from deploy.run_spec import Fault, RunSpec, RunSpecError, rim_agents
+
+    base = RunSpec(run="r", agents=rim_agents([0.0, 90.0, 200.0], 0.2), out_dir=tmp_path)
+    for field, bad, says in [
+        ("rate", 2000.0, "--rate 2000 Hz"),
+        ("kp", -10.0, "--kp (the gain K_p) must be > 0, got -10.0"),
+        ("duration", 0.0, "--duration must be > 0"),
+        ("f_max", 0.0, "--fmax must be > 0"),
+        ("noise", -1.0, "--noise must be >= 0"),
+        ("physics_dt", 1e-9, "--physics-dt 1e-09 s"),
+        ("faults", (Fault(61.0, "a0"),), "within 0-60 s"),
+        ("faults", (Fault(1.0, "a7"),), "no agent 'a7'"),
+    ]:
+        with pytest.raises(RunSpecError) as exc:
+            replace(base, **{field: bad})
+        assert says in str(exc.value)
