@@ -23,7 +23,7 @@ import numpy as np
 from agent_fw.control_law import Gains
 from agent_fw.firmware import CONTROLLERS, AgentConfig
 from agent_fw.node import CLOCKS
-from agent_fw.process import AgentProcess
+from agent_fw.process import AgentProcess, set_process_title
 from bus import security_options
 from bus.keys import validate_agent_id
 from bus.scheduling import check_priority, set_realtime_priority
@@ -279,6 +279,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"eciton agent: error: {exc}", file=sys.stderr)
         return 2
+    set_process_title([c.agent_id for c in configs])  # `ps -o pid,comm`: eciton-a3
     agent = AgentProcess(configs, args.run, bus_config, args.clock)
     agent.exit_with_parent = args.exit_with_parent
     try:

@@ -12,6 +12,8 @@ bounded time, and each agent's counters printed as one JSON line.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import logging
 import os
@@ -32,6 +34,26 @@ from bus.session import Bus, BusConfig
 logger = logging.getLogger(__name__)
 
 EXIT_DEGENERATE = 3
+
+
+PR_SET_NAME = 15  # linux/prctl.h: the calling thread's name, /proc/PID/comm (15 bytes)
+
+
+def set_process_title(agent_ids: Sequence[str]) -> str:
+    """Name this process ``eciton-<id>`` (``eciton-<first>+<n>`` for a group) in the kernel's
+    15-byte ``comm``, so that ``ps -o pid,comm`` and ``top`` tell the robots apart; call it on
+    the main thread before any other starts (threads inherit it). Returns the name set ("" if
+    prctl is unavailable)."""
+    first = agent_ids[0] if agent_ids else "agent"
+    name = f"eciton-{first}" + (f"+{len(agent_ids) - 1}" if len(agent_ids) > 1 else "")
+    name = name[:15]
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.prctl(PR_SET_NAME, ctypes.c_char_p(name.encode()), 0, 0, 0) != 0:
+            return ""
+    except (OSError, AttributeError):
+        return ""
+    return name
 
 
 class AgentProcess:

@@ -95,6 +95,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
+AGENT_END_GRACE = 1.0  # [s] for agents to exit on the plant's end before they get SIGTERM
 AGENT_HOST_ENV = "ECITON_AGENT_HOST"  # "0": one subprocess per agent, whatever the RunSpec says
 
 
@@ -254,6 +255,7 @@ class Launcher:
             "--target=" + ",".join(repr(v) for v in s.target),  # '=': may start with '-'
             "--mass", repr(s.mass), "--inertia", repr(s.inertia), "--radius", repr(s.radius),
             "--scenario-json", json.dumps(s.scenario()),
+            "--parent-pid", str(os.getpid()),  # the plant ends with this launcher
         ]  # fmt: skip
         if s.stale_timeout is not None:
             cmd += ["--stale-timeout", repr(s.stale_timeout)]
@@ -366,6 +368,7 @@ class Launcher:
                 self.agents[agent.agent_id] = handle
                 self.agent_logs[agent.agent_id] = self.spec.run_dir / f"{names[i]}.log"
             out += [handle] * len(group)
+        self.write_pids()
         return out
 
     def _spawn(
@@ -394,6 +397,21 @@ class Launcher:
         proc = self._spawn(argv, name)
         self.helpers[name] = proc
         return proc
+
+    def pids(self) -> dict[str, Any]:
+        """The run's processes by role: the plant, the agent host, the coordinator, each agent
+        id (agents of a group share a pid) and each side process."""
+        return {
+            "plant": None if self.plant is None else self.plant.pid,
+            "agent_host": None if self.host is None else self.host.proc.pid,
+            "coordinator": None if self.coordinator is None else self.coordinator.pid,
+            "agents": {agent_id: p.pid for agent_id, p in self.agents.items()},
+            "side": {name: p.pid for name, p in self.helpers.items()},
+        }
+
+    def write_pids(self) -> None:
+        """OUT/RUN/pids.json: ``pids()``, rewritten (atomically) as agents start and join."""
+        write_atomically(self.spec.run_dir / "pids.json", json.dumps(self.pids(), indent=1))
 
     def signal_agent(self, agent_id: str, sig: int) -> None:
         """Signal the agent's process (with --agents-per-process: every agent in it)."""
@@ -503,12 +521,44 @@ class Launcher:
         return procs
 
     def close(self) -> dict[str, int | None]:
-        """Stop every child (agents first, then the plant), bounded; returns exit codes."""
+        """Stop every child, bounded; returns exit codes.
+
+        A plant still running (Ctrl-C, an error) is asked to end first: it finishes its
+        record and publishes its end, on which the agents exit; whatever is left after
+        AGENT_END_GRACE is asked (SIGTERM), then told (SIGKILL). If the stop itself is cut
+        short (a second Ctrl-C), the run's whole process group is killed on the way out, so
+        the plant is never left running alone.
+        """
+        try:
+            self._stop_children()
+        except BaseException:
+            self._kill_group()
+            raise
+        finally:
+            for f in self._logs:
+                f.close()
+            self._logs.clear()
+        codes = {name: p.returncode for name, p in self.agents.items()}
+        if self.plant is not None:
+            codes["plant"] = self.plant.returncode
+        return codes
+
+    def _kill_group(self) -> None:
+        if self.plant is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.plant.pid, signal.SIGKILL)
+        for proc in self.children():
+            with contextlib.suppress(OSError):
+                proc.kill()
+
+    def _stop_children(self) -> None:
+        if self.plant is not None and self.plant.poll() is None:
+            self.plant.terminate()  # ends the run: the record is finished, the agents told
         if self.monitor is not None:
             self.monitor.close()
             self.monitor = None
-        # Agents usually exit on the plant's end event; give them a moment, then insist.
-        deadline = time.monotonic() + STOP_GRACE
+        # Agents exit on the plant's end event; give them a moment, then insist.
+        deadline = time.monotonic() + AGENT_END_GRACE
         for proc in self.agent_processes():
             wait_for_exit(proc, max(0.0, deadline - time.monotonic()))
         # The agent host is stopped last: it is its agents' reaper (it also stops any it has).
@@ -529,13 +579,6 @@ class Launcher:
             # a child that survived SIGKILL's reaping: take the whole group down
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(self.plant.pid, signal.SIGKILL)
-        for f in self._logs:
-            f.close()
-        self._logs.clear()
-        codes = {name: p.returncode for name, p in self.agents.items()}
-        if self.plant is not None:
-            codes["plant"] = self.plant.returncode
-        return codes
 
 
 def _log_name(agents: list[AgentSpec]) -> str:

@@ -21,6 +21,7 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -355,7 +356,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="process: the MCAP writing runs in a writer process beside the plant, off the "
         "tick (default); inline: in the plant's own tick",
     )
+    p.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        metavar="PID",
+        help="end the run (as on SIGTERM) once this process is no longer our parent: the "
+        "launcher that started us died",
+    )
     security_options.add_listener_arguments(p)
+
+
+PARENT_POLL = 0.2  # [s] how often the plant looks whether its launcher is still its parent
+
+
+def watch_parent(parent: int, on_gone: Callable[[str], None]) -> threading.Event:
+    """Call ``on_gone`` once ``parent`` is no longer this process's parent (it died: the
+    orphan was re-parented), from a daemon thread; set the returned event to stop watching.
+
+    Polling ``os.getppid()`` rather than prctl(PR_SET_PDEATHSIG): the kernel's parent-death
+    signal follows the thread that started the child, and a launcher's thread may end first.
+    """
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.wait(PARENT_POLL):
+            if os.getppid() != parent:
+                on_gone("parent process exited")
+                return
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    return done
 
 
 def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
@@ -414,12 +445,18 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"plant: error: {exc}", file=sys.stderr)
         return 2
     plant = PlantProcess(config)
+    watching = (
+        None if args.parent_pid is None else watch_parent(args.parent_pid, plant.request_stop)
+    )
     try:
         with StopSignals(plant.request_stop):  # SIGTERM / SIGINT end the run early
             summary = plant.run()
     except RecordWriterError as exc:  # the record is not whole: the run failed
         print(f"plant: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if watching is not None:
+            watching.set()
     text = json.dumps(summary)
     if args.summary_out:
         # Written then renamed: a reader polling for the file never sees half of it.

@@ -26,6 +26,7 @@ from tests.integration.conftest import pid_alive, unique_run
 pytestmark = pytest.mark.timeout(120)
 
 WAIT = 60.0  # [s] bound on every wait
+STOP_BOUND = 5.0  # [s] from the signal until every process of the run is gone (about 1 s idle)
 
 
 def descendants(root: int) -> set[int]:
@@ -55,6 +56,29 @@ def wait_for_file(path: Path) -> None:
         if time.monotonic() > deadline:
             pytest.fail(f"{path} did not appear within {WAIT:g} s")
         time.sleep(0.02)
+
+
+def gone_within(pids: set[int], bound: float) -> float:
+    """Seconds until none of ``pids`` is alive; fails past ``bound`` (nothing announces an exit
+    of a process that is not our child, so look, bounded)."""
+    t0 = time.monotonic()
+    while any(pid_alive(pid) for pid in pids):
+        if time.monotonic() - t0 > bound:
+            left = sorted(pid for pid in pids if pid_alive(pid))
+            pytest.fail(f"still running {bound:g} s after the signal: {left}")
+        time.sleep(0.01)
+    return time.monotonic() - t0
+
+
+def start_run(run: str, out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "run", "--duration", "60", "--no-end-on-settle",
+         "--no-plot", "--run-name", run, "--out", str(out), *extra],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        process_group=0,
+    )  # fmt: skip
 
 
 def wait_until_ticking(run: str, run_file: Path, t: float) -> None:
@@ -93,14 +117,7 @@ def test_eciton_run_stopped_from_outside_leaves_no_process_behind(
 ):
     run = unique_run("sig")
     out = tmp_path / "runs"
-    cli = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "run", "--duration", "60", "--no-end-on-settle",
-         "--no-plot", "--run-name", run, "--out", str(out), *extra],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        process_group=0,
-    )  # fmt: skip
+    cli = start_run(run, out, *extra)
     seen: set[int] = set()
     try:
         wait_for_file(out / run / "run.json")
@@ -111,10 +128,43 @@ def test_eciton_run_stopped_from_outside_leaves_no_process_behind(
             os.killpg(cli.pid, sig)
         else:
             cli.send_signal(sig)
+        took = gone_within(seen | {cli.pid}, STOP_BOUND)
+        print(f"{signal.Signals(sig).name}: every process gone after {took:.2f} s")
         _, err = cli.communicate(timeout=WAIT)
         assert cli.returncode == code, err.decode(errors="replace")[-2000:]
         left = sorted(pid for pid in seen if pid_alive(pid))
         assert not left, f"processes left behind after {signal.Signals(sig).name}: {left}"
+    finally:
+        for pid in seen | descendants(cli.pid):
+            if pid_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        if cli.poll() is None:
+            cli.kill()
+            cli.communicate(timeout=WAIT)
+
+
+def test_a_killed_launcher_leaves_no_orphan_and_the_pid_map_names_every_robot(tmp_path):
+    """SIGKILL to `eciton run` (no clean-up runs in it): the plant watches its parent, the
+    agent host sees its stdin close, and every agent is gone within STOP_BOUND. Before that,
+    OUT/RUN/pids.json names the live processes, each agent's carrying its id in its comm."""
+    run = unique_run("orphan")
+    out = tmp_path / "runs"
+    cli = start_run(run, out, "--agents", "3")
+    seen: set[int] = set()
+    try:
+        wait_for_file(out / run / "run.json")
+        wait_until_ticking(run, out / run / "run.json", 0.3)
+        seen = descendants(cli.pid)
+        pids = json.loads((out / run / "pids.json").read_text())
+        assert sorted(pids["agents"]) == ["a0", "a1", "a2"]
+        for agent_id, pid in pids["agents"].items():
+            assert pid in seen
+            assert Path(f"/proc/{pid}/comm").read_text().strip() == f"eciton-{agent_id}"
+        assert {pids["plant"], pids["agent_host"]} <= seen
+        cli.kill()
+        cli.communicate(timeout=WAIT)
+        took = gone_within(seen, STOP_BOUND)
+        print(f"SIGKILL: the plant and every agent gone after {took:.2f} s")
     finally:
         for pid in seen | descendants(cli.pid):
             if pid_alive(pid):
