@@ -42,6 +42,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -146,6 +147,8 @@ class Launcher:
         self.monitor: Monitor | None = None
         self.launched_at = 0.0
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
+        self.faults_applied: list[dict[str, Any]] = []  # each fault as it was sent (see wait)
+        self._fault_lock = threading.Lock()
         self._logs: list[Any] = []
         self.child_env = child_environment()
         self.secrets: RunSecrets | None = None  # the run's credentials, with spec.secure
@@ -195,7 +198,11 @@ class Launcher:
             self.start_agent_host()  # its imports overlap the plant's start
         try:
             self.monitor = Monitor(
-                self.keys, self.endpoint, self.count_traffic, self._credentials(OBSERVER_USER)
+                self.keys,
+                self.endpoint,
+                self.count_traffic,
+                self._credentials(OBSERVER_USER),
+                at=[(f.t, self._fault_action(f)) for f in spec.faults],
             )
             up = self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT)
         except BusError:
@@ -413,6 +420,57 @@ class Launcher:
         """OUT/RUN/pids.json: ``pids()``, rewritten (atomically) as agents start and join."""
         write_atomically(self.spec.run_dir / "pids.json", json.dumps(self.pids(), indent=1))
 
+    def _fault_action(self, fault: Fault):
+        """What the monitor calls on the first tick at or past the fault's time."""
+
+        def apply(t: float) -> None:
+            logger.info("fault: signal %d to %s at t=%.4f", fault.signal, fault.agent_id, t)
+            if fault.agent_id not in self.agents:  # a joining agent not started yet
+                logger.warning("fault at t=%.4f: %s is not running", t, fault.agent_id)
+                return
+            self.signal_agent(fault.agent_id, fault.signal)
+            with self._fault_lock:
+                self.faults_applied.append(
+                    {
+                        "agent_id": fault.agent_id,
+                        "signal": signal.Signals(fault.signal).name,
+                        "asked_t": fault.t,
+                        "applied_t": t,
+                        "event_index": len(self.monitor.events) if self.monitor else 0,
+                    }
+                )
+
+        return apply
+
+    def fault_report(self) -> list[dict[str, Any]]:
+        """Every injected fault: asked for at ``asked_t``, the signal sent at ``applied_t``
+        (the sim time of the tick that triggered it), and the plant's leave event for the
+        agent after it at ``noticed_t`` (None: the plant saw no leave)."""
+        events = [] if self.monitor is None else list(self.monitor.events)
+        out = []
+        with self._fault_lock:
+            applied = list(self.faults_applied)
+        for f in applied:
+            noticed = next(
+                (
+                    e.t
+                    for e in events[f["event_index"] :]
+                    if e.kind == "leave" and e.agent_id == f["agent_id"]
+                ),
+                None,
+            )
+            out.append({k: v for k, v in f.items() if k != "event_index"} | {"noticed_t": noticed})
+        return out
+
+    def membership_report(self) -> list[dict[str, Any]]:
+        """The plant's join and leave events, in order."""
+        events = [] if self.monitor is None else list(self.monitor.events)
+        return [
+            {"kind": e.kind, "t": e.t, "agent_id": e.agent_id}
+            for e in events
+            if e.kind in ("join", "leave")
+        ]
+
     def signal_agent(self, agent_id: str, sig: int) -> None:
         """Signal the agent's process (with --agents-per-process: every agent in it)."""
         proc = self.agents[agent_id]
@@ -433,7 +491,6 @@ class Launcher:
         """
         assert self.plant is not None and self.monitor is not None
         spec = self.spec
-        faults = sorted(spec.faults, key=lambda f: f.t)
         joins = sorted(spec.joins, key=lambda j: j.t)
         limit = timeout if timeout is not None else spec.duration * 20 + 60
         deadline = time.monotonic() + limit
@@ -460,13 +517,11 @@ class Launcher:
                     self.plant.terminate()
                     deadline = time.monotonic() + STOP_GRACE + PLANT_READY_TIMEOUT
                 t, err, alive = self.monitor.snapshot()
-                while faults and t >= faults[0].t:
-                    f = faults.pop(0)
-                    logger.info("fault: signal %d to %s at t=%.2f", f.signal, f.agent_id, t)
-                    self.signal_agent(f.agent_id, f.signal)
                 while joins and t >= joins[0].t:
                     self.start_agent(joins.pop(0).agent)
-                self._check_agents(killed={f.agent_id for f in spec.faults if f not in faults})
+                with self._fault_lock:
+                    killed = {f["agent_id"] for f in self.faults_applied}
+                self._check_agents(killed=killed)
                 if bar is not None:
                     bar.n = round(min(t, spec.duration), 2)
                     bar.set_postfix_str(f"||e||={err:.4f} agents={alive}", refresh=False)
@@ -485,6 +540,16 @@ class Launcher:
         summary["record"] = str(spec.record_path)
         summary["agents_failed"] = dict(self.failed)
         summary["stopped_at_timeout_s"] = stopped_at
+        summary["faults"] = self.fault_report()
+        summary["membership"] = self.membership_report()
+        summary["formation"] = [
+            {"agent_id": a.agent_id, "angle_deg": _angle_deg(a), "r": list(a.r_i), "joins_at": None}
+            for a in spec.agents
+        ] + [
+            {"agent_id": j.agent.agent_id, "angle_deg": _angle_deg(j.agent),
+             "r": list(j.agent.r_i), "joins_at": j.t}
+            for j in spec.joins
+        ]  # fmt: skip
         if self.monitor.traffic is not None:
             messages, size = self.monitor.traffic.snapshot()
             ticks = max(1, summary.get("ticks") or 1)
@@ -579,6 +644,11 @@ class Launcher:
             # a child that survived SIGKILL's reaping: take the whole group down
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(self.plant.pid, signal.SIGKILL)
+
+
+def _angle_deg(agent: AgentSpec) -> float:
+    """The agent's angle on the rim [deg], in [0, 360)."""
+    return math.degrees(math.atan2(agent.r_i[1], agent.r_i[0])) % 360.0
 
 
 def _log_name(agents: list[AgentSpec]) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,6 +19,9 @@ class Monitor:
 
     It follows ``plant/progress`` (the state, a few times per wall second), not every tick's
     ``plant/state``: a monitor woken at every tick would compete with the run for the CPUs.
+    With ``at`` (sim time, action) pairs it also follows every tick's state, and calls each
+    action on Zenoh's callback thread with the sim time of the first state at or past its
+    time: a fault is sent on the tick it was asked for, not at the launcher's next poll.
     """
 
     def __init__(
@@ -26,8 +30,10 @@ class Monitor:
         endpoint: str,
         count_traffic: bool = False,
         credentials_file: str | None = None,
+        at: list[tuple[float, Callable[[float], None]]] | None = None,
     ) -> None:
         self.keys = keys
+        self._at = sorted(at or [], key=lambda a: a[0])
         self.lock = threading.Lock()
         self.t = 0.0
         self.error_norm = float("nan")
@@ -45,6 +51,8 @@ class Monitor:
             )
         )
         self.bus.subscribe(keys.progress, PlantState, self._on_state)
+        if self._at:
+            self.bus.subscribe(keys.state, PlantState, self._on_tick)
         self.bus.subscribe(keys.events, PlantEvent, self._on_event)
         self.bus.watch_liveliness(keys.plant_alive, self._on_plant)
         self.bus.watch_liveliness(keys.coordinator_alive, self._on_coordinator)
@@ -57,6 +65,14 @@ class Monitor:
         with self.lock:
             self.t = msg.t
             self.error_norm = float(np.linalg.norm(msg.e))
+
+    def _on_tick(self, _key: str, msg: PlantState) -> None:
+        with self.lock:
+            due = []
+            while self._at and msg.t >= self._at[0][0]:
+                due.append(self._at.pop(0)[1])
+        for action in due:
+            action(msg.t)
 
     def _on_event(self, _key: str, msg: PlantEvent) -> None:
         with self.lock:

@@ -66,6 +66,12 @@ def print_summary(s: dict) -> None:
         f"plant stalls: {s['plant_stalls']}{barrier}"
     )
     print(f"  cold start      : {_fmt(s.get('cold_start_s'), ' s', '.2f')}")
+    for f in s.get("faults") or []:
+        print(
+            f"  fault           : {f['signal']} to {f['agent_id']} asked at t = "
+            f"{f['asked_t']:.3f} s, sent at {f['applied_t']:.3f} s, the plant saw it leave at "
+            f"{_fmt(f['noticed_t'], ' s')}"
+        )
     rej = s.get("rejections") or {}
     print(f"  rejected msgs   : {sum(rej.values())} {rej if rej else ''}")
     print(
