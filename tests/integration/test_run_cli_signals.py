@@ -7,6 +7,7 @@ launcher gets it). Every descendant seen while the run was live must be gone aft
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -21,6 +22,7 @@ import pytest
 from bus.keys import RunKeys
 from bus.messages import PlantState
 from bus.session import Bus, BusConfig
+from plant.record import read_record
 from tests.integration.conftest import pid_alive, unique_run
 
 pytestmark = pytest.mark.timeout(120)
@@ -134,6 +136,8 @@ def test_eciton_run_stopped_from_outside_leaves_no_process_behind(
         assert cli.returncode == code, err.decode(errors="replace")[-2000:]
         left = sorted(pid for pid in seen if pid_alive(pid))
         assert not left, f"processes left behind after {signal.Signals(sig).name}: {left}"
+        record = read_record(out / run / "run.mcap")  # the plant still finished its record
+        assert record.summary is not None and record.summary["end_reason"] == "SIGTERM"
     finally:
         for pid in seen | descendants(cli.pid):
             if pid_alive(pid):
@@ -165,6 +169,33 @@ def test_a_killed_launcher_leaves_no_orphan_and_the_pid_map_names_every_robot(tm
         cli.communicate(timeout=WAIT)
         took = gone_within(seen, STOP_BOUND)
         print(f"SIGKILL: the plant and every agent gone after {took:.2f} s")
+    finally:
+        for pid in seen | descendants(cli.pid):
+            if pid_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        if cli.poll() is None:
+            cli.kill()
+            cli.communicate(timeout=WAIT)
+
+
+def test_a_second_ctrl_c_never_leaves_the_plant_running_alone(tmp_path):
+    """Ctrl-C twice, the second while the launcher is stopping the run: whatever the second
+    cuts short, every process of the run is gone within STOP_BOUND."""
+    run = unique_run("twice")
+    out = tmp_path / "runs"
+    cli = start_run(run, out)
+    seen: set[int] = set()
+    try:
+        wait_for_file(out / run / "run.json")
+        wait_until_ticking(run, out / run / "run.json", 0.3)
+        seen = descendants(cli.pid)
+        os.killpg(cli.pid, signal.SIGINT)
+        time.sleep(0.1)  # a person's second press, while the first one's stop is under way
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(cli.pid, signal.SIGINT)
+        took = gone_within(seen | {cli.pid}, STOP_BOUND)
+        print(f"Ctrl-C twice: every process gone after {took:.2f} s")
+        cli.communicate(timeout=WAIT)
     finally:
         for pid in seen | descendants(cli.pid):
             if pid_alive(pid):
