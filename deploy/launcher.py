@@ -2,9 +2,13 @@
 
 Children are separate OS processes started with subprocess (a fresh interpreter each: nothing is
 forked from a process that holds a Zenoh session). The plant leads a new process group and every
-other child joins it, so each child is tracked by PID and the whole run by its group. Whatever
-happens (success, an exception, Ctrl-C), `Launcher.close()` asks each child to stop (SIGTERM),
-waits a bounded time, SIGKILLs what is left and reaps everything.
+other child joins it, so each child is tracked by PID and the whole run by its group, and
+OUT/RUN/pids.json maps each role and agent id to its PID. Whatever happens (success, an
+exception, Ctrl-C), `Launcher.close()` asks a running plant to end (it finishes its record and
+tells the agents), then each child left to stop (SIGTERM), waits a bounded time, SIGKILLs what
+is left and reaps everything. The plant also ends by itself once the launcher is gone
+(``--parent-pid``), and the agent host once its stdin closes, so a SIGKILLed launcher leaves
+no run behind.
 
 Agents are started one of two ways (`RunSpec.agent_host`, or ECITON_AGENT_HOST=0 to force the
 second): by default through the agent host (deploy/agent_host.py), one spawned interpreter that
@@ -481,7 +485,8 @@ class Launcher:
     def wait(
         self, progress: bool = False, timeout: float | None = None, stop_at_timeout: bool = False
     ) -> dict[str, Any]:
-        """Run the fault/join schedule and wait for the plant to end; returns its summary.
+        """Run the join schedule and wait for the plant to end; returns its summary (with the
+        faults, which the monitor sends on their ticks, the formation and the membership).
 
         ``timeout`` bounds the wall time (default: 20x the run's duration + 60 s). When it
         passes, TimeoutError; with ``stop_at_timeout`` the run is ended instead (SIGTERM to the

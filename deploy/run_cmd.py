@@ -61,7 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Start the plant and one firmware process per agent, each on its own clock, "
             "meeting only through the object. Shows live progress, prints a summary, writes "
             "an MCAP record and a plot to OUT/RUN/, and leaves no process behind. With no "
-            "formation option it runs the paper's Fig. 3 formation (0, 90, 100, 220 deg)."
+            "formation option it runs the paper's Fig. 3 formation (0, 90, 100, 220 deg). "
+            "OUT/RUN/pids.json maps each agent id to its process id, and `ps -o pid,comm` "
+            "shows each agent process as eciton-<id>."
         ),
     )
     form = p.add_mutually_exclusive_group()
@@ -129,7 +131,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=[],
         metavar="ID@T",
-        help="fault injection: SIGKILL agent ID (a0, a1, ...) at sim time T",
+        help="fault injection: SIGKILL agent ID (a0, a1, ..., j0 for the first --join) on the "
+        "first tick at or past sim time T (0 <= T <= --duration); the summary lists when it "
+        "was asked, sent and noticed",
     )
     p.add_argument(
         "--join",

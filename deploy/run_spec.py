@@ -195,11 +195,17 @@ class RunSpec:
                     f"{what} {who}@{t:g}: the time must be within 0-{self.duration:g} s "
                     f"(--duration {self.duration:g}), or it never fires"
                 )
+        joins_at = {j.agent.agent_id: j.t for j in self.joins}
         for f in self.faults:
             if f.agent_id not in ids:
                 raise RunSpecError(
                     f"--kill {f.agent_id}@{f.t:g}: the run has no agent {f.agent_id!r} "
                     f"(its agents: {', '.join(ids)})"
+                )
+            if f.t < joins_at.get(f.agent_id, 0.0):
+                raise RunSpecError(
+                    f"--kill {f.agent_id}@{f.t:g}: {f.agent_id} joins only at "
+                    f"t = {joins_at[f.agent_id]:g} s"
                 )
 
     @property

@@ -188,6 +188,7 @@ def cli_exit(tmp_path, *argv: str) -> int:
         (["--join=-1@1"], "the angle -1 deg is outside [0, 360) deg"),
         (["--join", "abc@1"], "--join abc@1: the angle 'abc' is not a number of degrees"),
         (["--join", "90@40"], "--join j0@40: the time must be within 0-30 s"),
+        (["--join", "90@5", "--kill", "j0@2"], "--kill j0@2: j0 joins only at t = 5 s"),
         (["--rate", "1e9"], "--rate 1e+09 Hz is outside 1-1000 Hz"),
         (["--rate", "0.5"], "--rate 0.5 Hz is outside 1-1000 Hz"),
         (["--physics-dt", "1e-9"], "--physics-dt 1e-09 s is outside 1e-05 s to one tick"),
