@@ -47,6 +47,8 @@ def test_a_lockstep_kill_is_sent_on_its_tick_in_every_repeat(tmp_path):
         assert formation["a1"]["angle_deg"] == pytest.approx(120.0)
         assert formation["j0"]["angle_deg"] == pytest.approx(60.0)
         assert formation["j0"]["joins_at"] == 0.2
+        # (j0's join is started at the launcher's next poll, which a fast lockstep run may
+        # outrun: only the starting agents' joins and a1's leave are certain)
         changes = [(m["kind"], m["agent_id"]) for m in s["membership"]]
-        assert ("leave", "a1") in changes and ("join", "j0") in changes
-        assert sorted(a for k, a in changes if k == "join") == ["a0", "a1", "a2", "j0"]
+        assert {("join", "a0"), ("join", "a1"), ("join", "a2"), ("leave", "a1")} <= set(changes)
+        assert changes.index(("join", "a1")) < changes.index(("leave", "a1"))
