@@ -98,10 +98,10 @@ def add_object_args(p: argparse.ArgumentParser) -> None:
         default=d.R,
         help="object radius R: agents sit on its rim [m] (0.2)",
     )
-    p.add_argument(
-        "--kp", type=positive_float, default=g.K_p, help="proportional gain K_p > 0 (10)"
-    )
-    p.add_argument("--kd", type=positive_float, default=g.K_d, help="derivative gain K_d > 0 (5)")
+    # Checked where they are used (RunSpec, `eciton sim`'s verdict), so that `eciton sim --json`
+    # can answer a bad gain with a JSON error.
+    p.add_argument("--kp", type=float, default=g.K_p, help="proportional gain K_p > 0 (10)")
+    p.add_argument("--kd", type=float, default=g.K_d, help="derivative gain K_d > 0 (5)")
 
 
 def add_actuator_args(p: argparse.ArgumentParser) -> None:
