@@ -2,9 +2,13 @@
 
 Children are separate OS processes started with subprocess (a fresh interpreter each: nothing is
 forked from a process that holds a Zenoh session). The plant leads a new process group and every
-other child joins it, so each child is tracked by PID and the whole run by its group. Whatever
-happens (success, an exception, Ctrl-C), `Launcher.close()` asks each child to stop (SIGTERM),
-waits a bounded time, SIGKILLs what is left and reaps everything.
+other child joins it, so each child is tracked by PID and the whole run by its group, and
+OUT/RUN/pids.json maps each role and agent id to its PID. Whatever happens (success, an
+exception, Ctrl-C), `Launcher.close()` asks a running plant to end (it finishes its record and
+tells the agents), then each child left to stop (SIGTERM), waits a bounded time, SIGKILLs what
+is left and reaps everything. The plant also ends by itself once the launcher is gone
+(``--parent-pid``), and the agent host once its stdin closes, so a SIGKILLed launcher leaves
+no run behind.
 
 Agents are started one of two ways (`RunSpec.agent_host`, or ECITON_AGENT_HOST=0 to force the
 second): by default through the agent host (deploy/agent_host.py), one spawned interpreter that
@@ -42,6 +46,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -95,6 +100,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
+AGENT_END_GRACE = 1.0  # [s] for agents to exit on the plant's end before they get SIGTERM
 AGENT_HOST_ENV = "ECITON_AGENT_HOST"  # "0": one subprocess per agent, whatever the RunSpec says
 
 
@@ -147,6 +153,8 @@ class Launcher:
         self.monitor: Monitor | None = None
         self.launched_at = 0.0
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
+        self.faults_applied: list[dict[str, Any]] = []  # each fault as it was sent (see wait)
+        self._fault_lock = threading.Lock()
         self._logs: list[Any] = []
         self.child_env = child_environment()
         self.secrets: RunSecrets | None = None  # the run's credentials, with spec.secure
@@ -196,7 +204,11 @@ class Launcher:
             self.start_agent_host()  # its imports overlap the plant's start
         try:
             self.monitor = Monitor(
-                self.keys, self.endpoint, self.count_traffic, self._credentials(OBSERVER_USER)
+                self.keys,
+                self.endpoint,
+                self.count_traffic,
+                self._credentials(OBSERVER_USER),
+                at=[(f.t, self._fault_action(f)) for f in spec.faults],
             )
             up = self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT)
         except BusError:
@@ -258,9 +270,12 @@ class Launcher:
             "--target=" + ",".join(repr(v) for v in s.target),  # '=': may start with '-'
             "--mass", repr(s.mass), "--inertia", repr(s.inertia), "--radius", repr(s.radius),
             "--scenario-json", json.dumps(s.scenario()),
+            "--parent-pid", str(os.getpid()),  # the plant ends with this launcher
         ]  # fmt: skip
         if s.stale_timeout is not None:
             cmd += ["--stale-timeout", repr(s.stale_timeout)]
+        if s.physics_dt is not None:
+            cmd += ["--physics-dt", repr(s.physics_dt)]
         if not s.end_on_settle:
             cmd.append("--no-end-on-settle")
         if s.rt_priority:
@@ -368,6 +383,7 @@ class Launcher:
                 self.agents[agent.agent_id] = handle
                 self.agent_logs[agent.agent_id] = self.spec.run_dir / f"{names[i]}.log"
             out += [handle] * len(group)
+        self.write_pids()
         return out
 
     def _spawn(
@@ -397,6 +413,72 @@ class Launcher:
         self.helpers[name] = proc
         return proc
 
+    def pids(self) -> dict[str, Any]:
+        """The run's processes by role: the plant, the agent host, the coordinator, each agent
+        id (agents of a group share a pid) and each side process."""
+        return {
+            "plant": None if self.plant is None else self.plant.pid,
+            "agent_host": None if self.host is None else self.host.proc.pid,
+            "coordinator": None if self.coordinator is None else self.coordinator.pid,
+            "agents": {agent_id: p.pid for agent_id, p in self.agents.items()},
+            "side": {name: p.pid for name, p in self.helpers.items()},
+        }
+
+    def write_pids(self) -> None:
+        """OUT/RUN/pids.json: ``pids()``, rewritten (atomically) as agents start and join."""
+        write_atomically(self.spec.run_dir / "pids.json", json.dumps(self.pids(), indent=1))
+
+    def _fault_action(self, fault: Fault):
+        """What the monitor calls on the first tick at or past the fault's time."""
+
+        def apply(t: float) -> None:
+            logger.info("fault: signal %d to %s at t=%.4f", fault.signal, fault.agent_id, t)
+            if fault.agent_id not in self.agents:  # a joining agent not started yet
+                logger.warning("fault at t=%.4f: %s is not running", t, fault.agent_id)
+                return
+            self.signal_agent(fault.agent_id, fault.signal)
+            with self._fault_lock:
+                self.faults_applied.append(
+                    {
+                        "agent_id": fault.agent_id,
+                        "signal": signal.Signals(fault.signal).name,
+                        "asked_t": fault.t,
+                        "applied_t": t,
+                        "event_index": len(self.monitor.events) if self.monitor else 0,
+                    }
+                )
+
+        return apply
+
+    def fault_report(self) -> list[dict[str, Any]]:
+        """Every injected fault: asked for at ``asked_t``, the signal sent at ``applied_t``
+        (the sim time of the tick that triggered it), and the plant's leave event for the
+        agent after it at ``noticed_t`` (None: the plant saw no leave)."""
+        events = [] if self.monitor is None else list(self.monitor.events)
+        out = []
+        with self._fault_lock:
+            applied = list(self.faults_applied)
+        for f in applied:
+            noticed = next(
+                (
+                    e.t
+                    for e in events[f["event_index"] :]
+                    if e.kind == "leave" and e.agent_id == f["agent_id"]
+                ),
+                None,
+            )
+            out.append({k: v for k, v in f.items() if k != "event_index"} | {"noticed_t": noticed})
+        return out
+
+    def membership_report(self) -> list[dict[str, Any]]:
+        """The plant's join and leave events, in order."""
+        events = [] if self.monitor is None else list(self.monitor.events)
+        return [
+            {"kind": e.kind, "t": e.t, "agent_id": e.agent_id}
+            for e in events
+            if e.kind in ("join", "leave")
+        ]
+
     def signal_agent(self, agent_id: str, sig: int) -> None:
         """Signal the agent's process (with --agents-per-process: every agent in it)."""
         proc = self.agents[agent_id]
@@ -407,7 +489,8 @@ class Launcher:
     def wait(
         self, progress: bool = False, timeout: float | None = None, stop_at_timeout: bool = False
     ) -> dict[str, Any]:
-        """Run the fault/join schedule and wait for the plant to end; returns its summary.
+        """Run the join schedule and wait for the plant to end; returns its summary (with the
+        faults, which the monitor sends on their ticks, the formation and the membership).
 
         ``timeout`` bounds the wall time (default: 20x the run's duration + 60 s). When it
         passes, TimeoutError; with ``stop_at_timeout`` the run is ended instead (SIGTERM to the
@@ -417,7 +500,6 @@ class Launcher:
         """
         assert self.plant is not None and self.monitor is not None
         spec = self.spec
-        faults = sorted(spec.faults, key=lambda f: f.t)
         joins = sorted(spec.joins, key=lambda j: j.t)
         limit = timeout if timeout is not None else spec.duration * 20 + 60
         deadline = time.monotonic() + limit
@@ -444,13 +526,11 @@ class Launcher:
                     self.plant.terminate()
                     deadline = time.monotonic() + STOP_GRACE + PLANT_READY_TIMEOUT
                 t, err, alive = self.monitor.snapshot()
-                while faults and t >= faults[0].t:
-                    f = faults.pop(0)
-                    logger.info("fault: signal %d to %s at t=%.2f", f.signal, f.agent_id, t)
-                    self.signal_agent(f.agent_id, f.signal)
                 while joins and t >= joins[0].t:
                     self.start_agent(joins.pop(0).agent)
-                self._check_agents(killed={f.agent_id for f in spec.faults if f not in faults})
+                with self._fault_lock:
+                    killed = {f["agent_id"] for f in self.faults_applied}
+                self._check_agents(killed=killed)
                 if bar is not None:
                     bar.n = round(min(t, spec.duration), 2)
                     bar.set_postfix_str(f"||e||={err:.4f} agents={alive}", refresh=False)
@@ -469,6 +549,16 @@ class Launcher:
         summary["record"] = str(spec.record_path)
         summary["agents_failed"] = dict(self.failed)
         summary["stopped_at_timeout_s"] = stopped_at
+        summary["faults"] = self.fault_report()
+        summary["membership"] = self.membership_report()
+        summary["formation"] = [
+            {"agent_id": a.agent_id, "angle_deg": _angle_deg(a), "r": list(a.r_i), "joins_at": None}
+            for a in spec.agents
+        ] + [
+            {"agent_id": j.agent.agent_id, "angle_deg": _angle_deg(j.agent),
+             "r": list(j.agent.r_i), "joins_at": j.t}
+            for j in spec.joins
+        ]  # fmt: skip
         if self.monitor.traffic is not None:
             messages, size = self.monitor.traffic.snapshot()
             ticks = max(1, summary.get("ticks") or 1)
@@ -505,12 +595,44 @@ class Launcher:
         return procs
 
     def close(self) -> dict[str, int | None]:
-        """Stop every child (agents first, then the plant), bounded; returns exit codes."""
+        """Stop every child, bounded; returns exit codes.
+
+        A plant still running (Ctrl-C, an error) is asked to end first: it finishes its
+        record and publishes its end, on which the agents exit; whatever is left after
+        AGENT_END_GRACE is asked (SIGTERM), then told (SIGKILL). If the stop itself is cut
+        short (a second Ctrl-C), the run's whole process group is killed on the way out, so
+        the plant is never left running alone.
+        """
+        try:
+            self._stop_children()
+        except BaseException:
+            self._kill_group()
+            raise
+        finally:
+            for f in self._logs:
+                f.close()
+            self._logs.clear()
+        codes = {name: p.returncode for name, p in self.agents.items()}
+        if self.plant is not None:
+            codes["plant"] = self.plant.returncode
+        return codes
+
+    def _kill_group(self) -> None:
+        if self.plant is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.plant.pid, signal.SIGKILL)
+        for proc in self.children():
+            with contextlib.suppress(OSError):
+                proc.kill()
+
+    def _stop_children(self) -> None:
+        if self.plant is not None and self.plant.poll() is None:
+            self.plant.terminate()  # ends the run: the record is finished, the agents told
         if self.monitor is not None:
             self.monitor.close()
             self.monitor = None
-        # Agents usually exit on the plant's end event; give them a moment, then insist.
-        deadline = time.monotonic() + STOP_GRACE
+        # Agents exit on the plant's end event; give them a moment, then insist.
+        deadline = time.monotonic() + AGENT_END_GRACE
         for proc in self.agent_processes():
             wait_for_exit(proc, max(0.0, deadline - time.monotonic()))
         # The agent host is stopped last: it is its agents' reaper (it also stops any it has).
@@ -531,13 +653,11 @@ class Launcher:
             # a child that survived SIGKILL's reaping: take the whole group down
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(self.plant.pid, signal.SIGKILL)
-        for f in self._logs:
-            f.close()
-        self._logs.clear()
-        codes = {name: p.returncode for name, p in self.agents.items()}
-        if self.plant is not None:
-            codes["plant"] = self.plant.returncode
-        return codes
+
+
+def _angle_deg(agent: AgentSpec) -> float:
+    """The agent's angle on the rim [deg], in [0, 360)."""
+    return math.degrees(math.atan2(agent.r_i[1], agent.r_i[0])) % 360.0
 
 
 def _log_name(agents: list[AgentSpec]) -> str:
