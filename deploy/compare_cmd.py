@@ -198,6 +198,11 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    try:
+        scenario_args.gains(args)  # a bad gain is named before any run starts
+    except ValueError as exc:
+        print(f"eciton compare: error: {exc}", file=sys.stderr)
+        return 2
     stamp = time.strftime("%Y%m%d-%H%M%S")
     rows = []
     from tqdm import tqdm
