@@ -130,8 +130,10 @@ def object_params(args: argparse.Namespace) -> ObjectParams:
 def gains(args: argparse.Namespace) -> Gains:
     """The gains of --kp / --kd; ValueError naming the gain unless both are finite and > 0."""
     for flag, name, value in (("--kp", "K_p", args.kp), ("--kd", "K_d", args.kd)):
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{flag} (the gain {name}) must be > 0, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{flag}: the gain {name} must be finite, got {value!r}")
+        if value <= 0:
+            raise ValueError(f"{flag}: the gain {name} must be > 0, got {value!r}")
     return Gains(K_p=args.kp, K_d=args.kd)
 
 

@@ -160,9 +160,9 @@ def test_sampled_verdict_says_what_the_sampled_simulation_does(capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["sim", "--kp", "-10"], "--kp (the gain K_p) must be > 0, got -10.0"),
-        (["sim", "--kd", "0"], "--kd (the gain K_d) must be > 0, got 0.0"),
-        (["compare", "--kp", "-10"], "--kp (the gain K_p) must be > 0, got -10.0"),
+        (["sim", "--kp", "-10"], "--kp: the gain K_p must be > 0, got -10.0"),
+        (["sim", "--kd", "0"], "--kd: the gain K_d must be > 0, got 0.0"),
+        (["compare", "--kp", "-10"], "--kp: the gain K_p must be > 0, got -10.0"),
     ],
 )
 def test_a_bad_gain_is_named_not_blamed_on_the_formation(capsys, argv, message):
