@@ -245,9 +245,10 @@ def test_a_secured_run_over_tls_survives_a_cut_link(star_hosts, tmp_path: Path):
             "--listen", router_eps["c"], "--connect", "tcp/127.0.0.1:7447",
             *tls, log="router",
         )  # fmt: skip
-        # Only the agents' links have the short lease (the router drops a silent agent within
-        # about a second); the router's own link to the plant keeps Zenoh's default, so a
-        # loaded machine that stalls the router for a second does not drop every agent.
+        # The agents' 1 s lease is what the router judges their silence by. The router's own
+        # link to the plant keeps Zenoh's default lease: while B is cut off, the router's
+        # forwarding to C stalls too (C's forces go stale for about a second), and with a
+        # 1 s lease on that link the plant would drop C's agents with B's.
         for h in "bc":
             for k, agent_id in enumerate(ids[h]):
                 angle = {"b": 0.0, "c": 180.0}[h] + 90.0 * k
@@ -261,7 +262,7 @@ def test_a_secured_run_over_tls_survives_a_cut_link(star_hosts, tmp_path: Path):
         assert _wait_for(lambda: record.exists() and record.stat().st_size > 4096, 30), log("plant")
         cut = _ip("-n", hosts["b"]["ns"], "link", "set", hosts["b"]["link"], "down")
         assert cut.returncode == 0, cut.stderr
-        _wait_for(lambda: False, 3.0)  # the link stays cut for 3 s
+        _wait_for(lambda: False, 5.0)  # the link stays cut for 5 s
         heal = _ip("-n", hosts["b"]["ns"], "link", "set", hosts["b"]["link"], "up")
         assert heal.returncode == 0, heal.stderr
         plant.wait(timeout=60)
@@ -278,12 +279,18 @@ def test_a_secured_run_over_tls_survives_a_cut_link(star_hosts, tmp_path: Path):
                 proc.wait(timeout=5)
     summary = json.loads(summary_file.read_text())
     events = read_record(record).events
-    leaves = {e["agent_id"]: e["t"] for e in events if e["kind"] == "leave"}
-    rejoins = [e["agent_id"] for e in events if e["kind"] == "join" and e["detail"] == "rejoined"]
+
+    def who(*kinds: str) -> set[str]:
+        return {e["agent_id"] for e in events if e["kind"] in kinds}
+
+    rejoined = {e["agent_id"] for e in events if e["kind"] == "join" and e["detail"] == "rejoined"}
     print("netns events:", [(e["kind"], e["agent_id"], round(e["t"], 2)) for e in events])
-    assert set(ids["b"]) <= set(leaves), events  # the plant dropped B's agents ...
-    assert not set(ids["c"]) & set(leaves), events  # ... and only them
-    assert set(ids["b"]) <= set(rejoins), events  # healing brought them back
+    # The plant dropped B's agents: by their lease (leave) or, where the router had not yet
+    # noticed, by the staleness of their forces; C's agents were never dropped as gone.
+    assert set(ids["b"]) <= who("leave", "stale"), events
+    assert set(ids["b"]) & who("leave"), events  # at least one by the 1 s lease
+    assert not set(ids["c"]) & who("leave"), events
+    assert set(ids["b"]) <= rejoined | who("recovered"), events  # healing brought them back
     for agent_id in ids["b"]:
         status = json.loads(log(f"agent-{agent_id}").strip().splitlines()[-1])
         assert status["failsafe_entries"] >= 1, status
