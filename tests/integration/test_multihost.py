@@ -132,15 +132,7 @@ def test_agents_on_another_host_through_a_router(two_hosts, tmp_path: Path):
         plant.wait(timeout=90)
         assert plant.returncode == 0, (tmp_path / "plant.log").read_text()
     finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+        end_all(procs)
     summary = json.loads(summary_file.read_text())
     assert sorted(summary["agents_seen"]) == ["h0", "h1"]
     assert summary["converged"], summary
@@ -187,6 +179,19 @@ def star_hosts():
     finally:
         for name in names.values():
             _ip("netns", "del", name)
+
+
+def end_all(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM every process still running, then wait for each (bounded), SIGKILL on timeout."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
 
 
 def _wait_for(pred, timeout: float) -> bool:
@@ -268,15 +273,7 @@ def test_a_secured_run_over_tls_survives_a_cut_link(star_hosts, tmp_path: Path):
         plant.wait(timeout=60)
         assert plant.returncode == 0, log("plant")
     finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+        end_all(procs)
     summary = json.loads(summary_file.read_text())
     events = read_record(record).events
 

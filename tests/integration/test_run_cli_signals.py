@@ -105,6 +105,16 @@ def wait_until_ticking(run: str, run_file: Path, t: float) -> None:
         assert reached.wait(WAIT), f"the run did not reach t = {t} s within {WAIT:g} s"
 
 
+def kill_what_is_left(cli: subprocess.Popen, seen: set[int]) -> None:
+    """On any way out of a test: SIGKILL the run's processes still alive, then the CLI."""
+    for pid in seen | descendants(cli.pid):
+        if pid_alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    if cli.poll() is None:
+        cli.kill()
+        cli.communicate(timeout=WAIT)
+
+
 @pytest.mark.parametrize(
     ("sig", "to_group", "code", "extra"),
     [
@@ -139,12 +149,7 @@ def test_eciton_run_stopped_from_outside_leaves_no_process_behind(
         record = read_record(out / run / "run.mcap")  # the plant still finished its record
         assert record.summary is not None and record.summary["end_reason"] == "SIGTERM"
     finally:
-        for pid in seen | descendants(cli.pid):
-            if pid_alive(pid):
-                os.kill(pid, signal.SIGKILL)
-        if cli.poll() is None:
-            cli.kill()
-            cli.communicate(timeout=WAIT)
+        kill_what_is_left(cli, seen)
 
 
 def test_a_killed_launcher_leaves_no_orphan_and_the_pid_map_names_every_robot(tmp_path):
@@ -170,12 +175,7 @@ def test_a_killed_launcher_leaves_no_orphan_and_the_pid_map_names_every_robot(tm
         took = gone_within(seen, STOP_BOUND)
         print(f"SIGKILL: the plant and every agent gone after {took:.2f} s")
     finally:
-        for pid in seen | descendants(cli.pid):
-            if pid_alive(pid):
-                os.kill(pid, signal.SIGKILL)
-        if cli.poll() is None:
-            cli.kill()
-            cli.communicate(timeout=WAIT)
+        kill_what_is_left(cli, seen)
 
 
 def test_a_second_ctrl_c_never_leaves_the_plant_running_alone(tmp_path):
@@ -197,9 +197,4 @@ def test_a_second_ctrl_c_never_leaves_the_plant_running_alone(tmp_path):
         print(f"Ctrl-C twice: every process gone after {took:.2f} s")
         cli.communicate(timeout=WAIT)
     finally:
-        for pid in seen | descendants(cli.pid):
-            if pid_alive(pid):
-                os.kill(pid, signal.SIGKILL)
-        if cli.poll() is None:
-            cli.kill()
-            cli.communicate(timeout=WAIT)
+        kill_what_is_left(cli, seen)
