@@ -36,6 +36,7 @@ from agent_fw.control_law import (
     measured_attachment,
     phi,
 )
+from agent_fw.faults import FaultWindow
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -70,6 +71,9 @@ class AgentConfig:
     mass: float = 1.0
     inertia: float = 1.0
     adaptive: AdaptiveParams = field(default_factory=AdaptiveParams)
+    # The faults that hit this agent where it lives (agent_fw/faults.py): its sensor's, its
+    # link's and its process's; the actuator's are the plant's.
+    faults: tuple[FaultWindow, ...] = ()
 
     def __post_init__(self) -> None:
         r = as_vector(self.r_i, 2, "r_i")
@@ -186,7 +190,8 @@ class Firmware:
             )
 
     def calibrate(self) -> np.ndarray:
-        """Boot-time calibration: measure r_hat_i (with sensor noise) and compute K_i once.
+        """Boot-time calibration: measure r_hat_i (with sensor noise, and off by the offset
+        of a calibration_bias fault) and compute K_i once.
 
         Raises DegenerateFormationError (a ValueError) if the measured point is unusable, e.g.
         at the centre of mass: the firmware refuses to start rather than command huge forces.
@@ -195,6 +200,9 @@ class Firmware:
             raise RuntimeError(f"calibrate() in phase {self.phase.value}; only at boot")
         c = self.config
         self.r_hat = measured_attachment(c.r_i, c.noise, c.seed, c.index)
+        for fault in c.faults:  # a mounting point measured off by a fixed vector
+            if fault.kind == "calibration_bias" and fault.hits(c.agent_id):
+                self.r_hat = self.r_hat + np.asarray(fault.offset, dtype=float)
         if c.controller in ("decentralized", "adaptive"):
             self.K_i = local_gain(self.r_hat)  # rows 1-2 of J_i+ (eq. 14/16), computed once
             (k0, k1) = self.K_i.tolist()

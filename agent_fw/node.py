@@ -20,13 +20,18 @@ every tick once, tagged with the tick.
 from __future__ import annotations
 
 import logging
+import os
+import signal
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from agent_fw.clock import LoopStats
+from agent_fw.faults import windows_for
 from agent_fw.firmware import AgentConfig, Command, Firmware, Inputs, Outputs, Phase, PlantSample
+from agent_fw.node_faults import NodeFaults
 from bus.keys import RunKeys
 from bus.messages import (
     AgentAttachment,
@@ -52,10 +57,31 @@ class AgentNode:
     time the executor's loop's, which every node of that loop shares.
     """
 
-    def __init__(self, config: AgentConfig, keys: RunKeys, clock: str) -> None:
+    def __init__(
+        self,
+        config: AgentConfig,
+        keys: RunKeys,
+        clock: str,
+        alone: bool = True,
+        on_leave: Callable[[str], None] | None = None,
+    ) -> None:
+        """``alone``: the node has its process to itself, so a kill fault kills the process
+        and a freeze is a SIGSTOP from outside; else it crashes, leaves or freezes alone.
+        ``on_leave``: how a leave fault stops the process of a node alone in it."""
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.config = config
+        self.alone = alone
+        self.on_leave = on_leave
+        self.faults = NodeFaults(
+            windows_for(config.faults, config.agent_id, "process", "sensing", "link"),
+            config.seed,
+            config.index,
+            own_freeze=not alone,
+        )
+        self._bus: Bus | None = None
+        self._gone = False  # crashed or left by a fault: no tick, no answer, no last force
+        self._frozen_until = 0.0  # monotonic time a node's own freeze ends
         self.keys = keys
         self.clock = clock
         self.firmware = Firmware(config)
@@ -116,6 +142,7 @@ class AgentNode:
         assert self.hardware_pub is not None, "declare() the node's ports first"
         self.hardware_pub.wait_for_subscribers(HARDWARE_WAIT)
         self.declare_hardware()
+        self._bus = bus
         bus.declare_token(self.keys.alive(self.config.agent_id))
 
     def declare_hardware(self) -> None:
@@ -133,6 +160,8 @@ class AgentNode:
         with self._lock:  # no lockstep answer in progress, none after this
             self._finished = True
             out = self.firmware.shutdown(time.monotonic())
+        if self._gone:
+            return  # a fault ended this node already
         try:
             if self.clock == "realtime":
                 self._publish(out, time.monotonic())
@@ -143,10 +172,60 @@ class AgentNode:
     # --- real time: one tick of the executor's loop -------------------------------------
     def feed_state(self, msg: PlantState, arrived: float) -> None:
         """The newest plant state, which arrived at monotonic time ``arrived``."""
+        if not self.faults.empty:
+            if self._gone or arrived < self._frozen_until:
+                return
+            msg = self.faults.link_in(msg, arrived)
+            if msg is None or self._process_fault(msg.t):
+                return
+            msg = self.faults.sense(msg)
+            if msg is None:
+                return
         self._state, self._state_arrived = msg, arrived
+
+    # --- faults that hit this node (agent_fw/node_faults.py) ----------------------------
+    def _process_fault(self, t: float) -> bool:
+        """Carry out a kill, leave or own freeze due at sim time t; True if one ended or
+        froze the node."""
+        fault = self.faults.due_process(t)
+        if fault is None:
+            return False
+        agent_id = self.config.agent_id
+        logger.warning("agent %s: fault %s at t = %.4f", agent_id, fault.kind, t)
+        if fault.kind == "kill" and self.alone:
+            os.kill(os.getpid(), signal.SIGKILL)  # the robot dies here, as a crash does
+        if fault.kind == "leave" and self.alone and self.on_leave is not None:
+            self.on_leave(f"fault: leave at t = {t:g} s")
+            return True
+        if fault.kind == "freeze":
+            self._frozen_until = time.monotonic() + float(fault.duration or 0.0)
+            self._state = None  # on waking, only a state that arrives after counts
+            return True
+        # A member of a group crashes (no last word) or leaves (a last zero force) alone.
+        if fault.kind == "leave" and self.clock == "realtime":
+            self._publish(self.firmware.shutdown(time.monotonic()), time.monotonic())
+        self._gone = True
+        if self._bus is not None:
+            self._bus.withdraw_token(self.keys.alive(agent_id))
+        return True
+
+    def _release_held(self, now: float) -> None:
+        """Messages a delaying link held that are due by monotonic time ``now``."""
+        for msg in self.faults.due_in(now):
+            if not self._process_fault(msg.t):
+                sensed = self.faults.sense(msg)
+                if sensed is not None:
+                    self._state, self._state_arrived = sensed, now
+        assert self.force_pub is not None, "declare() the node's ports first"
+        for force in self.faults.due_out(now):
+            self.force_pub.put(force)
 
     def tick(self, now: float) -> None:
         """Step the firmware at monotonic time ``now`` on the newest inputs; publish its force."""
+        if not self.faults.empty:
+            if self._gone or now < self._frozen_until:
+                return
+            self._release_held(now)
         if self._command_in is not None:
             cmd = self._command_in.take()
             if cmd is not None:
@@ -166,16 +245,17 @@ class AgentNode:
         self.last_seq = max(self.last_seq, seq)
         now = time.monotonic()
         assert self.force_pub is not None, "declare() the node's ports first"
-        self.force_pub.put(
-            AgentForce(
-                agent_id=self.config.agent_id,
-                seq=int(seq),
-                f=out.f,
-                t_agent=now,
-                dwell=max(0.0, now - arrived) if out.seq >= 0 else 0.0,
-            )
+        force = AgentForce(
+            agent_id=self.config.agent_id,
+            seq=int(seq),
+            f=out.f,
+            t_agent=now,
+            dwell=max(0.0, now - arrived) if out.seq >= 0 else 0.0,
         )
         self.published += 1
+        if not self.faults.empty and self.faults.link_out(force, now) is None:
+            return  # lost, or held by a delaying link until a later tick
+        self.force_pub.put(force)
 
     # --- lockstep: one answer per plant tick --------------------------------------------
     def answer(self, msg: PlantState) -> None:
@@ -188,6 +268,12 @@ class AgentNode:
         with self._lock:
             if self._finished or msg.seq <= self.last_seq:
                 return  # shut down, or a tick already answered
+            if not self.faults.empty:
+                if self._gone or started < self._frozen_until or self._process_fault(msg.t):
+                    return  # crashed, left or frozen: this tick goes unanswered
+                msg = self.faults.sense(msg)
+                if msg is None:
+                    return
             self._tick_state, self._tick_started = msg, started
             self._answer_pending()
 

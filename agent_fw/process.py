@@ -78,7 +78,11 @@ class AgentProcess:
         self.exit_with_parent = False
         self._parent = os.getppid()
         self._next_housekeeping = 0.0
-        self.nodes = [AgentNode(c, self.keys, clock) for c in configs]
+        alone = len(configs) == 1
+        self.nodes = [
+            AgentNode(c, self.keys, clock, alone=alone, on_leave=self.request_stop)
+            for c in configs
+        ]
         self._by_id = {node.config.agent_id: node for node in self.nodes}
         executor = RealtimeExecutor if clock == "realtime" else LockstepExecutor
         self.executor: Executor = executor(self.nodes, self.keys, self.stop)

@@ -7,6 +7,7 @@ What it prints around a run (the summary, the notes before and after) is deploy/
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -15,12 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from agent_fw.faults import KINDS as FAULT_KINDS
+from agent_fw.faults import FaultSpecError, FaultWindow
 from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
-from deploy import scenario_args
+from deploy import scenario_args, scenario_file
 from deploy.host_cpu import StealWindow
 from deploy.launcher import (
     AgentSpec,
-    Fault,
     Join,
     Launcher,
     RunSpec,
@@ -69,6 +71,21 @@ def register(sub: argparse._SubParsersAction) -> None:
             "shows each agent process as eciton-<id>."
         ),
     )
+    p.add_argument(
+        "scenario",
+        nargs="?",
+        default=None,
+        metavar="SCENARIO.toml",
+        help="a scenario file (deploy/scenarios/ has one per fault kind; deploy/scenario_file.py "
+        "describes the format); the flags below override its fields",
+    )
+    p.add_argument(
+        "--replay",
+        default=None,
+        metavar="RUN",
+        help="run again exactly what run RUN ran (a name under --out, its directory, or its "
+        "config.json), under a new name; the flags below override its fields",
+    )
     form = p.add_mutually_exclusive_group()
     form.add_argument("--agents", type=int, metavar="N", help="N agents evenly spaced on the rim")
     form.add_argument(
@@ -83,21 +100,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--rate",
         type=scenario_args.positive_float,
-        default=100.0,
+        default=None,
         metavar="HZ",
         help="control rate of every agent and tick rate of the plant, 1-1000 (100)",
     )
     p.add_argument(
         "--clock",
         choices=("realtime", "lockstep"),
-        default="realtime",
+        default=None,
         help="realtime (default): every agent on its own wall clock; lockstep: "
         "the plant waits for every agent each tick, deterministic",
     )
     p.add_argument(
         "--controller",
         choices=("decentralized", "centralized", "adaptive"),
-        default="decentralized",
+        default=None,
         help="decentralized (default): each agent's own K_i phi(e), no communication; "
         "centralized: the paper's benchmark, a coordinator process computes J+ phi(e) from every "
         "agent's reported attachment and commands each agent's force; adaptive: each agent "
@@ -107,12 +124,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--duration",
         type=scenario_args.positive_float,
-        default=30.0,
+        default=None,
         metavar="S",
         help="end after S sim seconds at the latest (30); a run also ends 1 s after it settles",
     )
     p.add_argument(
-        "--no-end-on-settle", action="store_true", help="run the whole duration even after settling"
+        "--no-end-on-settle",
+        action="store_const",
+        const=True,
+        default=None,
+        help="run the whole duration even after settling",
     )
     p.add_argument(
         "--physics-dt",
@@ -136,7 +157,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="ID@T",
         help="fault injection: SIGKILL agent ID (a0, a1, ..., j0 for the first --join) on the "
         "first tick at or past sim time T (0 <= T <= --duration); the summary lists when it "
-        "was asked, sent and noticed",
+        "was asked, applied and noticed. Short for --fault kill:ID@T",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND:IDS@T[,PARAM=V...]",
+        help="inject a fault of any kind at sim time T on agents IDS (a1 or a1+a3; none for "
+        "babbler and plant_freeze), e.g. freeze:a1@2,duration=1.5  motor_weak:a2@1,share=0.3  "
+        "link_loss:a0@1,probability=0.2,duration=3  calibration_bias:a1@0,offset=0.05/0  "
+        "plant_freeze:@2,duration=0.5. Kinds: " + ", ".join(FAULT_KINDS),
     )
     p.add_argument(
         "--join",
@@ -149,16 +180,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--agents-per-process",
         type=scenario_args.positive_int,
-        default=1,
+        default=None,
         metavar="K",
         help="run the agents K to a process, sharing its Zenoh session and clock, for swarms "
-        "too large for one process each (1: every agent its own process). --kill then stops "
-        "the agent's whole process; see agent_fw/group.py",
+        "too large for one process each (1: every agent its own process). A fault still hits "
+        "only the agent it names: its node crashes, leaves or freezes, its group-mates run "
+        "on; see agent_fw/group.py",
     )
     p.add_argument(
         "--rt-priority",
         type=int,
-        default=0,
+        default=None,
         metavar="P",
         help="run every agent process SCHED_FIFO at real-time priority P (1-98) and the plant "
         "at P+1, as firmware runs its loop: a woken agent no longer waits behind the others, "
@@ -176,7 +208,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--join-slots",
         type=int,
-        default=3,
+        default=None,
         metavar="K",
         help="spare agent credentials left in OUT/RUN/secrets for agents joined by hand (3)",
     )
@@ -192,7 +224,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tls-key", default=None, metavar="PEM", help="its private key")
     p.add_argument(
         "--insecure",
-        action="store_true",
+        action="store_const",
+        const=True,
+        default=None,
         help="no credentials and no access control, and --listen allowed off loopback without "
         "TLS: anyone who can reach the plant's port can then push the object and read the run",
     )
@@ -208,8 +242,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    scenario_args.add_object_args(p)
-    scenario_args.add_actuator_args(p)
+    scenario_args.add_object_args(p, defaults=False)
+    scenario_args.add_actuator_args(p, defaults=False)
     p.set_defaults(func=run)
 
 
@@ -238,8 +272,90 @@ def _join_angle(text: str, deg: str) -> float:
     return a
 
 
+def _fault_flag(text: str) -> FaultWindow:
+    """``--fault KIND:IDS@T[,PARAM=V...]`` (offset as DX/DY) as a FaultWindow."""
+    head, _, params = text.partition(",")
+    kind, sep, rest = head.partition(":")
+    if not sep:
+        raise ValueError(
+            f"--fault {text}: expected KIND:IDS@T[,PARAM=V...], e.g. freeze:a1@2,duration=1"
+        )
+    ids, sep, t_text = rest.partition("@")
+    if not sep:
+        raise ValueError(f"--fault {text}: expected KIND:IDS@T, the @T is missing")
+    try:
+        t = float(t_text)
+    except ValueError:
+        raise ValueError(f"--fault {text}: the time {t_text!r} is not a number") from None
+    d: dict = {"kind": kind, "t": t, "agents": [a for a in ids.split("+") if a]}
+    for item in (p for p in params.split(",") if p):
+        name, eq, value = item.partition("=")
+        if not eq:
+            raise ValueError(f"--fault {text}: expected PARAM=VALUE, got {item!r}")
+        try:
+            d[name] = [float(v) for v in value.split("/")] if name == "offset" else float(value)
+        except ValueError:
+            raise ValueError(f"--fault {text}: {name}={value!r} is not a number") from None
+    try:
+        return FaultWindow.from_dict(d)
+    except FaultSpecError as exc:
+        raise ValueError(f"--fault {text}: {exc}") from None
+
+
+def replay_fields(run: str, out: str) -> dict:
+    """The fields of the run ``run`` ran (a name under ``out``, its directory, or a
+    config.json), for ``--replay``; ValueError naming what is missing."""
+    path = Path(run)
+    candidates = [path, path / "config.json", Path(out) / run / "config.json"]
+    config = next((c for c in candidates if c.is_file()), None)
+    if config is None:
+        raise ValueError(
+            f"--replay {run}: no run config found (looked for {candidates[-1]} and "
+            f"{path / 'config.json'})"
+        )
+    spec = RunSpec.from_dict(json.loads(config.read_text())["scenario"])
+    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}
+
+
+def _flag_fields(args: argparse.Namespace) -> dict:
+    """The RunSpec fields the flags give (a flag not given overrides nothing)."""
+    given = {
+        "rate": args.rate,
+        "clock": args.clock,
+        "controller": args.controller,
+        "rate_limit": args.rate_limit,
+        "duration": args.duration,
+        "end_on_settle": None if args.no_end_on_settle is None else False,
+        "physics_dt": args.physics_dt,
+        "agents_per_process": args.agents_per_process,
+        "rt_priority": args.rt_priority,
+        "secure": None if args.insecure is None else False,
+        "join_slots": args.join_slots,
+        "tls_certificate": args.tls_cert,
+        "tls_private_key": args.tls_key,
+        **scenario_args.run_spec_fields(args),
+    }
+    out = {k: v for k, v in given.items() if v is not None}
+    if args.listen:
+        out["listen"] = tuple(args.listen)
+    return out
+
+
 def spec_from_args(args: argparse.Namespace) -> RunSpec:
-    R = args.radius
+    """The run's RunSpec: the scenario file's or the replayed run's fields, then the flags."""
+    if args.replay is not None and args.scenario is not None:
+        raise ValueError("give a scenario file or --replay RUN, not both")
+    fields: dict = {}
+    if args.replay is not None:
+        fields = replay_fields(args.replay, args.out)
+        for name in ("run", "out_dir"):
+            fields.pop(name)
+    elif args.scenario is not None:
+        fields = scenario_file.load(args.scenario)
+    fields |= _flag_fields(args)
+    R = fields.get("radius", RunSpec.__dataclass_fields__["radius"].default)
+    seed = fields.get("seed", RunSpec.__dataclass_fields__["seed"].default)
+    angles = None
     if args.agents is not None:
         if args.agents < 1:
             raise ValueError("--agents must be at least 1")
@@ -247,42 +363,41 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
     elif args.random is not None:
         if args.random < 1:
             raise ValueError("--random must be at least 1")
-        angles = list(np.random.default_rng(args.seed).uniform(0.0, 360.0, args.random))
-    else:
-        angles = list(args.angles or scenario_args.FIG3_ANGLES)
-    agents = rim_agents(angles, R)
-    faults = [Fault(t, agent_id) for agent_id, t in (_at(k, "--kill", "ID") for k in args.kill)]
-    joins = []
-    for k, text in enumerate(args.join):
+        angles = list(np.random.default_rng(seed).uniform(0.0, 360.0, args.random))
+    elif args.angles:
+        angles = list(args.angles)
+    elif "agents" not in fields:
+        angles = list(scenario_args.FIG3_ANGLES)
+    if angles is not None:
+        fields["agents"] = rim_agents(angles, R)
+    agents = fields["agents"]
+    faults = list(fields.get("faults", ()))
+    faults += [
+        FaultWindow("kill", t, (agent_id,))
+        for agent_id, t in (_at(k, "--kill", "ID") for k in args.kill)
+    ]
+    faults += [_fault_flag(text) for text in args.fault]
+    joins = list(fields.get("joins", ()))
+    for text in args.join:
         deg, t = _at(text, "--join", "DEG")
         a = np.deg2rad(_join_angle(text, deg))
+        k = len(joins)
         joins.append(
             Join(
                 t, AgentSpec(f"j{k}", (R * float(np.cos(a)), R * float(np.sin(a))), len(agents) + k)
             )
         )
-    return RunSpec(
-        run=args.run_name or time.strftime("run-%Y%m%d-%H%M%S"),
-        agents=agents,
-        out_dir=Path(args.out),
-        rate=args.rate,
-        clock=args.clock,
-        controller=args.controller,
-        rate_limit=args.rate_limit,
-        **scenario_args.run_spec_fields(args),
-        duration=args.duration,
-        end_on_settle=not args.no_end_on_settle,
-        faults=tuple(faults),
-        joins=tuple(joins),
-        physics_dt=args.physics_dt,
-        agents_per_process=args.agents_per_process,
-        rt_priority=args.rt_priority,
-        secure=not args.insecure,
-        join_slots=args.join_slots,
-        listen=tuple(args.listen),
-        tls_certificate=args.tls_cert,
-        tls_private_key=args.tls_key,
-    )
+    fields["faults"], fields["joins"] = tuple(faults), tuple(joins)
+    try:
+        return RunSpec(
+            run=args.run_name or time.strftime("run-%Y%m%d-%H%M%S"),
+            out_dir=Path(args.out),
+            **fields,
+        )
+    except ValueError as exc:
+        if args.scenario is not None:
+            raise ValueError(f"{args.scenario}: {exc}") from None
+        raise
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,20 +1,25 @@
 """The specification of one run: its agents, fault and join schedule, side processes, and
 every setting the plant and agent processes are started with (``RunSpec``).
 
-Plain frozen dataclasses; ``RunSpec.scenario()`` is the JSON the plant writes into its record.
-The launcher (deploy/launcher.py) turns a RunSpec into processes.
+Plain frozen dataclasses. A RunSpec is the run's one configuration: ``to_dict()`` is written to
+the run directory (config.json), read whole by the plant and every agent process, recorded in
+the MCAP file, and read back by ``RunSpec.from_dict`` for ``eciton run --replay``. Every field's
+default is defined here once; `eciton run`'s flags and scenario files (deploy/scenario_file.py)
+only override fields. The launcher (deploy/launcher.py) turns a RunSpec into processes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import signal
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agent_fw.faults import FaultSpecError, FaultWindow
 from bus.scheduling import check_priority
 from bus.security import check_exposure
 
@@ -48,13 +53,9 @@ class AgentSpec:
         object.__setattr__(self, "r_i", (float(self.r_i[0]), float(self.r_i[1])))
 
 
-@dataclass(frozen=True)
-class Fault:
-    """Fault schedule entry: SIGKILL (or SIGSTOP) an agent when the plant's sim time passes t."""
-
-    t: float
-    agent_id: str
-    signal: int = signal.SIGKILL
+# Kinds a lockstep run cannot hold: the barrier would wait its timeout for every lost message,
+# and a frozen plant is no different from a slow one when every agent waits for it.
+REALTIME_ONLY = ("link_loss", "link_delay", "link_cut", "plant_freeze")
 
 
 @dataclass(frozen=True)
@@ -94,13 +95,13 @@ class RunSpec:
     mass: float = 1.0
     inertia: float = 1.0
     radius: float = 0.2
-    duration: float = 60.0
+    duration: float = 30.0
     settle_hold: float = 1.0
     end_on_settle: bool = True
     stale_timeout: float | None = None
     barrier_timeout: float = 1.0
     watchdog: float | None = None
-    faults: tuple[Fault, ...] = ()
+    faults: tuple[FaultWindow, ...] = ()
     joins: tuple[Join, ...] = ()
     physics_dt: float | None = None  # [s] the plant's step (None: the plant's default)
     extra_plant_args: tuple[str, ...] = field(default=())
@@ -182,31 +183,55 @@ class RunSpec:
             _finite("--target", v)
 
     def _check_schedule(self) -> None:
-        """Faults and joins inside [0, duration], faults on agents the run has."""
+        """Faults and joins inside [0, duration], on agents the run has, that its clock and
+        its actuators can hold."""
         ids = [a.agent_id for a in self.agents] + [j.agent.agent_id for j in self.joins]
         if len(set(ids)) != len(ids):
             raise RunSpecError(f"agent ids must differ, got {ids}")
-        for what, t, who in [("--kill", f.t, f.agent_id) for f in self.faults] + [
-            ("--join", j.t, j.agent.agent_id) for j in self.joins
-        ]:
-            t = _finite(f"{what} {who}: its time", t)
-            if not 0.0 <= t <= self.duration:
-                raise RunSpecError(
-                    f"{what} {who}@{t:g}: the time must be within 0-{self.duration:g} s "
-                    f"(--duration {self.duration:g}), or it never fires"
-                )
         joins_at = {j.agent.agent_id: j.t for j in self.joins}
+        for j in self.joins:
+            self._check_time("--join", j.agent.agent_id, j.t)
         for f in self.faults:
-            if f.agent_id not in ids:
+            if not isinstance(f, FaultWindow):
+                raise RunSpecError(f"faults hold FaultWindows, got {f!r}")
+            who = "+".join(f.agents) or "-"
+            self._check_time(f"fault {f.kind}", who, f.t)
+            for agent_id in f.agents:
+                if agent_id not in ids:
+                    raise RunSpecError(
+                        f"fault {f.kind} {agent_id}@{f.t:g}: the run has no agent {agent_id!r} "
+                        f"(its agents: {', '.join(ids)})"
+                    )
+                starts = joins_at.get(agent_id, 0.0)
+                if f.kind == "calibration_bias" and f.t != starts:
+                    raise RunSpecError(
+                        f"fault calibration_bias {agent_id}@{f.t:g}: a calibration happens at "
+                        f"boot; give t = {starts:g} s, when {agent_id} starts"
+                    )
+                if f.t < starts:
+                    raise RunSpecError(
+                        f"fault {f.kind} {agent_id}@{f.t:g}: {agent_id} joins only at "
+                        f"t = {starts:g} s"
+                    )
+            if f.kind in REALTIME_ONLY and self.clock == "lockstep":
                 raise RunSpecError(
-                    f"--kill {f.agent_id}@{f.t:g}: the run has no agent {f.agent_id!r} "
-                    f"(its agents: {', '.join(ids)})"
+                    f"fault {f.kind}: needs --clock realtime (in lockstep every agent waits for "
+                    "every message, so a lost or late one only holds the barrier for its "
+                    "timeout)"
                 )
-            if f.t < joins_at.get(f.agent_id, 0.0):
+            if f.kind == "motor_weak" and self.f_max is None:
                 raise RunSpecError(
-                    f"--kill {f.agent_id}@{f.t:g}: {f.agent_id} joins only at "
-                    f"t = {joins_at[f.agent_id]:g} s"
+                    "fault motor_weak: the rating falls to a share of f_max, and this run has "
+                    "none; give --fmax"
                 )
+
+    def _check_time(self, what: str, who: str, t: float) -> None:
+        t = _finite(f"{what} {who}: its time", t)
+        if not 0.0 <= t <= self.duration:
+            raise RunSpecError(
+                f"{what} {who}@{t:g}: the time must be within 0-{self.duration:g} s "
+                f"(--duration {self.duration:g}), or it never fires"
+            )
 
     @property
     def run_dir(self) -> Path:
@@ -226,27 +251,78 @@ class RunSpec:
         return self.run_dir / "run.mcap"
 
     def scenario(self) -> dict[str, Any]:
-        return {
-            "run": self.run,
-            "agents": [
-                {"agent_id": a.agent_id, "r": list(a.r_i), "index": a.index} for a in self.agents
-            ],
-            "rate": self.rate,
-            "clock": self.clock,
-            "controller": self.controller,
-            "f_max": self.f_max,
-            "noise": self.noise,
-            "seed": self.seed,
-            "gains": {"K_p": self.kp, "K_d": self.kd},
-            "target": list(self.target),
-            "object": {"m": self.mass, "I": self.inertia, "R": self.radius},
-            "duration": self.duration,
-            "agents_per_process": self.agents_per_process,
-            "faults": [{"t": f.t, "agent_id": f.agent_id, "signal": f.signal} for f in self.faults],
-            "joins": [
-                {"t": j.t, "agent_id": j.agent.agent_id, "r": list(j.agent.r_i)} for j in self.joins
-            ],
-        }
+        """What the plant records of this run: ``to_dict()``."""
+        return self.to_dict()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every field as plain JSON values; ``from_dict`` reads it back to an equal RunSpec."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "agents":
+                value = [_agent_dict(a) for a in value]
+            elif f.name == "faults":
+                value = [w.to_dict() for w in value]
+            elif f.name == "joins":
+                value = [{"t": j.t, **_agent_dict(j.agent)} for j in value]
+            elif isinstance(value, Path):
+                value = str(value)
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        out["gains"] = {"K_p": self.kp, "K_d": self.kd}  # the paper's names, for readers
+        out["object"] = {"m": self.mass, "I": self.inertia, "R": self.radius}
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], **overrides: Any) -> RunSpec:
+        """The RunSpec of ``to_dict()`` output (``overrides`` replace fields); RunSpecError
+        naming the field for anything else."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k not in ("gains", "object")} | overrides
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise RunSpecError(
+                f"{unknown[0]}: not a field of a run; valid fields: {', '.join(sorted(names))}"
+            )
+        kw = dict(d)
+        try:
+            kw["agents"] = tuple(_agent_from(a, f"agents[{i}]") for i, a in enumerate(d["agents"]))
+            kw["faults"] = tuple(
+                _fault_from(w, f"faults[{i}]") for i, w in enumerate(d.get("faults", ()))
+            )
+            kw["joins"] = tuple(
+                Join(float(j["t"]), _agent_from(j, f"joins[{i}]"))
+                for i, j in enumerate(d.get("joins", ()))
+            )
+        except (KeyError, TypeError) as exc:
+            raise RunSpecError(f"agents, faults or joins malformed: {exc!r}") from None
+        kw["out_dir"] = Path(d["out_dir"])
+        for name in ("target", "listen", "extra_plant_args"):
+            if name in kw:
+                kw[name] = tuple(kw[name])
+        return cls(**kw)
+
+
+def _agent_dict(a: AgentSpec) -> dict[str, Any]:
+    return {"agent_id": a.agent_id, "r": list(a.r_i), "index": a.index}
+
+
+def _agent_from(d: Mapping[str, Any], where: str) -> AgentSpec:
+    if not isinstance(d, Mapping) or "agent_id" not in d or "r" not in d:
+        raise RunSpecError(f"{where}: expected {{agent_id, r, index}}, got {d!r}")
+    return AgentSpec(str(d["agent_id"]), tuple(d["r"]), int(d.get("index", 0)))
+
+
+def _fault_from(d: Any, where: str) -> FaultWindow:
+    if isinstance(d, FaultWindow):
+        return d
+    if not isinstance(d, Mapping):
+        raise RunSpecError(f"{where}: expected a table of fault fields, got {d!r}")
+    try:
+        return FaultWindow.from_dict(d)
+    except FaultSpecError as exc:
+        raise RunSpecError(f"{where}.{exc}") from None
 
 
 def rim_agents(angles_deg: list[float], radius: float) -> tuple[AgentSpec, ...]:

@@ -79,33 +79,46 @@ def nonneg_float(text: str) -> float:
     return v
 
 
-def add_object_args(p: argparse.ArgumentParser) -> None:
+def add_object_args(p: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """The object's and the gains' options; ``defaults=False`` leaves each None unless given
+    (`eciton run`, where a scenario file or RunSpec's own default fills it)."""
     d = ObjectParams()
     g = Gains()
+
+    def default(v):
+        return v if defaults else None
+
     p.add_argument(
         "--target",
         type=target3,
-        default=d.target,
+        default=default(d.target),
         metavar="X,Y,THETA",
         help="target pose in the world frame [m, m, rad] (default: 1,1,1 as in Fig. 3)",
     )
-    p.add_argument("--mass", type=positive_float, default=d.m, help="object mass m [kg] (1)")
     p.add_argument(
-        "--inertia", type=positive_float, default=d.I, help="moment of inertia I [kg m^2] (1)"
+        "--mass", type=positive_float, default=default(d.m), help="object mass m [kg] (1)"
+    )
+    p.add_argument(
+        "--inertia",
+        type=positive_float,
+        default=default(d.I),
+        help="moment of inertia I [kg m^2] (1)",
     )
     p.add_argument(
         "--radius",
         type=positive_float,
-        default=d.R,
+        default=default(d.R),
         help="object radius R: agents sit on its rim [m] (0.2)",
     )
     # Checked where they are used (RunSpec, `eciton sim`'s verdict), so that `eciton sim --json`
     # can answer a bad gain with a JSON error.
-    p.add_argument("--kp", type=float, default=g.K_p, help="proportional gain K_p > 0 (10)")
-    p.add_argument("--kd", type=float, default=g.K_d, help="derivative gain K_d > 0 (5)")
+    p.add_argument(
+        "--kp", type=float, default=default(g.K_p), help="proportional gain K_p > 0 (10)"
+    )
+    p.add_argument("--kd", type=float, default=default(g.K_d), help="derivative gain K_d > 0 (5)")
 
 
-def add_actuator_args(p: argparse.ArgumentParser) -> None:
+def add_actuator_args(p: argparse.ArgumentParser, defaults: bool = True) -> None:
     p.add_argument(
         "--fmax",
         type=positive_float,
@@ -116,11 +129,17 @@ def add_actuator_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--noise",
         type=nonneg_float,
-        default=0.0,
+        default=0.0 if defaults else None,
         metavar="SIGMA",
         help="attachment-point measurement noise, std dev per axis [m] (default 0)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the measurement noise (0)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0 if defaults else None,
+        help="seed of the measurement noise, of a random formation and of the random parts "
+        "of faults (0)",
+    )
 
 
 def object_params(args: argparse.Namespace) -> ObjectParams:
@@ -142,8 +161,9 @@ def points_from_angles(angles: list[float], R: float) -> np.ndarray:
 
 
 def run_spec_fields(args: argparse.Namespace) -> dict:
-    """The RunSpec fields that the object and actuator options set (see add_*_args)."""
-    return {
+    """The RunSpec fields that the object and actuator options set (see add_*_args); with
+    ``defaults=False`` only those given."""
+    fields = {
         "f_max": args.fmax,
         "noise": args.noise,
         "seed": args.seed,
@@ -154,3 +174,4 @@ def run_spec_fields(args: argparse.Namespace) -> dict:
         "inertia": args.inertia,
         "radius": args.radius,
     }
+    return {k: v for k, v in fields.items() if v is not None}

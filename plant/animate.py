@@ -129,7 +129,8 @@ def _event_list(record: RunRecord) -> list[tuple[float, str, str]]:
     for fault in record.scenario.get("faults") or []:
         if isinstance(fault, dict) and "t" in fault:
             t = float(fault["t"])
-            out.append((t, "fault", f"{t:6.2f} s  fault {fault.get('agent_id', '')}"))
+            who = "+".join(fault.get("agents") or [])
+            out.append((t, "fault", f"{t:6.2f} s  {fault.get('kind', 'fault')} {who}"))
     return sorted(out)
 
 

@@ -185,8 +185,9 @@ class SceneBuilder:
         faults = scenario.get("faults")
         for fault in faults if isinstance(faults, list) else []:
             if isinstance(fault, dict) and "t" in fault:
-                what = f"fault: signal {fault.get('signal', '?')} to {fault.get('agent_id', '?')}"
-                self.faults.append((float(fault["t"]), str(fault.get("agent_id", "")), what))
+                who = "+".join(fault.get("agents") or [])
+                what = f"fault: {fault.get('kind', '?')} {who}".rstrip()
+                self.faults.append((float(fault["t"]), who, what))
         self.faults.sort()
 
     def _event(self, log_ns: int, ev: dict) -> Iterator[tuple[str, int, bytes]]:
