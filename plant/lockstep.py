@@ -22,15 +22,19 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
 
+from agent_fw.faults import FaultWindow
 from bus.messages import AgentForce
-from plant.core import ForceSlot, PlantCore, clamp_to_rating
+from plant.actuators import ActuatorModel, FaultTimeline, emit_due
+from plant.core import ForceSlot, PlantCore
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
 from plant.tick_record import TickRecorder, snapshot
 
 BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a barrier waiting longer flushes the record
+JOIN_WAIT = 30.0  # [s] wall: how long a tick waits for an agent due to join at it
 
 
 class LockstepBarrier:
@@ -47,6 +51,9 @@ class LockstepBarrier:
         events: EventLog,
         state: StatePublisher,
         timeout: float,
+        faults: Sequence[FaultWindow] = (),
+        joins: Sequence[tuple[float, str]] = (),
+        join_wait: float = JOIN_WAIT,
     ) -> None:
         self.core = core
         self.cond = cond
@@ -57,6 +64,11 @@ class LockstepBarrier:
         self.events = events
         self.state = state
         self.timeout = timeout  # [s] wall per tick
+        self.actuators = ActuatorModel(faults)  # each answer acts through its agent's motor
+        self.faults = FaultTimeline(faults)  # fault / fault_end events as their ticks open
+        self.joins = sorted((float(t), a) for t, a in joins)  # (sim time, agent) not yet due
+        self.join_wait = join_wait  # [s] wall
+        self.holding_until: float | None = None  # a tick held for its joiners, until then
         # Guarded by cond:
         self.open_tick = -1  # the tick whose answers count, -1 while none is open
         self.answers: dict[str, tuple[AgentForce, float]] = {}  # answers tagged open_tick
@@ -121,6 +133,13 @@ class LockstepBarrier:
             self.run_free()
             flushed_tick = -1
             while self.result is None and not self.stop.is_set():
+                if self.holding_until is not None:  # a joiner is due: wait for it, or give up
+                    wait = self.holding_until - time.monotonic()
+                    if wait > 0 and not self.cond.wait(min(wait, BARRIER_FLUSH_AFTER)):
+                        self.record.flush()
+                    self.open()
+                    self.run_free()
+                    continue
                 tick, remaining = self.open_tick, self.tick_deadline - time.monotonic()
                 if remaining <= 0:
                     self.close_tick()  # the deadline passed: close the tick as it is
@@ -136,9 +155,17 @@ class LockstepBarrier:
         return self.result
 
     def open(self) -> None:
-        """Open the current tick: whom to wait for, its deadline; publish its state."""
+        """Open the current tick: whom to wait for, its deadline; publish its state.
+
+        A tick at which an agent is due to join (``joins``) is held, nothing published, until
+        that agent is a member or ``join_wait`` has passed (then a `join_missed` event): the
+        loop in run() opens it.
+        """
         if self.presence.pending:
             self._apply_presence()
+        if self.joins and self._hold_for_joiners():
+            return
+        emit_due(self.events, self.faults, self.core.t)
         self.open_tick = self.core.seq
         self.answers = {}
         self.waiting = self.presence.live - self.released
@@ -147,7 +174,12 @@ class LockstepBarrier:
 
     def run_free(self) -> None:
         """With nobody to wait for, the ticks follow one another at once."""
-        while not self.waiting and self.result is None and not self.stop.is_set():
+        while (
+            not self.waiting
+            and self.holding_until is None
+            and self.result is None
+            and not self.stop.is_set()
+        ):
             self.close_tick()
 
     def advance(self) -> None:
@@ -175,10 +207,10 @@ class LockstepBarrier:
         self._release(k, missing)
         self._report_late(late)
         # Only answers tagged k act on tick k (answers holds nothing else), in agent-id order.
-        hardware, slots = self.presence.hardware, {}
+        hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
         for agent_id, (msg, received) in sorted(answers.items()):
             hw = hardware[agent_id]  # answers come from members only: declared
-            f, clamped = clamp_to_rating(msg.f, hw.f_max)
+            f, clamped = apply(agent_id, msg.f, hw.f_max, t)  # at tick k's sim time
             self.metrics.forces_clamped += clamped
             slots[agent_id] = ForceSlot(f, hw.r, k, received)
         core.set_forces(slots)
@@ -198,6 +230,32 @@ class LockstepBarrier:
         self.open()
         # The record of the ticks so far is written while the agents compute k+1.
         self.record.write_due()
+
+    def _hold_for_joiners(self) -> bool:
+        """Whether the current tick must wait for an agent due to join by its sim time."""
+        t, live = self.core.t, self.presence.live
+        due = [a for t_join, a in self.joins if t_join <= t]
+        if not due:
+            return False
+        missing = [a for a in due if a not in live]
+        now = time.monotonic()
+        if missing:
+            if self.holding_until is None:
+                self.holding_until = now + self.join_wait
+                self.cond.notify_all()  # the loop in run() keeps the time of the hold
+            if now < self.holding_until:
+                return True
+            for agent_id in missing:
+                self.events.emit(
+                    "join_missed",
+                    agent_id,
+                    f"due to join at tick {self.core.seq}; not a member after "
+                    f"{self.join_wait:g} s, the run goes on without it",
+                    tick=self.core.seq,
+                )
+        self.joins = [(t_join, a) for t_join, a in self.joins if t_join > t]
+        self.holding_until = None
+        return False
 
     def _apply_presence(self) -> None:
         for agent_id in self.presence.apply():

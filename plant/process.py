@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from agent_fw.faults import FaultWindow
 from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, AgentTelemetry
@@ -77,10 +78,14 @@ class PlantRunConfig:
     declare_timeout: float = 1.0
     scenario: dict = field(default_factory=dict)
     record_writer: str = "process"  # MCAP writing in a writer process, or inline in this one
+    # The run's fault timeline (agent_fw.faults): the actuator kinds act in the plant's motor
+    # model (plant.actuators); every window gets its `fault` / `fault_end` events.
+    faults: tuple[FaultWindow, ...] = ()
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        object.__setattr__(self, "faults", tuple(self.faults))
         if self.record_writer not in RECORD_WRITERS:
             raise ValueError(
                 f"record_writer must be one of {RECORD_WRITERS}, got {self.record_writer!r}"
@@ -128,7 +133,7 @@ class PlantProcess:
             self.record = TickRecorder(recorder, period, RECORD_BATCH)
             self.barrier = LockstepBarrier(
                 core, self.cond, self.stop, self.presence, self.metrics, self.record,
-                self.events, publisher, cfg.barrier_timeout,
+                self.events, publisher, cfg.barrier_timeout, faults=cfg.faults,
             )  # fmt: skip
             self.driver = self.barrier
         else:
@@ -137,7 +142,7 @@ class PlantProcess:
             self.record = TickRecorder(recorder, period, 1)
             self.driver = RealtimeStepper(
                 core, self.stop, self.presence, inbox, self.metrics, self.record, self.events,
-                publisher,
+                publisher, faults=cfg.faults,
             )  # fmt: skip
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------

@@ -31,13 +31,15 @@ import bisect
 import logging
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Protocol
 
 import numpy as np
 
+from agent_fw.faults import FaultWindow
 from bus.messages import AgentForce
-from plant.core import PlantCore, clamp_to_rating
+from plant.actuators import ActuatorModel, FaultTimeline, emit_due
+from plant.core import PlantCore
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
@@ -123,9 +125,12 @@ class RealtimeStepper:
         record: TickRecorder,
         events: EventLog,
         state: StatePublisher,
+        faults: Sequence[FaultWindow] = (),
     ) -> None:
         self.core = core
         self.stop = stop
+        self.actuators = ActuatorModel(faults)  # each force acts through its agent's motor
+        self.faults = FaultTimeline(faults)  # fault / fault_end events at each tick
         self.presence = presence
         self.inbox = inbox
         self.metrics = metrics
@@ -157,6 +162,7 @@ class RealtimeStepper:
                 t0 = time.monotonic() - (core.seq + 1) * period
                 tick_start = t0 + core.seq * period
             self.presence.apply()
+            emit_due(self.events, self.faults, core.t)
             arrivals = self.take_arrivals()
             was_live, live = live, self.presence.live_now()
             pending.add(a for a in arrivals if a[1].agent_id in live)
@@ -234,7 +240,10 @@ class RealtimeStepper:
 
     def _apply(self, received: float, msg: AgentForce) -> None:
         hw = self.presence.hardware[msg.agent_id]  # admitted: declared (never removed)
-        f, clamped = clamp_to_rating(msg.f, hw.f_max)
+        core = self.core  # the motor acts at the sim time of the tick the force arrived in
+        f, clamped = self.actuators.apply(
+            msg.agent_id, msg.f, hw.f_max, core.seq * core.config.tick_period
+        )
         self.metrics.forces_clamped += clamped
         if self.core.receive_force(msg.agent_id, f, hw.r, msg.seq, received):
             self.presence.force_arrived(msg.agent_id)
