@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from bus.messages import Message, PlantEvent, PlantState
@@ -30,23 +31,30 @@ class EventSink(Protocol):
 class EventLog:
     """The plant's events (join, leave, stale, barrier_timeout, ...): recorded, then published.
 
-    A publication that fails is logged and dropped: the record is the authority.
+    A publication that fails is logged and dropped: the record is the authority. Each of
+    ``listeners`` (e.g. plant.verdict.VerdictObserver.on_event) is then shown the event, on the
+    emitting thread; it must return at once, and one that fails is logged, never raised.
     """
 
     def __init__(self, core: PlantCore, sink: EventSink, outlet: Outlet) -> None:
         self.core = core
         self.sink = sink
         self.outlet = outlet
+        self.listeners: list[Callable[[dict], None]] = []
 
     def emit(self, kind: str, agent_id: str = "", detail: str = "", **data: Any) -> None:
         t = self.core.t
-        self.sink.event(
-            {"t": t, "kind": kind, "agent_id": agent_id, "detail": detail, "data": data}
-        )
+        ev = {"t": t, "kind": kind, "agent_id": agent_id, "detail": detail, "data": data}
+        self.sink.event(ev)
         try:
             self.outlet.put(PlantEvent(kind, t, agent_id, detail, data))
         except Exception:
             logger.warning("could not publish %s event", kind, exc_info=True)
+        for listener in self.listeners:
+            try:
+                listener(ev)
+            except Exception:
+                logger.warning("an event listener failed on %s", kind, exc_info=True)
 
 
 class StatePublisher:

@@ -32,9 +32,10 @@ from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, AgentTelemetry
 from bus.scheduling import set_realtime_priority
 from bus.session import Bus, BusConfig
+from agent_fw.control_law import Gains
 from bus.signals import StopSignals
 from plant.core import PlantConfig, PlantCore
-from plant.lockstep import LockstepBarrier
+from plant.lockstep import JOIN_WAIT, LockstepBarrier
 from plant.metrics import RunMetrics
 from plant.model import ObjectParams
 from plant.outlets import EventLog, Outlet, StatePublisher
@@ -43,6 +44,7 @@ from plant.realtime import ForceInbox, RealtimeStepper
 from plant.record import RunRecorder
 from plant.record_writer import RecordWriterError, WriterProcess
 from plant.tick_record import TickRecorder
+from plant.verdict import VerdictObserver, VerdictSettings
 
 logger = logging.getLogger(__name__)
 
@@ -81,11 +83,22 @@ class PlantRunConfig:
     # The run's fault timeline (agent_fw.faults): the actuator kinds act in the plant's motor
     # model (plant.actuators); every window gets its `fault` / `fault_end` events.
     faults: tuple[FaultWindow, ...] = ()
+    # Lockstep: (sim time, agent id) of each scheduled join; the first tick at or after that
+    # time waits (join_wait s of wall time at most) until the agent is a member.
+    joins: tuple[tuple[float, str], ...] = ()
+    join_wait: float = JOIN_WAIT
+    # The agents' gains and law, for the stability verdict as agents come and go (plant.verdict;
+    # None: no verdict).
+    gains: Gains | None = None
+    controller: str = "decentralized"
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
         object.__setattr__(self, "faults", tuple(self.faults))
+        object.__setattr__(self, "joins", tuple((float(t), str(a)) for t, a in self.joins))
+        if not self.join_wait > 0:
+            raise ValueError(f"join_wait must be > 0 s, got {self.join_wait!r}")
         if self.record_writer not in RECORD_WRITERS:
             raise ValueError(
                 f"record_writer must be one of {RECORD_WRITERS}, got {self.record_writer!r}"
@@ -126,6 +139,13 @@ class PlantProcess:
         cfg, core = self.config, self.core
         self.events = EventLog(core, recorder, events)
         self.presence = Presence(self.cond, core, self.events, cfg.declare_timeout)
+        self.verdict: VerdictObserver | None = None
+        if cfg.gains is not None:
+            settings = VerdictSettings.for_run(
+                cfg.gains, cfg.plant.params, cfg.plant.tick_rate, cfg.lockstep, cfg.controller
+            )
+            self.verdict = VerdictObserver(settings, self.events.emit, lambda: core.y.copy())
+            self.events.listeners.append(self.verdict.on_event)
         publisher = StatePublisher(core, self.metrics, state, progress, cfg.lockstep)
         period = cfg.plant.tick_period
         self.driver: LockstepBarrier | RealtimeStepper
@@ -133,7 +153,8 @@ class PlantProcess:
             self.record = TickRecorder(recorder, period, RECORD_BATCH)
             self.barrier = LockstepBarrier(
                 core, self.cond, self.stop, self.presence, self.metrics, self.record,
-                self.events, publisher, cfg.barrier_timeout, faults=cfg.faults,
+                self.events, publisher, cfg.barrier_timeout, faults=cfg.faults, joins=cfg.joins,
+                join_wait=cfg.join_wait,
             )  # fmt: skip
             self.driver = self.barrier
         else:
@@ -236,6 +257,9 @@ class PlantProcess:
             sim_wall = time.monotonic() - sim_wall_start
             self.presence.apply(final=True)
             summary = self.summary(reason, sim_wall, wall_start, bus.rejections.snapshot())
+            if self.verdict is not None:  # the margins and predictions: after the run
+                summary["verdicts"] = self.verdict.finish(0.5 if self.stop_reason else 3.0)
+                summary["membership_events"] = list(self.verdict.history)
             self.events.emit("end", detail=reason)
             with self.cond:
                 telemetry = list(self.metrics.telemetry.values())
@@ -430,7 +454,17 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
         declare_timeout=args.declare_timeout,
         scenario=scenario,
         record_writer=args.record_writer,
+        **verdict_fields(scenario),
     )
+
+
+def verdict_fields(scenario: dict) -> dict[str, Any]:
+    """The gains and law the launcher's scenario names, for the stability verdict."""
+    gains = scenario.get("gains")
+    if not isinstance(gains, dict) or "K_p" not in gains or "K_d" not in gains:
+        return {}
+    controller = scenario.get("controller", "decentralized")
+    return {"gains": Gains(float(gains["K_p"]), float(gains["K_d"])), "controller": controller}
 
 
 def main(argv: list[str] | None = None) -> int:
