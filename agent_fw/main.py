@@ -17,10 +17,12 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from agent_fw.control_law import Gains
+from agent_fw.faults import FaultWindow, windows_for
 from agent_fw.firmware import CONTROLLERS, AgentConfig
 from agent_fw.node import CLOCKS
 from agent_fw.process import AgentProcess, set_process_title
@@ -36,6 +38,7 @@ EXIT_NO_BUS = 4  # the session could not open: the run is unreachable or refused
 __all__ = [
     "AgentProcess",
     "add_arguments",
+    "apply_config",
     "bus_config_from_args",
     "config_from_args",
     "connect_endpoints",
@@ -82,7 +85,17 @@ def _members(text: str) -> list[tuple[str, tuple[float, float], int]]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The agent's options (shared by `eciton agent` and `python -m agent_fw`)."""
-    where = p.add_mutually_exclusive_group(required=True)
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the run's configuration (RUN/config.json, written by `eciton run`): the run, the "
+        "endpoints and every setting below from it, and each agent of --id (comma-separated: "
+        "several in this process) at its place in the formation, with its faults; options "
+        "given as well override it",
+    )
+    where = p.add_mutually_exclusive_group()
     where.add_argument(
         "--angle",
         type=float,
@@ -100,7 +113,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         'of {"id": ID, "r": [X, Y], "index": I} (index: noise stream, default its position); '
         "--id and --index are then ignored. See agent_fw/group.py for what they share",
     )
-    p.add_argument("--run", required=True, help="name of the run to join")
+    p.add_argument("--run", help="name of the run to join (required)")
     p.add_argument(
         "--id", dest="agent_id", default=None, help="agent id, [A-Za-z0-9_-] (default: agent-<pid>)"
     )
@@ -179,6 +192,68 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="shut down if the launching process dies (used by `eciton run`)",
     )
+
+
+def options_from_config(path: Path, ids: list[str]) -> dict[str, Any]:
+    """The options of agents ``ids`` from a run's configuration file (deploy.launcher writes
+    it: the RunSpec as ``scenario``, how the run was launched as ``launch``). ValueError naming
+    the file or the id for anything it cannot give."""
+    try:
+        config = json.loads(path.read_text())
+        s, launch = config["scenario"], config["launch"]
+        places = {a["agent_id"]: a for a in [*s["agents"], *s.get("joins", ())]}
+        options: dict[str, Any] = {
+            "run": s["run"],
+            "connect": [launch["connect"]],
+            "rate": s["rate"],
+            "noise": s["noise"],
+            "seed": s["seed"],
+            "kp": s["kp"],
+            "kd": s["kd"],
+            "controller": s["controller"],
+            "clock": s["clock"],
+            "fmax": s["f_max"],
+            "rate_limit": s["rate_limit"],
+            "watchdog": s["watchdog"],
+            "rt_priority": s["rt_priority"],
+            "mass": s["mass"],
+            "inertia": s["inertia"],
+            "exit_with_parent": True,
+        }
+        faults = tuple(FaultWindow.from_dict(f) for f in s.get("faults", ()))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"--config {path}: not a run configuration: {exc!r}") from None
+    unknown = [i for i in ids if i not in places]
+    if not ids or unknown:
+        raise ValueError(
+            f"--config {path}: give --id with agents of the run ({', '.join(places)}), "
+            f"got {','.join(ids) or 'none'}"
+        )
+    if len(ids) == 1:
+        place = places[ids[0]]
+        options |= {"agent_id": ids[0], "r": tuple(place["r"]), "index": place["index"]}
+    else:
+        options["members"] = [(i, tuple(places[i]["r"]), places[i]["index"]) for i in ids]
+    options["faults"] = faults
+    return options
+
+
+def apply_config(args: argparse.Namespace) -> None:
+    """With --config, each option left at its default takes the file's value (one given on
+    the command line with another value overrides it); then --run and a place are required."""
+    if args.config is not None:
+        defaults = argparse.ArgumentParser()
+        add_arguments(defaults)
+        default = vars(defaults.parse_args([])) | {"faults": ()}
+        ids = (args.agent_id or "").split(",") if args.agent_id else []
+        args.agent_id = None
+        for name, value in options_from_config(args.config, ids).items():
+            if getattr(args, name, ()) == default[name]:
+                setattr(args, name, value)
+    if args.run is None:
+        raise ValueError("--run RUN is required (or --config FILE)")
+    if args.angle is None and args.r is None and args.members is None:
+        raise ValueError("one of --angle, --r or --members is required (or --config FILE)")
 
 
 def connect_endpoints(args: argparse.Namespace) -> tuple[str, ...]:
@@ -263,6 +338,7 @@ def config_from_args(
         controller=args.controller,
         mass=args.mass,
         inertia=args.inertia,
+        faults=windows_for(getattr(args, "faults", ()), agent_id),
     )
 
 
@@ -287,6 +363,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
 
 def run_from_args(args: argparse.Namespace) -> int:
     try:
+        apply_config(args)
         bus_config = bus_config_from_args(args)
         configs = configs_from_args(args)
         set_realtime_priority(check_priority(args.rt_priority))  # before any thread starts

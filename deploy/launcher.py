@@ -48,6 +48,7 @@ import json
 import logging
 import math
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -57,6 +58,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from agent_fw.faults import FaultWindow
 from bus.keys import RunKeys
 from bus.scheduling import (
     SchedulingError,
@@ -74,7 +76,7 @@ from deploy.agent_host_client import (
     wait_for_exit,
 )
 from deploy.monitor import PLANT_READY_TIMEOUT, Monitor
-from deploy.run_spec import AgentSpec, Fault, Join, RunSpec, SideProcess, rim_agents
+from deploy.run_spec import AgentSpec, Join, RunSpec, SideProcess, rim_agents
 
 __all__ = [
     "AGENT_HOST_ENV",
@@ -85,7 +87,7 @@ __all__ = [
     "STOP_GRACE",
     "AgentHost",
     "AgentSpec",
-    "Fault",
+    "FaultWindow",
     "HostedAgent",
     "Join",
     "Launcher",
@@ -102,6 +104,8 @@ logger = logging.getLogger(__name__)
 STOP_GRACE = 5.0  # [s] after SIGTERM before SIGKILL
 AGENT_END_GRACE = 1.0  # [s] for agents to exit on the plant's end before they get SIGTERM
 AGENT_HOST_ENV = "ECITON_AGENT_HOST"  # "0": one subprocess per agent, whatever the RunSpec says
+# The plant's events that show a fault: its agent gone, silent, refused or late.
+NOTICED = ("leave", "stale", "barrier_timeout", "duplicate_id", "refused")
 
 
 def write_atomically(path: Path, text: str) -> None:
@@ -153,8 +157,11 @@ class Launcher:
         self.monitor: Monitor | None = None
         self.launched_at = 0.0
         self.failed: dict[str, int] = {}  # agents that exited with an error on their own
-        self.faults_applied: list[dict[str, Any]] = []  # each fault as it was sent (see wait)
+        self.faults_applied: dict[int, float] = {}  # fault index -> sim time the launcher sent it
         self._fault_lock = threading.Lock()
+        self._stopped: dict[int, tuple[Any, threading.Timer]] = {}  # SIGSTOPped, to SIGCONT
+        self._timers: list[threading.Timer] = []  # side processes' ends
+        self._due_joins: queue.SimpleQueue[Join] = queue.SimpleQueue()
         self._logs: list[Any] = []
         self.child_env = child_environment()
         self.secrets: RunSecrets | None = None  # the run's credentials, with spec.secure
@@ -196,6 +203,7 @@ class Launcher:
         if spec.listen:
             info["listen"] = list(spec.listen)
         write_atomically(spec.run_dir / "run.json", json.dumps(info))
+        write_atomically(self.config_path, json.dumps(self.run_configuration(), indent=1))
         self.launched_at = time.monotonic()
         self.start_plant()
         for side in self.side_processes:
@@ -208,7 +216,7 @@ class Launcher:
                 self.endpoint,
                 self.count_traffic,
                 self._credentials(OBSERVER_USER),
-                at=[(f.t, self._fault_action(f)) for f in spec.faults],
+                at=self._scheduled_actions(),
             )
             up = self._await(self.monitor.plant_up, PLANT_READY_TIMEOUT)
         except BusError:
@@ -224,6 +232,9 @@ class Launcher:
                     f"the coordinator did not come up; see {spec.run_dir / 'coordinator.log'}"
                 )
         self.start_agents(spec.agents, per_process=spec.agents_per_process)
+        for j in spec.joins:  # a join too early for a tick before it: with the others
+            if j.t <= self._join_lead:
+                self.start_agent(j.agent)
 
     @property
     def uses_agent_host(self) -> bool:
@@ -253,79 +264,45 @@ class Launcher:
                 return event.is_set()
         return event.is_set()
 
-    def plant_command(self) -> list[str]:
+    @property
+    def config_path(self) -> Path:
+        """RUN/config.json: the run's configuration, which the plant and every agent read."""
+        return self.spec.run_dir / "config.json"
+
+    def run_configuration(self) -> dict[str, Any]:
+        """What config.json holds: the RunSpec whole (``scenario``) and how this launcher
+        started it (``launch``: its endpoints, files, pid and security)."""
         s = self.spec
-        cmd = [
-            self.python, "-m", "plant",
-            "--run", s.run,
-            "--listen", self.endpoint,
-            "--record", str(s.record_path),
-            "--summary-out", str(s.run_dir / "summary.json"),
-            "--clock", s.clock,
-            "--agents", str(len(s.agents)),
-            "--rate", repr(s.rate),
-            "--duration", repr(s.duration),
-            "--settle-hold", repr(s.settle_hold),
-            "--barrier-timeout", repr(s.barrier_timeout),
-            "--target=" + ",".join(repr(v) for v in s.target),  # '=': may start with '-'
-            "--mass", repr(s.mass), "--inertia", repr(s.inertia), "--radius", repr(s.radius),
-            "--scenario-json", json.dumps(s.scenario()),
-            "--parent-pid", str(os.getpid()),  # the plant ends with this launcher
-        ]  # fmt: skip
-        if s.stale_timeout is not None:
-            cmd += ["--stale-timeout", repr(s.stale_timeout)]
-        if s.physics_dt is not None:
-            cmd += ["--physics-dt", repr(s.physics_dt)]
-        if not s.end_on_settle:
-            cmd.append("--no-end-on-settle")
-        if s.rt_priority:
-            cmd += ["--rt-priority", str(s.rt_priority + 1)]  # above the agents
-        for ep in s.listen:
-            cmd += ["--listen", ep]
-        if s.tls_certificate is not None and s.tls_private_key is not None:
-            cmd += ["--tls-cert", s.tls_certificate, "--tls-key", s.tls_private_key]
-        if self.secrets is not None:
-            cmd += ["--secrets", str(self.secrets.directory)]
-        elif s.listen:
-            cmd.append("--insecure")  # RunSpec checked that this is what was asked for
-        return cmd + list(s.extra_plant_args)
+        return {
+            "scenario": s.to_dict(),
+            "launch": {
+                "connect": self.endpoint,
+                "listen": [self.endpoint, *s.listen],
+                "record": str(s.record_path),
+                "summary": str(s.run_dir / "summary.json"),
+                "parent_pid": os.getpid(),  # the plant ends with this launcher
+                "secrets": None if self.secrets is None else str(self.secrets.directory),
+                # RunSpec checked that an exposed listener without credentials was asked for
+                "insecure": self.secrets is None and bool(s.listen),
+            },
+        }
+
+    def plant_command(self) -> list[str]:
+        cmd = [self.python, "-m", "plant", "--config", str(self.config_path)]
+        return cmd + list(self.spec.extra_plant_args)
 
     def agent_command(self, agents: AgentSpec | list[AgentSpec]) -> list[str]:
-        """The command line of one agent process (of a group of agents with a list of them)."""
-        s = self.spec
-        cmd = [self.python, "-m", s.agent_program]
-        if isinstance(agents, AgentSpec):
-            cmd += [
-                "--id", agents.agent_id,
-                f"--r={agents.r_i[0]!r},{agents.r_i[1]!r}",  # '=': a leading minus is no option
-                "--index", str(agents.index),
-            ]  # fmt: skip
-            cmd += self._credentials_args(agents.agent_id)
-        else:
-            members = [{"id": a.agent_id, "r": list(a.r_i), "index": a.index} for a in agents]
-            cmd += ["--members", json.dumps(members)]
-            cmd += self._credentials_args(group_user([a.agent_id for a in agents]))
-        cmd += [
-            "--run", s.run,
-            "--rate", repr(s.rate),
-            "--noise", repr(s.noise), "--seed", str(s.seed),
-            "--kp", repr(s.kp), "--kd", repr(s.kd),
-            "--controller", s.controller,
-            "--clock", s.clock,
-            "--connect", self.endpoint,
-            "--exit-with-parent",
+        """The command line of one agent process (of a group of agents with a list of them):
+        the run's configuration file and the ids it runs."""
+        group = [agents] if isinstance(agents, AgentSpec) else list(agents)
+        ids = [a.agent_id for a in group]
+        user = ids[0] if len(ids) == 1 else group_user(ids)
+        return [
+            self.python, "-m", self.spec.agent_program,
+            "--config", str(self.config_path),
+            "--id", ",".join(ids),
+            *self._credentials_args(user),
         ]  # fmt: skip
-        if s.f_max is not None:
-            cmd += ["--fmax", repr(s.f_max)]
-        if s.rate_limit is not None:
-            cmd += ["--rate-limit", repr(s.rate_limit)]
-        if s.watchdog is not None:
-            cmd += ["--watchdog", repr(s.watchdog)]
-        if s.rt_priority:
-            cmd += ["--rt-priority", str(s.rt_priority)]
-        if s.controller == "adaptive":  # the law needs the object's known m and I
-            cmd += ["--mass", repr(s.mass), "--inertia", repr(s.inertia)]
-        return cmd
 
     def start_plant(self) -> None:
         # a new group, led by the plant; every other child joins it
@@ -428,46 +405,133 @@ class Launcher:
         """OUT/RUN/pids.json: ``pids()``, rewritten (atomically) as agents start and join."""
         write_atomically(self.spec.run_dir / "pids.json", json.dumps(self.pids(), indent=1))
 
-    def _fault_action(self, fault: Fault):
-        """What the monitor calls on the first tick at or past the fault's time."""
+    # --- faults and joins on their ticks ----------------------------------------------------
+    def _carried_out_here(self, fault: FaultWindow) -> bool:
+        """Whether the launcher injects ``fault``: a freeze of an agent alone in its process
+        (SIGSTOP), a plant freeze and the hostile processes. The firmware injects the others
+        that hit an agent (kill, leave, a group member's freeze, sensing, link; on the tick),
+        the plant's motor model the actuator kinds."""
+        if fault.kind == "freeze":
+            grouped = {a.agent_id for g in self.spec.agent_processes() if len(g) > 1 for a in g}
+            return not any(a in grouped for a in fault.agents)
+        return fault.where in ("plant", "hostile")
+
+    def _scheduled_actions(self) -> list[tuple[float, Callable[[float], None]]]:
+        """What the monitor does on the first tick at or past a sim time: the faults the
+        launcher injects, and the joins, handed to ``wait``'s loop. In lockstep a joiner is
+        started a tick and a half early: the plant holds the join's tick until it is in."""
+        spec = self.spec
+        out = [
+            (f.t, self._fault_action(i, f))
+            for i, f in enumerate(spec.faults)
+            if self._carried_out_here(f)
+        ]
+        for j in spec.joins:
+            if j.t > self._join_lead:
+                out.append((j.t - self._join_lead, lambda _t, j=j: self._due_joins.put(j)))
+        return out
+
+    @property
+    def _join_lead(self) -> float:
+        return 1.5 / self.spec.rate if self.spec.clock == "lockstep" else 0.0
+
+    def _fault_action(self, index: int, fault: FaultWindow) -> Callable[[float], None]:
+        """The action injecting ``fault`` (the ``index``-th of the run) on tick t."""
 
         def apply(t: float) -> None:
-            logger.info("fault: signal %d to %s at t=%.4f", fault.signal, fault.agent_id, t)
-            if fault.agent_id not in self.agents:  # a joining agent not started yet
-                logger.warning("fault at t=%.4f: %s is not running", t, fault.agent_id)
+            logger.info("fault %s on %s at t=%.4f", fault.kind, ",".join(fault.agents), t)
+            try:
+                self._inject(index, fault)
+            except (OSError, ValueError, KeyError) as exc:
+                logger.warning("fault %s at t=%.4f not injected: %s", fault.kind, t, exc)
                 return
-            self.signal_agent(fault.agent_id, fault.signal)
             with self._fault_lock:
-                self.faults_applied.append(
-                    {
-                        "agent_id": fault.agent_id,
-                        "signal": signal.Signals(fault.signal).name,
-                        "asked_t": fault.t,
-                        "applied_t": t,
-                        "event_index": len(self.monitor.events) if self.monitor else 0,
-                    }
-                )
+                self.faults_applied[index] = t
 
         return apply
 
-    def fault_report(self) -> list[dict[str, Any]]:
-        """Every injected fault: asked for at ``asked_t``, the signal sent at ``applied_t``
-        (the sim time of the tick that triggered it), and the plant's leave event for the
-        agent after it at ``noticed_t`` (None: the plant saw no leave)."""
-        events = [] if self.monitor is None else list(self.monitor.events)
-        out = []
+    def _inject(self, index: int, fault: FaultWindow) -> None:
+        if fault.kind == "freeze":
+            for agent_id in fault.agents:
+                self._stop_for(self.agents[agent_id], fault.duration)
+        elif fault.kind == "plant_freeze":
+            assert self.plant is not None
+            self._stop_for(self.plant, fault.duration)
+        elif fault.kind == "babbler":
+            from deploy import hostile
+
+            argv = hostile.babbler_argv(
+                self.python, self.spec.run, self.endpoint,
+                self._credentials(hostile.BABBLER_USER) if self.secrets else None,
+                fault.rate, fault.duration,
+            )  # fmt: skip
+            self._start_for(f"babbler-{index}", argv, fault.duration)
+        elif fault.kind == "duplicate_id":
+            agent = self.spec.agent(fault.agents[0])
+            name = f"duplicate-{agent.agent_id}"
+            self._start_for(name, self.agent_command(agent), fault.duration)
+
+    def _stop_for(self, proc: Any, duration: float | None) -> None:
+        """SIGSTOP ``proc``, and SIGCONT it ``duration`` s of wall time later (or at close)."""
+        if proc.poll() is not None:
+            raise ValueError(f"pid {proc.pid} has exited")
+        proc.send_signal(signal.SIGSTOP)
+        timer = threading.Timer(duration or 0.0, self._resume, (proc,))
+        timer.daemon = True
         with self._fault_lock:
-            applied = list(self.faults_applied)
-        for f in applied:
-            noticed = next(
-                (
-                    e.t
-                    for e in events[f["event_index"] :]
-                    if e.kind == "leave" and e.agent_id == f["agent_id"]
-                ),
-                None,
-            )
-            out.append({k: v for k, v in f.items() if k != "event_index"} | {"noticed_t": noticed})
+            self._stopped[id(proc)] = (proc, timer)
+        timer.start()
+
+    def _resume(self, proc: Any) -> None:
+        with self._fault_lock:
+            entry = self._stopped.pop(id(proc), None)
+        if entry is not None and proc.poll() is None:
+            with contextlib.suppress(OSError):
+                proc.send_signal(signal.SIGCONT)
+
+    def _start_for(self, name: str, argv: list[str], duration: float | None) -> None:
+        """A side process for ``duration`` s of wall time (None: to the end of the run)."""
+        proc = self.start_helper(name, argv)
+        self.write_pids()
+        if duration is not None:
+            timer = threading.Timer(duration, lambda: proc.poll() is None and proc.terminate())
+            timer.daemon = True
+            timer.start()
+            self._timers.append(timer)
+
+    def fault_report(self) -> list[dict[str, Any]]:
+        """Every fault of the run: its kind, agents, duration and parameters, the sim time it
+        was asked for (``asked_t``), the one it was injected at (``applied_t``: the tick the
+        launcher sent it on, else the plant's ``fault`` event, the tick the firmware and the
+        motor model act from; None: never) and the one the plant noticed it at
+        (``noticed_t``: its first leave, stale, refusal or barrier timeout of one of its agents
+        from then on; None: nothing on the wire showed it)."""
+        events = [] if self.monitor is None else list(self.monitor.events)
+        with self._fault_lock:
+            launched = dict(self.faults_applied)
+        out = []
+        for i, f in enumerate(self.spec.faults):
+            applied = launched.get(i)
+            if applied is None:
+                applied = next(
+                    (e.t for e in events if e.kind == "fault" and _is_event_of(e, f)), None
+                )
+            noticed = None
+            if applied is not None and f.agents:
+                noticed = next(
+                    (
+                        e.t
+                        for e in events
+                        if e.kind in NOTICED and e.agent_id in f.agents and e.t >= applied
+                    ),
+                    None,
+                )
+            item = f.to_dict()
+            params = {k: v for k, v in item.items() if k not in ("kind", "t", "agents", "duration")}
+            out.append({
+                "kind": f.kind, "agents": list(f.agents), "duration": f.duration,
+                "params": params, "asked_t": f.t, "applied_t": applied, "noticed_t": noticed,
+            })  # fmt: skip
         return out
 
     def membership_report(self) -> list[dict[str, Any]]:
@@ -500,7 +564,6 @@ class Launcher:
         """
         assert self.plant is not None and self.monitor is not None
         spec = self.spec
-        joins = sorted(spec.joins, key=lambda j: j.t)
         limit = timeout if timeout is not None else spec.duration * 20 + 60
         deadline = time.monotonic() + limit
         stopped_at: float | None = None
@@ -526,11 +589,9 @@ class Launcher:
                     self.plant.terminate()
                     deadline = time.monotonic() + STOP_GRACE + PLANT_READY_TIMEOUT
                 t, err, alive = self.monitor.snapshot()
-                while joins and t >= joins[0].t:
-                    self.start_agent(joins.pop(0).agent)
-                with self._fault_lock:
-                    killed = {f["agent_id"] for f in self.faults_applied}
-                self._check_agents(killed=killed)
+                while not self._due_joins.empty():
+                    self.start_agent(self._due_joins.get().agent)
+                self._check_agents(killed=self._killed)
                 if bar is not None:
                     bar.n = round(min(t, spec.duration), 2)
                     bar.set_postfix_str(f"||e||={err:.4f} agents={alive}", refresh=False)
@@ -565,6 +626,11 @@ class Launcher:
             summary["bus_messages_per_tick"] = messages / ticks
             summary["bus_bytes_per_tick"] = size / ticks
         return summary
+
+    @property
+    def _killed(self) -> set[str]:
+        """The agents a kill fault ends with SIGKILL: their exit is no failure."""
+        return {a for f in self.spec.faults if f.kind == "kill" for a in f.agents}
 
     def _check_agents(self, killed: set[str]) -> None:
         """Report (once) every agent that exited on its own with an error."""
@@ -626,6 +692,15 @@ class Launcher:
                 proc.kill()
 
     def _stop_children(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+        with self._fault_lock:
+            stopped, self._stopped = list(self._stopped.values()), {}
+        for proc, timer in stopped:  # a stopped process would not see its SIGTERM
+            timer.cancel()
+            if proc.poll() is None:
+                with contextlib.suppress(OSError):
+                    proc.send_signal(signal.SIGCONT)
         if self.plant is not None and self.plant.poll() is None:
             self.plant.terminate()  # ends the run: the record is finished, the agents told
         if self.monitor is not None:
@@ -653,6 +728,16 @@ class Launcher:
             # a child that survived SIGKILL's reaping: take the whole group down
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(self.plant.pid, signal.SIGKILL)
+
+
+def _is_event_of(event: Any, fault: FaultWindow) -> bool:
+    """Whether a plant ``fault`` event (plant.actuators.fault_event_data) is ``fault``'s."""
+    data = event.data or {}
+    return (
+        data.get("fault_kind") == fault.kind
+        and data.get("asked_t") == fault.t
+        and data.get("agents") == ",".join(fault.agents)
+    )
 
 
 def _angle_deg(agent: AgentSpec) -> float:

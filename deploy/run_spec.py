@@ -233,6 +233,13 @@ class RunSpec:
                 f"(--duration {self.duration:g}), or it never fires"
             )
 
+    def agent(self, agent_id: str) -> AgentSpec:
+        """The starting or joining agent ``agent_id`` (KeyError if the run has none)."""
+        for a in (*self.agents, *(j.agent for j in self.joins)):
+            if a.agent_id == agent_id:
+                return a
+        raise KeyError(agent_id)
+
     @property
     def run_dir(self) -> Path:
         return self.out_dir / self.run

@@ -68,9 +68,9 @@ def print_summary(s: dict) -> None:
     print(f"  cold start      : {_fmt(s.get('cold_start_s'), ' s', '.2f')}")
     for f in s.get("faults") or []:
         print(
-            f"  fault           : {f['signal']} to {f['agent_id']} asked at t = "
-            f"{f['asked_t']:.3f} s, sent at {f['applied_t']:.3f} s, the plant saw it leave at "
-            f"{_fmt(f['noticed_t'], ' s')}"
+            f"  fault           : {f['kind']} on {', '.join(f['agents']) or 'the run'} asked "
+            f"at t = {f['asked_t']:.3f} s, injected at {_fmt(f['applied_t'], ' s')}, noticed "
+            f"at {_fmt(f['noticed_t'], ' s')}"
         )
     rej = s.get("rejections") or {}
     print(f"  rejected msgs   : {sum(rej.values())} {rej if rej else ''}")

@@ -26,13 +26,13 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from agent_fw.control_law import Gains
 from agent_fw.faults import FaultWindow
 from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, AgentTelemetry
 from bus.scheduling import set_realtime_priority
 from bus.session import Bus, BusConfig
-from agent_fw.control_law import Gains
 from bus.signals import StopSignals
 from plant.core import PlantConfig, PlantCore
 from plant.lockstep import JOIN_WAIT, LockstepBarrier
@@ -295,11 +295,18 @@ class PlantProcess:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", required=True, help="run name: the Zenoh namespace eciton/<run>/")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the run's configuration (RUN/config.json, written by `eciton run`): every option "
+        "below from it; options given as well override it",
+    )
+    p.add_argument("--run", help="run name: the Zenoh namespace eciton/<run>/ (required)")
     p.add_argument(
         "--listen",
         action="append",
-        required=True,
         metavar="ENDPOINT",
         help="where agents connect, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
@@ -309,7 +316,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="router",
         help="Zenoh mode of the plant's session (router: routes for its clients)",
     )
-    p.add_argument("--record", required=True, type=Path, help="MCAP file to write")
+    p.add_argument("--record", type=Path, help="MCAP file to write (required)")
     p.add_argument(
         "--clock",
         choices=CLOCKS,
@@ -418,7 +425,67 @@ def watch_parent(parent: int, on_gone: Callable[[str], None]) -> threading.Event
     return done
 
 
+def options_from_config(path: Path) -> dict[str, Any]:
+    """The plant's options from a run's configuration file (deploy.launcher writes it): the
+    run's RunSpec as ``scenario`` (deploy.run_spec.RunSpec.to_dict) and how this run was
+    launched as ``launch`` (endpoints, record, summary, parent, security). ValueError naming
+    the file for anything unreadable."""
+    try:
+        config = json.loads(path.read_text())
+        s, launch = config["scenario"], config["launch"]
+        options = {
+            "run": s["run"],
+            "listen": list(launch["listen"]),
+            "record": Path(launch["record"]),
+            "summary_out": Path(launch["summary"]),
+            "parent_pid": launch.get("parent_pid"),
+            "secrets": launch.get("secrets"),
+            "insecure": bool(launch.get("insecure", False)),
+            "tls_cert": s["tls_certificate"],
+            "tls_key": s["tls_private_key"],
+            "clock": s["clock"],
+            "agents": len(s["agents"]),
+            "rate": s["rate"],
+            "duration": s["duration"],
+            "settle_hold": s["settle_hold"],
+            "no_end_on_settle": not s["end_on_settle"],
+            "barrier_timeout": s["barrier_timeout"],
+            "stale_timeout": s["stale_timeout"],
+            "physics_dt": s["physics_dt"],
+            "target": ",".join(repr(float(v)) for v in s["target"]),
+            "mass": s["mass"],
+            "inertia": s["inertia"],
+            "radius": s["radius"],
+            "rt_priority": s["rt_priority"] + 1 if s["rt_priority"] else 0,  # above the agents
+            "scenario_json": json.dumps(s),
+        }
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"--config {path}: not a run configuration: {exc!r}") from None
+    return options
+
+
+def apply_config(args: argparse.Namespace) -> None:
+    """With --config, each option left at its default takes the file's value (an option given
+    on the command line with another value overrides the file)."""
+    if args.config is None:
+        return
+    defaults = argparse.ArgumentParser()
+    add_arguments(defaults)
+    default = vars(defaults.parse_args([]))
+    for name, value in options_from_config(args.config).items():
+        if getattr(args, name) == default[name]:
+            setattr(args, name, value)
+
+
+def check_required(args: argparse.Namespace) -> None:
+    """--run, --listen and --record, from the command line or --config."""
+    missing = [f"--{name}" for name in ("run", "listen", "record") if not getattr(args, name)]
+    if missing:
+        raise ValueError(f"{', '.join(missing)} required (or --config FILE)")
+
+
 def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
+    check_required(args)
     target = tuple(float(v) for v in args.target.split(","))
     params = ObjectParams(m=args.mass, I=args.inertia, R=args.radius, target=target)
     stale = args.stale_timeout if args.stale_timeout is not None else 5.0 / args.rate
@@ -454,6 +521,8 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
         declare_timeout=args.declare_timeout,
         scenario=scenario,
         record_writer=args.record_writer,
+        faults=tuple(FaultWindow.from_dict(f) for f in scenario.get("faults", ())),
+        joins=tuple((j["t"], j["agent_id"]) for j in scenario.get("joins", ())),
         **verdict_fields(scenario),
     )
 
@@ -478,6 +547,7 @@ def main(argv: list[str] | None = None) -> int:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the plant from parsed options (`python -m plant` and `eciton plant`)."""
     try:
+        apply_config(args)
         config = config_from_args(args)
         set_realtime_priority(args.rt_priority)  # before any thread starts
     except ValueError as exc:

@@ -21,7 +21,7 @@ import threading
 import time
 
 from agent_fw.clock import FixedRateLoop
-from agent_fw.main import add_arguments, bus_config_from_args, config_from_args
+from agent_fw.main import add_arguments, apply_config, bus_config_from_args, config_from_args
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, PlantEvent, PlantState
 from bus.scheduling import check_priority, set_realtime_priority
@@ -32,6 +32,11 @@ PARENT_POLL = 0.5  # [s] how often a lockstep echo agent looks for its parent
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        apply_config(args)  # --config: the run's configuration file, as the firmware reads it
+    except ValueError as exc:
+        print(f"python -m deploy.bench.echo_agent: error: {exc}", file=sys.stderr)
+        return 2
     if args.members is not None:
         print("python -m deploy.bench.echo_agent: error: one agent per process (no --members)",
               file=sys.stderr)  # fmt: skip
