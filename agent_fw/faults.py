@@ -151,8 +151,7 @@ class FaultWindow:
                 f"kind: unknown fault kind {self.kind!r}; valid kinds: {', '.join(KINDS)}"
             )
         spec = KINDS[self.kind]
-        if _number("t", self.t) < 0:
-            raise FaultSpecError(f"t: a fault's time must be >= 0 s, got {self.t!r}")
+        _number("t", self.t)  # its range is the run's (deploy.run_spec: 0 to the duration)
         allowed = set(spec.required) | set(spec.optional)
         for name in PARAMS:
             value = getattr(self, name)

@@ -178,8 +178,8 @@ def cli_exit(tmp_path, *argv: str) -> int:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--kill", "a0@-1"], "--kill a0@-1: the time must be within 0-30 s"),
-        (["--kill", "a1@50"], "--kill a1@50: the time must be within 0-30 s (--duration 30)"),
+        (["--kill", "a0@-1"], "fault kill a0@-1: the time must be within 0-30 s"),
+        (["--kill", "a1@50"], "fault kill a1@50: the time must be within 0-30 s (--duration 30)"),
         (["--kill", "a1@5", "--duration", "4"], "within 0-4 s (--duration 4)"),
         (["--kill", "a9@1"], "the run has no agent 'a9' (its agents: a0, a1, a2, a3)"),
         (["--kill", "a0@x"], "--kill a0@x: the time 'x' is not a number"),
@@ -188,7 +188,7 @@ def cli_exit(tmp_path, *argv: str) -> int:
         (["--join=-1@1"], "the angle -1 deg is outside [0, 360) deg"),
         (["--join", "abc@1"], "--join abc@1: the angle 'abc' is not a number of degrees"),
         (["--join", "90@40"], "--join j0@40: the time must be within 0-30 s"),
-        (["--join", "90@5", "--kill", "j0@2"], "--kill j0@2: j0 joins only at t = 5 s"),
+        (["--join", "90@5", "--kill", "j0@2"], "fault kill j0@2: j0 joins only at t = 5 s"),
         (["--rate", "1e9"], "--rate 1e+09 Hz is outside 1-1000 Hz"),
         (["--rate", "0.5"], "--rate 0.5 Hz is outside 1-1000 Hz"),
         (["--physics-dt", "1e-9"], "--physics-dt 1e-09 s is outside 1e-05 s to one tick"),
@@ -226,7 +226,8 @@ def test_input_at_the_limits_is_accepted(argv: list[str]) -> None:
 
 def test_run_spec_checks_its_limits_for_every_caller(tmp_path) -> None:
     """Benches and `eciton compare` build a RunSpec directly: the same limits hold there."""
-    from deploy.run_spec import Fault, RunSpec, RunSpecError, rim_agents
+    from agent_fw.faults import FaultWindow
+    from deploy.run_spec import RunSpec, RunSpecError, rim_agents
 
     base = RunSpec(run="r", agents=rim_agents([0.0, 90.0, 200.0], 0.2), out_dir=tmp_path)
     for field, bad, says in [
@@ -236,8 +237,8 @@ def test_run_spec_checks_its_limits_for_every_caller(tmp_path) -> None:
         ("f_max", 0.0, "--fmax must be > 0"),
         ("noise", -1.0, "--noise must be >= 0"),
         ("physics_dt", 1e-9, "--physics-dt 1e-09 s"),
-        ("faults", (Fault(61.0, "a0"),), "within 0-60 s"),
-        ("faults", (Fault(1.0, "a7"),), "no agent 'a7'"),
+        ("faults", (FaultWindow("kill", 31.0, ("a0",)),), "within 0-30 s"),
+        ("faults", (FaultWindow("kill", 1.0, ("a7",)),), "no agent 'a7'"),
     ]:
         with pytest.raises(RunSpecError) as exc:
             replace(base, **{field: bad})

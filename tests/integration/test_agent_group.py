@@ -22,7 +22,7 @@ import pytest
 
 from bus.keys import RunKeys
 from bus.session import Bus, BusConfig
-from deploy.launcher import Fault
+from deploy.launcher import FaultWindow
 from plant.record import read_record
 from tests.integration.conftest import pid_alive
 
@@ -87,26 +87,30 @@ def test_grouped_agents_run_in_real_time_and_each_reports_its_own_counters(make_
     assert r_by_agent == expected
 
 
-def test_killing_a_shared_process_drops_its_agents_and_only_those(make_spec, launch):
+def test_a_kill_fault_on_one_member_drops_it_alone_and_its_group_mate_runs_on(
+    make_spec, launch
+):
     angles = tuple(np.arange(6) * 60.0)
     spec = make_spec(
         angles,
         prefix="grp-kill",
         agents_per_process=2,
         stale_timeout=0.2,
-        faults=(Fault(1.0, "a0", signal.SIGKILL),),
+        faults=(FaultWindow("kill", 1.0, ("a0",)),),
     )
     launcher = launch(spec)
     summary = launcher.wait(timeout=WAIT)
-    assert launcher.agents["a1"].returncode == -signal.SIGKILL  # a0's process, so a1's too
-    assert sorted(summary["agents_dropped"]) == ["a0", "a1"], summary
-    assert summary["agents_failed"] == {}, summary  # a1 died with a0: not a failure of its own
-    assert summary["converged"], summary  # the other four carried on and settled
+    assert summary["agents_dropped"] == ["a0"], summary  # a1 shares its process, not its fate
+    assert summary["agents_failed"] == {}, summary
+    assert summary["converged"], summary  # the other five carried on and settled
+    assert launcher.agents["a1"] is launcher.agents["a0"]  # one process for both
     record = read_record(summary["record"])
-    # Liveliness is withdrawn only when a process dies (a VM stall can make any agent briefly
-    # stale, never make it leave).
     left = {e["agent_id"] for e in record.events if e["kind"] == "leave"}
-    assert left == {"a0", "a1"}, record.events
+    assert left == {"a0"}, record.events
+    (leave,) = [e for e in record.events if e["kind"] == "leave"]
+    assert leave["t"] >= 1.0
+    assert any(f["agent_id"] == "a1" and f["t"] > leave["t"] + 0.5 for f in record.forces)
+    assert not any(f["agent_id"] == "a0" and f["t"] > leave["t"] for f in record.forces)
 
 
 def test_a_group_joined_by_hand_leaves_cleanly_on_ctrl_c(make_spec, launch):

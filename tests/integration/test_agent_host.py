@@ -23,7 +23,7 @@ from deploy.launcher import (
     AGENT_HOST_ENV,
     LOST_EXIT_CODE,
     AgentHost,
-    Fault,
+    FaultWindow,
     HostedAgent,
     Launcher,
 )
@@ -134,7 +134,7 @@ def test_sigkilled_hosted_agent_reports_minus_sigkill(make_spec, launch):
         clock="lockstep",
         barrier_timeout=30.0,
         settle_hold=2.0,
-        faults=(Fault(0.5, "a1", signal.SIGKILL),),
+        faults=(FaultWindow("kill", 0.5, ("a1",)),),
     )
     launcher = launch(spec)
     summary = launcher.wait(timeout=WAIT)

@@ -30,7 +30,7 @@ from bus.keys import RunKeys
 from bus.messages import PlantEvent, PlantState
 from bus.session import Bus, BusConfig
 from deploy.bench import keep_awake
-from deploy.launcher import Fault, Launcher
+from deploy.launcher import FaultWindow, Launcher
 from plant.model import ObjectParams
 from plant.record import RunRecord, read_record
 from plant.reference import Scenario, simulate
@@ -194,8 +194,9 @@ def test_lockstep_run_equals_the_reference_simulator(make_spec, launch):
     assert np.abs(applied - f_ref).max() <= 1e-9
 
 
-def run_with_a1_stopped(make_spec, launch, prefix: str, sig: int):
-    """A Fig. 3 lockstep run in which a1 gets ``sig`` at t = 0.5 s: (launcher, summary, record).
+def run_with_a1_stopped(make_spec, launch, prefix: str, kind: str):
+    """A Fig. 3 lockstep run in which a1 suffers a ``kind`` fault (kill, leave) at t = 0.5 s:
+    (launcher, summary, record).
 
     A long barrier deadline: a release by the deadline would show as a barrier_timeout.
     """
@@ -204,7 +205,7 @@ def run_with_a1_stopped(make_spec, launch, prefix: str, sig: int):
         prefix,
         barrier_timeout=30.0,
         settle_hold=2.0,
-        faults=(Fault(0.5, "a1", sig),),
+        faults=(FaultWindow(kind, 0.5, ("a1",)),),
     )
     launcher = launch(spec)
     summary = launcher.wait(timeout=WAIT)
@@ -212,7 +213,7 @@ def run_with_a1_stopped(make_spec, launch, prefix: str, sig: int):
 
 
 def test_sigkilled_agent_is_released_by_liveliness_and_run_converges(make_spec, launch):
-    launcher, summary, record = run_with_a1_stopped(make_spec, launch, "ls-kill", signal.SIGKILL)
+    launcher, summary, record = run_with_a1_stopped(make_spec, launch, "ls-kill", "kill")
     assert launcher.agents["a1"].returncode == -signal.SIGKILL
     assert summary["converged"], summary
     assert summary["barrier_timeouts"] == 0 and not events_of(record, "barrier_timeout")
@@ -263,7 +264,7 @@ def test_sigstopped_agent_is_released_by_the_deadline_and_its_late_answer_droppe
 def test_sigtermed_agent_leaves_without_a_second_answer(make_spec, launch):
     """A firmware agent stopped mid-run leaves by its token and sends no final zero force:
     in lockstep it would be a second answer to the tick it last answered (dropped or late)."""
-    launcher, summary, record = run_with_a1_stopped(make_spec, launch, "ls-term", signal.SIGTERM)
+    launcher, summary, record = run_with_a1_stopped(make_spec, launch, "ls-term", "leave")
     assert launcher.agents["a1"].returncode == 0
     assert summary["converged"], summary
     assert summary["late_answers"] == 0 and not events_of(record, "late_answer"), summary

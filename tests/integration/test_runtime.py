@@ -22,7 +22,7 @@ from bus.keys import RunKeys
 from bus.messages import AgentForce, PlantState, encode
 from bus.scheduling import current_scheduling, realtime_permitted
 from bus.session import Bus, BusConfig
-from deploy.launcher import AgentSpec, Fault, Join
+from deploy.launcher import AgentSpec, FaultWindow, Join
 from plant.model import ObjectParams, rim_points
 from plant.record import read_record
 from plant.reference import SETTLE_THRESHOLD, Scenario, simulate
@@ -96,7 +96,7 @@ def test_fig3_over_the_bus_matches_the_sampled_reference(make_spec, launch):
 def test_sigkilled_agent_is_dropped_and_the_others_converge(make_spec, launch):
     stale = 0.05
     spec = make_spec(
-        FIG3, prefix="kill", stale_timeout=stale, faults=(Fault(1.0, "a1", signal.SIGKILL),)
+        FIG3, prefix="kill", stale_timeout=stale, faults=(FaultWindow("kill", 1.0, ("a1",)),)
     )
     launcher = launch(spec)
     summary = launcher.wait(timeout=120)

@@ -8,12 +8,11 @@ their stored schemas (tests/scene_check.py) and compared with the record's own c
 from __future__ import annotations
 
 import math
-import signal
 from pathlib import Path
 
 import pytest
 
-from deploy.launcher import Fault
+from deploy.launcher import FaultWindow
 from plant.record import read_record
 from plant.scene import TOPIC_LOG, TOPIC_SCENE, TOPIC_TF
 from tests.scene_check import agents_of, arrow_force, drawing_messages, metadata
@@ -31,7 +30,7 @@ def test_a_lockstep_record_draws_its_agents_forces_and_the_kill(make_spec, launc
         clock="lockstep",
         duration=1.0,
         end_on_settle=False,
-        faults=(Fault(KILL_T, "a1", signal.SIGKILL),),
+        faults=(FaultWindow("kill", KILL_T, ("a1",)),),
     )
     summary = launch(spec).wait(timeout=90.0)
     path = Path(summary["record"])
@@ -73,4 +72,4 @@ def test_a_lockstep_record_draws_its_agents_forces_and_the_kill(make_spec, launc
 
     texts = [m["message"] for _, m in drawing[TOPIC_LOG]]
     assert any(t.startswith("leave a1") for t in texts)
-    assert any(t.startswith("fault: signal 9 to a1") for t in texts)
+    assert any(t.startswith("fault: kill a1") for t in texts)
