@@ -179,8 +179,6 @@ class AgentNode:
             if msg is None or self._process_fault(msg.t):
                 return
             msg = self.faults.sense(msg)
-            if msg is None:
-                return
         self._state, self._state_arrived = msg, arrived
 
     # --- faults that hit this node (agent_fw/node_faults.py) ----------------------------
@@ -213,9 +211,7 @@ class AgentNode:
         """Messages a delaying link held that are due by monotonic time ``now``."""
         for msg in self.faults.due_in(now):
             if not self._process_fault(msg.t):
-                sensed = self.faults.sense(msg)
-                if sensed is not None:
-                    self._state, self._state_arrived = sensed, now
+                self._state, self._state_arrived = self.faults.sense(msg), now
         assert self.force_pub is not None, "declare() the node's ports first"
         for force in self.faults.due_out(now):
             self.force_pub.put(force)
@@ -272,8 +268,6 @@ class AgentNode:
                 if self._gone or started < self._frozen_until or self._process_fault(msg.t):
                     return  # crashed, left or frozen: this tick goes unanswered
                 msg = self.faults.sense(msg)
-                if msg is None:
-                    return
             self._tick_state, self._tick_started = msg, started
             self._answer_pending()
 

@@ -4,8 +4,9 @@ process faults that hit it alone (agent_fw/faults.py has the vocabulary).
 ``NodeFaults`` sits between the node's bus ports and its firmware:
 
 - ``sense(msg)``: the state the firmware sees of plant state ``msg``: with sensor_noise, e and
-  e_dot plus Gaussian noise of std sigma; with sensor_delay, the newest state at least
-  ``delay`` s of sim time older (none until there is one);
+  e_dot plus Gaussian noise of std sigma; with sensor_delay, e and e_dot of the newest state
+  at least ``delay`` s of sim time older (the oldest while there is none), under this
+  state's seq and t, so the answer is still this tick's;
 - ``link_in(msg, wall)`` / ``link_out(msg, wall)``: with link_loss a message is dropped with
   its probability, with link_cut always, with link_delay it is held ``delay`` + U(0, jitter) s
   of wall time; ``due_in(wall)`` / ``due_out(wall)`` release what is held. The link's sim time
@@ -42,7 +43,7 @@ class NodeFaults:
         self.own_freeze = own_freeze
         self._rng: dict[str, np.random.Generator] = {}
         self._fired: set[int] = set()  # id() of process faults done
-        self._history: deque[Any] = deque(maxlen=4096)  # sensor_delay: states by sim time
+        self._history: deque[Any] = deque(maxlen=4096)  # sensor_delay: (t, e, e_dot)
         self._held_in: list[tuple[float, int, Any]] = []  # (release wall time, n, message)
         self._held_out: list[tuple[float, int, Any]] = []
         self._n = 0
@@ -53,6 +54,11 @@ class NodeFaults:
     def add(self, fault: FaultWindow) -> None:
         """A fault injected while the node runs (live injection)."""
         self.faults.append(fault)
+
+    @property
+    def _delays(self) -> bool:
+        """Whether a sensor_delay fault is scheduled: readings are kept from the start."""
+        return any(f.kind == "sensor_delay" for f in self.faults)
 
     @property
     def empty(self) -> bool:
@@ -67,18 +73,19 @@ class NodeFaults:
         return next((f for f in self.faults if f.kind == kind and f.active(t)), None)
 
     # --- sensing --------------------------------------------------------------------------
-    def sense(self, msg: Any) -> Any | None:
-        """The state the firmware sees of ``msg`` (a PlantState), or None (nothing yet)."""
+    def sense(self, msg: Any) -> Any:
+        """The state the firmware sees of ``msg`` (a PlantState)."""
         self.sim_t = max(self.sim_t, msg.t)
+        if self._delays:
+            self._history.append((msg.t, msg.e, msg.e_dot))
         delay = self._active("sensor_delay", msg.t)
-        if delay is not None or self._history:
-            self._history.append(msg)
         if delay is not None:
-            times = [m.t for m in self._history]
-            i = bisect.bisect_right(times, msg.t - delay.delay + 1e-12) - 1
-            if i < 0:
-                return None
-            msg = self._history[i]
+            # The newest reading at least `delay` old (the oldest while none is yet), on this
+            # tick: the answer is still this tick's, computed from old data.
+            times = [h[0] for h in self._history]
+            i = max(0, bisect.bisect_right(times, msg.t - delay.delay + 1e-12) - 1)
+            _, e, e_dot = self._history[i]
+            msg = replace(msg, e=e, e_dot=e_dot)
         noise = self._active("sensor_noise", self.sim_t)
         if noise is not None:
             rng = self._stream("sensor_noise")
