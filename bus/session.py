@@ -55,12 +55,14 @@ from bus.messages import (
 
 __all__ = [
     "HANDLER_ERROR",
+    "INVALID_SENDER",
     "KEY_MISMATCH",
     "MODES",
     "RUNTIME_ENV",
     "RUNTIME_HOST_POOL",
     "RUNTIME_POOLS",
     "RX_BUFFER_BYTES",
+    "UNNAMED_SENDER",
     "Bus",
     "BusClosedError",
     "BusConfig",
@@ -75,6 +77,7 @@ __all__ = [
     "free_loopback_port",
     "keep_python_thread_state",
     "loopback_endpoint",
+    "sender_of",
 ]
 
 logger = logging.getLogger(__name__)
@@ -86,6 +89,30 @@ HANDLER_ERROR = "handler_error"
 
 KEY_MISMATCH = "key_mismatch"
 """Rejection reason: a message's ``agent_id`` differs from the ``<id>`` chunk of its key."""
+
+UNNAMED_SENDER = ""
+"""The sender of a sample that carries no session id (bus/PROTOCOL.md section 7, "Identity")."""
+
+INVALID_SENDER = "?"
+"""The sender of a sample whose attachment is not a session id: never any session's own."""
+
+MAX_SENDER_CHARS = 64  # a Zenoh id is at most 32 hex digits
+
+
+def sender_of(sample: zenoh.Sample) -> str:
+    """The session id a sample's sender put in its attachment (``UNNAMED_SENDER`` if none).
+
+    Every Bus attaches its own session id to what it puts on a per-agent key, so the plant can
+    tell two sessions that claim one agent id apart. An attachment that is not a short ASCII
+    string gives ``INVALID_SENDER``.
+    """
+    attachment = sample.attachment
+    if attachment is None:
+        return UNNAMED_SENDER
+    raw = attachment.to_bytes()
+    if not raw or len(raw) > MAX_SENDER_CHARS or not raw.isascii() or not raw.isalnum():
+        return INVALID_SENDER
+    return raw.decode("ascii")
 
 
 class BusError(RuntimeError):
@@ -113,6 +140,7 @@ class Publisher:
         self._bus = bus
         self._key = key
         self._zpub = zpub
+        self._attachment = bus._attachment_for(key)
 
     @property
     def key(self) -> str:
@@ -135,7 +163,7 @@ class Publisher:
         """Publish ``payload`` as it is."""
         self._bus._check_open()
         try:
-            self._zpub.put(payload)
+            self._zpub.put(payload, attachment=self._attachment)
         except zenoh.ZError as exc:
             raise self._bus._error(f"put on {self._key}", exc) from exc
 
@@ -245,14 +273,14 @@ class Inbox(Generic[M]):
         samples = _pending_samples(self._zsub, self._bus)
         return [m for m in (accept(sample, msg_type) for sample in samples) if m is not None]
 
-    def drain_stamped(self) -> list[tuple[str, M, float | None]]:
-        """(key, message, arrival) for every valid sample since the last drain, in order.
+    def drain_stamped(self) -> list[tuple[str, M, float | None, str]]:
+        """(key, message, arrival, sender) for every valid sample since the last drain, in order.
 
         ``arrival`` is when the sample reached this session, on this process's monotonic clock,
         from the Zenoh timestamp this session put on it (``BusConfig.stamp_arrivals``); None for
         a sample without one, or with a stamp from another node (its sender, a router on the
         way: another clock, another place), counted in ``foreign_stamps``. The
-        wall-to-monotonic offset is read once per drain.
+        wall-to-monotonic offset is read once per drain. ``sender`` is ``sender_of(sample)``.
         """
         assert self._zsub is not None
         accept, msg_type = self._bus._accept, self._msg_type
@@ -273,7 +301,7 @@ class Inbox(Generic[M]):
                     arrival = stamp.get_time_as_ntp64().as_secs_f64() - wall_minus_monotonic
                 else:
                     self.foreign_stamps += 1
-            out.append((accepted[0], accepted[1], arrival))
+            out.append((accepted[0], accepted[1], arrival, sender_of(sample)))
         return out
 
 
@@ -354,6 +382,7 @@ class Bus:
                 )
             raise BusError(f"cannot open a Zenoh session with {config}: {exc}{hint}") from exc
         self.zid = str(self._session.zid())  # this session's Zenoh id (its timestamps carry it)
+        self._identity = self.zid.encode("ascii")  # attached to puts on per-agent keys
 
     # -- context manager ---------------------------------------------------------------------
 
@@ -394,6 +423,11 @@ class Bus:
         if late:
             obj.undeclare()
             raise BusClosedError("the bus was closed during the declaration")
+
+    def _attachment_for(self, key: str) -> bytes | None:
+        """This session's id for a put on a per-agent key (its sender, bus/PROTOCOL.md
+        section 7, "Identity"); None for any other key."""
+        return self._identity if agent_id_in_key(key) is not None else None
 
     def _accept(self, sample: zenoh.Sample, msg_type: type[M]) -> tuple[str, M] | None:
         """(key, message) of a sample that is a valid ``msg_type`` put, else None.
@@ -445,11 +479,15 @@ class Bus:
         """Encode ``msg`` and publish it on ``key`` (EncodeError if it cannot be encoded)."""
         self.put_raw(key, encode(msg))
 
-    def put_raw(self, key: str, payload: bytes) -> None:
-        """Publish ``payload`` on ``key`` as it is (tests use it to inject malformed data)."""
+    def put_raw(self, key: str, payload: bytes, *, attachment: bytes | None | str = "own") -> None:
+        """Publish ``payload`` on ``key`` as it is (tests and deploy/hostile.py use it to inject
+        malformed data). ``attachment``: ``"own"`` attaches this session's id as ``put`` does;
+        bytes or None put that attachment instead (a forged or a missing sender)."""
         self._check_open()
+        if attachment == "own":
+            attachment = self._attachment_for(key)
         try:
-            self._session.put(key, payload)
+            self._session.put(key, payload, attachment=attachment)
         except zenoh.ZError as exc:
             raise self._error(f"put on {key}", exc) from exc
 
@@ -477,11 +515,13 @@ class Bus:
         self,
         key_expr: str,
         msg_type: type[M],
-        on_message: Callable[[str, M], None],
+        on_message: Callable[[str, M], None] | Callable[[str, M, str], None],
         *,
         on_zenoh_thread: bool = False,
+        with_sender: bool = False,
     ) -> None:
-        """Call ``on_message(key, msg)`` for every valid ``msg_type`` published on ``key_expr``.
+        """Call ``on_message(key, msg)`` for every valid ``msg_type`` published on ``key_expr``
+        (``on_message(key, msg, sender)`` with ``with_sender``: ``sender_of`` the sample).
 
         Decoding is strict and happens on the Zenoh callback thread. A bad payload is counted
         in ``rejections`` under its DecodeError reason; a message whose ``agent_id`` is not the
@@ -507,7 +547,10 @@ class Bus:
                 return
             key, msg = accepted
             try:
-                on_message(key, msg)
+                if with_sender:
+                    on_message(key, msg, sender_of(sample))  # type: ignore[call-arg]
+                else:
+                    on_message(key, msg)  # type: ignore[call-arg]
             except BusClosedError:
                 if not self._closing:
                     reject(HANDLER_ERROR, key, "handler used a closed bus", exc_info=True)

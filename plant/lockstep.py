@@ -81,11 +81,14 @@ class LockstepBarrier:
         self.late_reported: set[str] = set()
 
     # --- Zenoh callbacks ----------------------------------------------------------------
-    def on_force(self, msg: AgentForce, now: float) -> None:
-        """An answer; the one that completes the open tick runs it."""
+    def on_force(self, msg: AgentForce, now: float, sender: str | None = None) -> None:
+        """An answer (from session ``sender``; None: any); the one that completes the open
+        tick runs it."""
         agent_id = msg.agent_id
         with self.cond:
             presence = self.presence
+            if sender is not None and not presence.from_claimant(agent_id, sender, "AgentForce"):
+                return  # a second session claiming a member's id: counted, never acts
             if agent_id not in presence.live:
                 if agent_id in presence.left and agent_id not in presence.tokens:
                     # Sent before its agent's token was withdrawn, but zenoh-python hands each

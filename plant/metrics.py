@@ -96,6 +96,7 @@ class RunMetrics:
         agents_gone: dict[str, str] | None = None,
         rejected: dict[str, int] | None = None,
         intruders: dict[str, dict[str, int]] | None = None,
+        duplicate_ids: dict[str, dict[str, int]] | None = None,
         silent_tokens: list[str] | None = None,
     ) -> dict[str, Any]:
         """The run's summary, as the record and `eciton run` report it (its fields are listed
@@ -143,6 +144,7 @@ class RunMetrics:
             "agents_gone": dict(agents_gone or {}),
             "rejected": dict(rejected or {}),
             "intruders": {a: dict(n) for a, n in (intruders or {}).items()},
+            "duplicate_ids": {a: dict(n) for a, n in (duplicate_ids or {}).items()},
             "silent_tokens": list(silent_tokens or []),
             "forces_clamped": self.forces_clamped,
         }

@@ -8,6 +8,14 @@ the plant on different threads) or again later (agents re-publish it until they 
 ignored, and a different one for an id already declared is refused (`redeclared`): the first
 declaration holds for the whole run, so no process can move an agent's mounting point.
 
+Each member has a *claimant*: the session (its Zenoh id, the ``sender`` the bus reads from a
+sample's attachment) whose declaration made it a member. While the member's token is present,
+whatever comes for its id from another session (a second process started with the same id) is
+refused as `duplicate_id` and reported once per id (a `duplicate_id` event): the first claimant
+keeps the id. Zenoh reports one token per key, whichever sessions declare it, so the second
+claimant's token adds nothing and its going takes nothing away. Once the token goes the claim
+ends, and the next session to declare (an agent restarted) is the new claimant.
+
 Zenoh's callback threads call on_alive, on_hardware and refuse with the plant's lock held; the
 driving loop applies the changes at a tick boundary (apply): a join or a leave is recorded, a
 leave drops the agent's force, each refused id is reported once per reason (`intruder` when it
@@ -30,6 +38,7 @@ NO_TOKEN = "no_token"  # from an id whose token is not present (and never was, o
 AFTER_LEAVE = "after_leave"  # from an agent whose token went: in flight when it left
 UNDECLARED = "undeclared"  # from a live token whose hardware declaration the plant has not got
 REDECLARED = "redeclared"  # a second, different declaration for an id already declared
+DUPLICATE_ID = "duplicate_id"  # for a member's id, from a session other than its claimant's
 
 
 class Presence:
@@ -50,13 +59,17 @@ class Presence:
         self.tokens: set[str] = set()  # ids whose liveliness token is present
         self.hardware: dict[str, AgentHardware] = {}  # accepted declarations, for the run
         self.held: dict[str, AgentHardware] = {}  # declarations waiting for their token
+        self.held_sender: dict[str, str] = {}  # id without token -> its first declarer's session
+        self.claimant: dict[str, str] = {}  # member -> the session whose declaration counted it
         self.live: set[str] = set()  # members: token present and declared
         self.left: set[str] = set()  # agents whose token went, until they come back
         self.changes: list[tuple[str, bool]] = []  # (agent_id, member) not applied yet
         self.undeclared_since: dict[str, float] = {}  # token without declaration -> since
         self.rejected: Counter[str] = Counter()  # reason -> messages refused
         self.intruders: dict[str, Counter[str]] = {}  # id without token -> reason -> count
-        self._to_report: list[tuple[str, str, str]] = []  # (agent_id, reason, message type)
+        self.duplicates: dict[str, Counter[str]] = {}  # claimed id -> message type -> count
+        # (agent_id, reason, message type, sender)
+        self._to_report: list[tuple[str, str, str, str]] = []
         self._reported: set[tuple[str, str]] = set()
         # The loop's only:
         self.seen: dict[str, float] = {}  # agent -> sim time it first joined
@@ -67,41 +80,65 @@ class Presence:
     def on_alive(self, agent_id: str, alive: bool) -> None:
         """A liveliness token appeared or went."""
         if alive:
+            if agent_id in self.tokens:
+                return  # already present: Zenoh reports a key's token once
             self.tokens.add(agent_id)
             self.left.discard(agent_id)
             held = self.held.pop(agent_id, None)
             if held is not None and agent_id not in self.hardware:
                 self.hardware[agent_id] = held
+            sender = self.held_sender.pop(agent_id, None)
             if agent_id in self.hardware:
+                if sender is not None:
+                    self.claimant[agent_id] = sender
                 self._member(agent_id, True)
             else:
                 self.undeclared_since[agent_id] = time.monotonic()
         else:
             self.tokens.discard(agent_id)
             self.undeclared_since.pop(agent_id, None)
+            self.claimant.pop(agent_id, None)  # the claim ends with the token
+            self.held_sender.pop(agent_id, None)
             self.left.add(agent_id)
             if agent_id in self.live:
                 self._member(agent_id, False)
 
-    def on_hardware(self, msg: AgentHardware) -> None:
-        """A hardware declaration: accepted, held for its token, ignored or refused."""
+    def on_hardware(self, msg: AgentHardware, sender: str = "") -> None:
+        """A hardware declaration from session ``sender``: accepted, held for its token,
+        ignored or refused."""
         agent_id = msg.agent_id
+        if not self.from_claimant(agent_id, sender, "AgentHardware"):
+            return  # a second session claiming a member's id
         known = self.hardware.get(agent_id)
-        if known is not None:
-            if known != msg:
-                self.refuse(agent_id, REDECLARED, "AgentHardware")
-            return  # the first declaration holds; a repeat is no news
+        if known is not None and known != msg:
+            self.refuse(agent_id, REDECLARED, "AgentHardware")
+            return  # the first declaration holds
         if agent_id not in self.tokens:
-            self.held[agent_id] = msg  # the token usually follows at once
+            self.held_sender.setdefault(agent_id, sender)  # the first declarer claims the id
+            if known is None:
+                self.held.setdefault(agent_id, msg)  # the token usually follows at once
             return
+        self.claimant.setdefault(agent_id, sender)
+        if known is not None:
+            return  # a repeat is no news
         self.hardware[agent_id] = msg
         self.undeclared_since.pop(agent_id, None)
         self._member(agent_id, True)
 
-    def admit(self, agent_id: str, what: str) -> bool:
-        """May a message (``what``: its type) of ``agent_id`` act? If not, it is counted."""
-        if agent_id in self.live:
+    def from_claimant(self, agent_id: str, sender: str, what: str) -> bool:
+        """False (and counted) if a message for ``agent_id`` comes from a session other than
+        the one that claimed the id while its token is present."""
+        claimant = self.claimant.get(agent_id)
+        if claimant is None or sender == claimant or agent_id not in self.tokens:
             return True
+        self.refuse(agent_id, DUPLICATE_ID, what, sender)
+        return False
+
+    def admit(self, agent_id: str, what: str, sender: str | None = None) -> bool:
+        """May a message (``what``: its type) of ``agent_id`` from session ``sender`` act (None:
+        any session)? If not, it is counted."""
+        if agent_id in self.live:
+            return sender is None or self.from_claimant(agent_id, sender, what)
         if agent_id in self.tokens:
             self.refuse(agent_id, UNDECLARED, what)
         elif agent_id in self.left:
@@ -110,14 +147,16 @@ class Presence:
             self.refuse(agent_id, NO_TOKEN, what)
         return False
 
-    def refuse(self, agent_id: str, reason: str, what: str) -> None:
+    def refuse(self, agent_id: str, reason: str, what: str, sender: str = "") -> None:
         """Count a refused message; reported in the record once per (id, reason)."""
         self.rejected[reason] += 1
         if reason == NO_TOKEN:
             self.intruders.setdefault(agent_id, Counter())[what] += 1
+        elif reason == DUPLICATE_ID:
+            self.duplicates.setdefault(agent_id, Counter())[what] += 1
         if (agent_id, reason) not in self._reported:
             self._reported.add((agent_id, reason))
-            self._to_report.append((agent_id, reason, what))
+            self._to_report.append((agent_id, reason, what, sender))
 
     def _member(self, agent_id: str, member: bool) -> None:
         if member:
@@ -143,6 +182,7 @@ class Presence:
             changes, self.changes = self.changes, []
             reports, self._to_report = self._to_report, []
             hardware = dict(self.hardware)
+            claimants = dict(self.claimant)
             silent = self._silent_tokens(final)
         gone = []
         for agent_id, member in changes:
@@ -164,7 +204,19 @@ class Presence:
                 self.dropped[agent_id] = "left"
                 gone.append(agent_id)
                 self.events.emit("leave", agent_id, "liveliness token withdrawn")
-        for agent_id, reason, what in reports:
+        for agent_id, reason, what, sender in reports:
+            if reason == DUPLICATE_ID:
+                self.events.emit(
+                    DUPLICATE_ID,
+                    agent_id,
+                    f"a second session claims {agent_id}: its {what} refused, the first "
+                    "claimant kept",
+                    reason=reason,
+                    type=what,
+                    session=sender,
+                    claimant=claimants.get(agent_id, ""),
+                )
+                continue
             kind = "intruder" if reason == NO_TOKEN else "refused"
             self.events.emit(kind, agent_id, f"{what} refused: {reason}", reason=reason, type=what)
         for agent_id in silent:

@@ -167,10 +167,10 @@ class PlantProcess:
             )  # fmt: skip
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
-    def _on_force(self, _key: str, msg: AgentForce) -> None:
+    def _on_force(self, _key: str, msg: AgentForce, sender: str) -> None:
         """Lockstep: an answer (on Zenoh's callback thread)."""
         assert self.barrier is not None
-        self.barrier.on_force(msg, time.monotonic())
+        self.barrier.on_force(msg, time.monotonic(), sender)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -183,15 +183,18 @@ class PlantProcess:
                 self.barrier.on_leave(agent_id)
             self.cond.notify_all()
 
-    def _on_hardware(self, _key: str, msg: AgentHardware) -> None:
+    def _on_hardware(self, _key: str, msg: AgentHardware, sender: str) -> None:
         with self.cond:
-            self.presence.on_hardware(msg)
+            self.presence.on_hardware(msg, sender)
 
-    def _on_telemetry(self, _key: str, msg: AgentTelemetry) -> None:
+    def _on_telemetry(self, _key: str, msg: AgentTelemetry, sender: str) -> None:
         with self.cond:
             # Status only: from any live token (also before its declaration is in) and the last
-            # one of an agent that has just left; from anyone else it is refused (no_token).
+            # one of an agent that has just left; from anyone else it is refused (no_token), and
+            # so is a second session's for a member's id (duplicate_id).
             presence, agent_id = self.presence, msg.agent_id
+            if not presence.from_claimant(agent_id, sender, "AgentTelemetry"):
+                return
             if (
                 agent_id in presence.tokens
                 or agent_id in presence.left
@@ -244,9 +247,11 @@ class PlantProcess:
                 inbox,
             )
             if cfg.lockstep:
-                bus.subscribe(keys.all_forces, AgentForce, self._on_force)
-            bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware)
-            bus.subscribe(keys.all_telemetry, AgentTelemetry, self._on_telemetry)
+                bus.subscribe(keys.all_forces, AgentForce, self._on_force, with_sender=True)
+            bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware, with_sender=True)
+            bus.subscribe(
+                keys.all_telemetry, AgentTelemetry, self._on_telemetry, with_sender=True
+            )
             bus.watch_liveliness(keys.all_alive, self._on_alive)
             bus.declare_token(keys.plant_alive)
             self._wait_for_agents()
@@ -287,6 +292,7 @@ class PlantProcess:
                 agents_gone=dict(sorted(presence.dropped.items())),
                 rejected=dict(sorted(presence.rejected.items())),
                 intruders={a: presence.intruders[a] for a in sorted(presence.intruders)},
+                duplicate_ids={a: presence.duplicates[a] for a in sorted(presence.duplicates)},
                 silent_tokens=sorted(presence.silent),
             )
 

@@ -59,7 +59,7 @@ class ForceInbox(Protocol):
 
     foreign_stamps: int
 
-    def drain_stamped(self) -> list[tuple[str, AgentForce, float | None]]: ...
+    def drain_stamped(self) -> list[tuple[str, AgentForce, float | None, str]]: ...
 
 
 def _arrived(arrival: tuple[float, AgentForce]) -> float:
@@ -211,8 +211,8 @@ class RealtimeStepper:
         newest = self.core.seq  # the newest state published
         oldest = newest - self.core.config.stale_ticks
         with presence.cond:
-            for _key, msg, arrived in drained:
-                if not self._admit(msg, newest, oldest):
+            for _key, msg, arrived, sender in drained:
+                if not self._admit(msg, newest, oldest, sender):
                     continue
                 # our session's stamp on arrival (None: stamped elsewhere, see the warning)
                 received = now if arrived is None else min(arrived, now)
@@ -220,10 +220,11 @@ class RealtimeStepper:
                 arrivals.append((received, msg))
         return arrivals
 
-    def _admit(self, msg: AgentForce, newest: int, oldest: int) -> bool:
-        """May this force act? The first rule it breaks is its reason (the caller holds cond)."""
+    def _admit(self, msg: AgentForce, newest: int, oldest: int, sender: str | None = None) -> bool:
+        """May this force (from session ``sender``) act? The first rule it breaks is its
+        reason (the caller holds cond)."""
         presence, agent_id, seq = self.presence, msg.agent_id, msg.seq
-        if not presence.admit(agent_id, "AgentForce"):
+        if not presence.admit(agent_id, "AgentForce", sender):
             return False
         reason = None
         if seq > newest:

@@ -76,6 +76,54 @@ def test_a_second_different_declaration_is_refused_and_the_first_holds():
     assert tuple(msg["forces"]["a0"]["r"]) == R_I
 
 
+def claim(rig: Rig, agent_id: str, session: str, r=R_I) -> None:
+    """Session ``session`` declares ``agent_id`` and (as Zenoh reports it) its token."""
+    with rig.cond:
+        rig.presence.on_hardware(AgentHardware(agent_id, r), session)
+        rig.presence.on_alive(agent_id, True)
+
+
+def answer_from(rig: Rig, session: str, agent_id: str, seq: int, f) -> None:
+    rig.barrier.on_force(AgentForce(agent_id, seq, f, 0.0, 0.0), time.monotonic(), session)
+
+
+def test_a_second_session_claiming_a_live_id_is_refused_and_reported_once():
+    rig = Rig([])
+    claim(rig, "a0", "first")
+    claim(rig, "a0", "second")  # the same declaration, from another session
+    rig.open()
+    answer_from(rig, "second", "a0", 0, (9.0, 0.0))  # comes first: refused, tick still open
+    assert rig.barrier.open_tick == 0 and rig.barrier.waiting == {"a0"}
+    answer_from(rig, "first", "a0", 0, (1.0, 0.0))
+    assert rig.acted(0) == {"a0": (1.0, 0.0)}
+    answer_from(rig, "second", "a0", 1, (9.0, 0.0))
+    with rig.cond:
+        rig.presence.on_hardware(AgentHardware("a0", (0.0, 0.2)), "second")  # moved: no matter
+    answer_from(rig, "first", "a0", 1, (2.0, 0.0))
+    assert rig.acted(1) == {"a0": (2.0, 0.0)}
+    assert rig.presence.rejected == {"duplicate_id": 4}
+    assert rig.presence.duplicates == {"a0": {"AgentHardware": 2, "AgentForce": 2}}
+    assert rig.metrics.duplicate_answers == 0  # refused before the barrier, never an answer
+    assert rig.event_kinds("a0") == ["join", "duplicate_id"]  # one join: no second claim
+    [event] = [e for e in rig.record.event_msgs if e["kind"] == "duplicate_id"]
+    assert (event["data"]["session"], event["data"]["claimant"]) == ("second", "first")
+    assert event["data"]["type"] == "AgentHardware"
+
+
+def test_once_the_token_goes_the_next_session_to_declare_claims_the_id():
+    rig = Rig([])
+    claim(rig, "a0", "first")
+    rig.open()
+    answer_from(rig, "first", "a0", 0, (1.0, 0.0))
+    rig.leave("a0")
+    claim(rig, "a0", "restarted")  # declaration before the token, as an agent joins
+    with rig.cond:
+        assert rig.presence.live == {"a0"}
+        assert not rig.presence.admit("a0", "AgentForce", "first")
+        assert rig.presence.admit("a0", "AgentForce", "restarted")
+    assert rig.presence.rejected == {"duplicate_id": 1}
+
+
 def test_a_force_above_the_rating_acts_clipped_to_it_with_its_direction_kept():
     rig = Rig([])
     declare(rig, "a0", f_max=2.0)
@@ -171,9 +219,9 @@ class ListInbox:
     foreign_stamps = 0
 
     def __init__(self) -> None:
-        self.items: list[tuple[str, AgentForce, float | None]] = []
+        self.items: list[tuple[str, AgentForce, float | None, str]] = []
 
-    def drain_stamped(self) -> list[tuple[str, AgentForce, float | None]]:
+    def drain_stamped(self) -> list[tuple[str, AgentForce, float | None, str]]:
         items, self.items = self.items, []
         return items
 
@@ -199,9 +247,11 @@ class Stepper:
                 self.presence.on_hardware(AgentHardware(agent_id, R_I, f_max))
                 self.presence.on_alive(agent_id, True)
 
-    def arrive(self, agent_id: str, seq: int, f=(1.0, 0.0)) -> list[int]:
-        """Hand the stepper one force; the seqs of the forces it admitted."""
-        self.inbox.items.append(("k", AgentForce(agent_id, seq, f, 0.0), time.monotonic()))
+    def arrive(self, agent_id: str, seq: int, f=(1.0, 0.0), sender: str = "") -> list[int]:
+        """Hand the stepper one force (from session ``sender``); the seqs of the forces it
+        admitted."""
+        force = AgentForce(agent_id, seq, f, 0.0)
+        self.inbox.items.append(("k", force, time.monotonic(), sender))
         return [msg.seq for _, msg in self.stepper.take_arrivals()]
 
 
@@ -253,10 +303,20 @@ def test_realtime_refuses_undeclared_and_tokenless_forces_and_names_the_intruder
 def test_realtime_applies_a_force_at_the_declared_point_clipped_to_the_rating():
     s = Stepper({"a0": 1.5})
     s.core.seq = 0
-    s.inbox.items.append(("k", AgentForce("a0", 0, (0.0, -1e9), 0.0), time.monotonic()))
+    s.inbox.items.append(("k", AgentForce("a0", 0, (0.0, -1e9), 0.0), time.monotonic(), ""))
     ((received, msg),) = s.stepper.take_arrivals()
     s.stepper._apply(received, msg)
     slot = s.core.forces["a0"]
     assert slot.r == R_I
     assert slot.f == pytest.approx((0.0, -1.5), rel=1e-12)
     assert s.metrics.forces_clamped == 1
+
+
+def test_realtime_refuses_a_force_for_a_member_from_another_session():
+    s = Stepper({"a0": None})  # declared by an unnamed session ("")
+    s.core.seq = 3
+    assert s.arrive("a0", 3, sender="") == [3]
+    assert s.arrive("a0", 3, (1e300, 0.0), sender="babbler") == []
+    assert s.arrive("a0", 3, sender="?") == []
+    assert s.presence.rejected == {"duplicate_id": 2}
+    assert s.presence.duplicates == {"a0": {"AgentForce": 2}}

@@ -171,6 +171,38 @@ def test_bus_put_and_publisher_put_both_deliver(pair: tuple[Bus, Bus]) -> None:
     assert events.items[1].data == {"n": 1}
 
 
+def test_a_put_on_an_agent_key_names_its_session_and_a_forged_name_is_told_apart(
+    pair: tuple[Bus, Bus],
+) -> None:
+    """Every put on a per-agent key carries its session's Zenoh id (the sender the plant tells
+    two claimants of one id apart by); a put without one is unnamed, a malformed one invalid."""
+    plant, agent = pair
+    got: Inbox[tuple[int, str]] = Inbox()
+    plant.subscribe(
+        K.all_forces, AgentForce, lambda _k, m, s: got.put((m.seq, s)), with_sender=True
+    )
+    events: Inbox[str] = Inbox()
+    agent.subscribe(K.events, PlantEvent, lambda _k, _m, s: events.put(s), with_sender=True)
+    pub = agent.publisher(K.force("a1"))
+    assert pub.wait_for_subscribers(WAIT)
+    pub.put(force(0))
+    agent.put(K.force("a1"), force(1))
+    agent.put_raw(K.force("a1"), encode(force(2)), attachment=None)
+    agent.put_raw(K.force("a1"), encode(force(3)), attachment=b"0123abcd")
+    agent.put_raw(K.force("a1"), encode(force(4)), attachment=b"not/an id")
+    agent.put_raw(K.force("a1"), encode(force(5)), attachment=b"9" * 65)
+    assert got.wait_for(lambda xs: len(xs) == 6)
+    assert got.items == [
+        (0, agent.zid), (1, agent.zid), (2, ""), (3, "0123abcd"), (4, "?"), (5, "?"),
+    ]  # fmt: skip
+    assert len(agent.zid) >= 16 and agent.zid != plant.zid
+    ev_pub = plant.publisher(K.events)
+    assert ev_pub.wait_for_subscribers(WAIT)
+    ev_pub.put(PlantEvent("start", 0.0))  # not a per-agent key: nothing attached
+    assert events.wait_for(lambda xs: len(xs) == 1)
+    assert events.items == [""]
+
+
 def _take_within(latest: Latest[M], timeout: float = WAIT) -> M | None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -666,8 +698,9 @@ def test_a_stamped_inbox_gives_each_message_its_arrival_time(
     assert done.wait_for(lambda items: len(items) == 1)
     drained = inbox.drain_stamped()
     drained_at = time.monotonic()
-    assert [m.seq for _, m, _ in drained] == list(range(20))
-    arrivals = [arrival for _, _, arrival in drained]
+    assert [m.seq for _, m, _, _ in drained] == list(range(20))
+    assert {sender for *_, sender in drained} == {agent.zid}  # each names its session
+    arrivals = [arrival for _, _, arrival, _ in drained]
     if not stamp_arrivals:
         assert arrivals == [None] * 20
         return
@@ -703,8 +736,9 @@ def test_a_stamp_put_on_by_a_router_on_the_way_gives_no_arrival_time(
     state_pub.put(state(0))
     assert done.wait_for(lambda items: len(items) == 1)
     drained = inbox.drain_stamped()
-    assert [m.seq for _, m, _ in drained] == list(range(5))
-    arrivals = [arrival for _, _, arrival in drained]
+    assert [m.seq for _, m, _, _ in drained] == list(range(5))
+    assert {sender for *_, sender in drained} == {agent.zid}  # the agent's, not the router's
+    arrivals = [arrival for _, _, arrival, _ in drained]
     if router_stamps:
         assert arrivals == [None] * 5 and inbox.foreign_stamps == 5
     else:
