@@ -54,10 +54,18 @@ MEMBERSHIP_KINDS = frozenset(
 REALTIME_DELAY_PERIODS = 2.0
 MARGIN_MAX_PERIODS = 10.0  # delay_margin's scan bound (a margin there is "at least")
 PREDICTION_HORIZON = 120.0  # [s sim] the reference simulator's longest prediction
+ONE_SIDE_TOL = 1e-9  # [rad] a gap this close to half a turn is half a turn (mirrored agents)
 FINISH_BUDGET = 3.0  # [s wall] at the end of the run, for the deferred margins and predictions
 # What a fault that was due does to the next leave or stale of its agent.
 LEAVE_CAUSE = {"kill": "killed", "leave": "left"}
-STALE_CAUSE = {"freeze": "frozen", "link_cut": "cut off", "link_loss": "lost its link"}
+# A killed agent's forces may stop before its token goes (the stale comes first): still killed.
+STALE_CAUSE = {
+    "freeze": "frozen",
+    "link_cut": "cut off",
+    "link_loss": "lost its link",
+    "plant_freeze": "stale after the plant froze",
+    **LEAVE_CAUSE,
+}
 
 
 @dataclass(frozen=True)
@@ -104,10 +112,18 @@ def degenerate_words(r: dict[str, tuple[float, float]]) -> str:
 
 
 def one_side(points: list[tuple[float, float]]) -> bool:
-    """Whether every point lies strictly on one side of some line through the centre."""
+    """Whether every point lies strictly on one side of some line through the centre (all r_i
+    in one open half-plane).
+
+    So it is when, going round the centre, some angular gap between neighbouring points is
+    wider than half a turn: the line through the centre inside that gap has them all on one
+    side. Two mirrored points (a gap of exactly half a turn) are not on one side.
+    """
+    if not points:
+        return False
     angles = np.sort(np.arctan2([p[1] for p in points], [p[0] for p in points]))
     gaps = np.diff(np.concatenate([angles, [angles[0] + 2 * np.pi]]))
-    return False
+    return bool(gaps.max() > np.pi + ONE_SIDE_TOL)
 
 
 def resultant_T(r: np.ndarray, controller: str) -> np.ndarray:
@@ -328,8 +344,8 @@ class VerdictObserver:
             if time.monotonic() > deadline:
                 v.deferred = f"not computed: past the {budget:g} s budget at the end of the run"
                 continue
-            if not v.assessed.get("stable") or not v.assessed.get("sampled_stable"):
-                v.deferred = "done"  # no margin (unstable without delay), no settling
+            if not v.assessed.get("stable") or v.assessed.get("adaptive"):
+                v.deferred = "done"  # no margin (unstable in continuous time), no settling
                 continue
             key = frozenset(v.acting)
             if key not in margins:
@@ -337,8 +353,10 @@ class VerdictObserver:
                 T = resultant_T(pts, s.controller)
                 m = delay_margin(T, s.gains, s.params.m, s.params.I, s.period, MARGIN_MAX_PERIODS)
                 margins[key] = (m, m is not None and m >= MARGIN_MAX_PERIODS * s.period - 1e-12)
+            # The margin also where the assumed delay is past it: by how much it is short.
             v.margin, v.margin_capped = margins[key]
-            v.settling = predict(v.acting, s, v.y)
+            if v.assessed.get("sampled_stable"):  # a prediction only for a loop that holds
+                v.settling = predict(v.acting, s, v.y)
             v.deferred = "done"
         out = []
         for v in merged:

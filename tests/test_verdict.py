@@ -294,3 +294,86 @@ def test_the_plant_reads_the_gains_of_the_launchers_scenario():
     config = config_from_args(p.parse_args([*argv, "--scenario-json", scenario]))
     assert config.gains == Gains(3.0, 2.0) and config.controller == "centralized"
     assert config_from_args(p.parse_args(argv)).gains is None
+
+
+@pytest.mark.parametrize(
+    ("degrees", "is_one_side"),
+    [
+        ([0.0, 90.0], True),
+        ([10.0, 170.0], True),
+        ([0.0, 179.0], True),
+        ([350.0, 20.0, 100.0], True),  # across the x axis, still within half a turn
+        ([0.0, 180.0], False),  # mirrored: on a line through the centre, not on one side
+        ([0.0, 90.0, 180.0], False),  # a closed half-plane only
+        ([0.0, 120.0, 240.0], False),
+        ([0.0, 90.0, 100.0, 220.0], False),  # the paper's Fig. 3 formation
+    ],
+)
+def test_one_side_is_an_open_half_plane_through_the_centre(degrees, is_one_side):
+    run = started({f"a{k}": d for k, d in enumerate(degrees)})
+    said = "one side of the centre" in run.verdicts()[0]["data"]["degenerate"]
+    assert said is is_one_side
+
+
+def test_one_side_does_not_depend_on_how_far_out_the_agents_are():
+    run = Run()
+    run.join("a0", r=(0.02, 0.0))
+    run.join("a1", r=(0.0, 0.3))
+    run.emit("start")
+    assert "one side of the centre" in run.verdicts()[0]["detail"]
+
+
+def test_eig_T_is_the_corrected_closed_form_of_eqs_18_19():
+    """lambda = 1/2 [N, N + delta, N - delta], delta^2 = sum(r_y/|r|^2) sum(r_y)
+    + sum(r_x/|r|^2) sum(r_x), for mounting points off a circle too."""
+    points = [(0.2, 0.0), (0.0, 0.1), (-0.05, 0.15), (0.1, -0.3)]
+    run = Run()
+    for k, p in enumerate(points):
+        run.join(f"a{k}", r=p)
+    run.emit("start")
+    sx = sum(x for x, _ in points)
+    sy = sum(y for _, y in points)
+    sx_over = sum(x / (x * x + y * y) for x, y in points)
+    sy_over = sum(y / (x * x + y * y) for x, y in points)
+    delta = np.sqrt(complex(sy_over * sy + sx_over * sx))
+    n = len(points)
+    expected = np.sort_complex(0.5 * np.array([n, n + delta, n - delta]))
+    np.testing.assert_allclose(eig_of(run.verdicts()[0]), expected, atol=1e-12)
+
+
+def test_real_time_judges_the_sampled_loop_two_periods_late_and_still_gives_its_margin():
+    # Gains that the 100 Hz loop holds with no delay but not two periods late.
+    gains = Gains(150.0, 30.0)
+    lockstep = VerdictSettings.for_run(gains, ObjectParams(), 100.0, True, "decentralized")
+    realtime = VerdictSettings.for_run(gains, ObjectParams(), 100.0, False, "decentralized")
+    assert lockstep.delay == 0.0 and realtime.delay == pytest.approx(0.02)
+    T = resultant_T(np.array([rim(d) for d in ANGLES.values()]), "decentralized")
+    p = ObjectParams()
+    assert sampled_stability(T, gains, p.m, p.I, 0.01, 0.0).stable
+    assert not sampled_stability(T, gains, p.m, p.I, 0.01, 0.02).stable
+    verdicts = {}
+    for name, settings in (("lockstep", lockstep), ("realtime", realtime)):
+        run = Run(settings)
+        for a, deg in ANGLES.items():
+            run.join(a, deg)
+        run.emit("start")
+        verdicts[name] = (run.verdicts()[0], run.observer.finish()[0])
+    event, final = verdicts["realtime"]
+    assert event["data"]["stable"] is True and event["data"]["sampled_stable"] is False
+    assert "UNSTABLE as the firmware samples it at 100 Hz with 20 ms delay" in event["detail"]
+    margin = final["margin_s"]
+    assert margin is not None and 0 < margin < 0.02 and final["settling_s"] is None
+    assert sampled_stability(T, gains, p.m, p.I, 0.01, 0.98 * margin).stable
+    assert not sampled_stability(T, gains, p.m, p.I, 0.01, 1.02 * margin).stable
+    assert f"margin {1e3 * margin:.0f} ms" in summary_line(final)
+    event, final = verdicts["lockstep"]
+    assert event["data"]["sampled_stable"] is True and final["margin_s"] == pytest.approx(margin)
+
+
+def test_a_killed_agent_whose_forces_stop_before_its_token_goes_is_killed():
+    run = started()
+    run.t = 1.0
+    run.fault("kill", "a1")
+    run.emit("stale", "a1", "no force for 0.05 s")
+    run.emit("leave", "a1", "liveliness token withdrawn")
+    assert [v["data"]["cause"] for v in run.verdicts()[1:]] == ["a1 killed"]
