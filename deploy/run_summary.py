@@ -26,30 +26,39 @@ def _fmt(v: object, unit: str = "", spec: str = ".3f") -> str:
 
 
 def print_summary(s: dict) -> None:
-    print(
+    for line in summary_lines(s):
+        print(line)
+
+
+def summary_lines(s: dict) -> list[str]:
+    """The summary `eciton run` prints, line by line, from the run's summary dict alone.
+
+    Reads the plant's figures (``run``, ``clock``, ``end_reason``, ``sim_time``, ...), and where
+    present ``formation``, ``faults``, ``membership`` (or the plant's ``membership_events``),
+    ``verdicts``, ``agents_failed``, ``rejections``, ``record`` and ``plot``.
+    """
+    lines = [
         f"run {s['run']} ({s['clock']}): ended by {s['end_reason']} at "
         f"t = {s['sim_time']:.2f} s after {s['wall_time']:.2f} s of wall time "
-        f"(x{_fmt(s.get('real_time_factor'), '', '.2f')} real time)"
-    )
-    print(
+        f"(x{_fmt(s.get('real_time_factor'), '', '.2f')} real time)",
         f"  settling time   : {_fmt(s['settling_time'], ' s')}   converged: {s['converged']}"
-        f"   final ||e|| = {s['final_error']:.3g}"
+        f"   final ||e|| = {s['final_error']:.3g}",
+    ]
+    formation = formation_text(s.get("formation") or [])
+    if formation:
+        lines.append(f"  formation       : {formation}")
+    lines.append(
+        f"  agents          : {len(s['agents_seen'])} seen, dropped: {dropped_text(dropped(s))}"
     )
-    print(
-        f"  agents          : {len(s['agents_seen'])} seen, dropped: "
-        f"{', '.join(s['agents_dropped']) or 'none'}"
-    )
-    print(
+    lines += [
         f"  latency p50/p99 : {_fmt(s['latency_p50_ms'], ' ms', '.2f')} / "
         f"{_fmt(s['latency_p99_ms'], ' ms', '.2f')} (plant -> agent -> plant, less"
-        " the agent's hold from arrival to answer)"
-    )
-    print(
+        " the agent's hold from arrival to answer)",
         f"  control delay   : {_fmt(s['control_delay_p50_ms'], ' ms', '.2f')} / "
-        f"{_fmt(s['control_delay_p99_ms'], ' ms', '.2f')} (state published -> its force acts)"
-    )
+        f"{_fmt(s['control_delay_p99_ms'], ' ms', '.2f')} (state published -> its force acts)",
+    ]
     share = s.get("fresh_tick_share")
-    print(
+    lines.append(
         f"  fresh ticks     : {_fmt(None if share is None else 100 * share, ' %', '.1f')} "
         f"(every live agent's force from state <= 2 ticks old)"
     )
@@ -61,23 +70,245 @@ def print_summary(s: dict) -> None:
         )
         if s.get("answers_after_leave"):
             barrier += f", answers after their agent left: {s['answers_after_leave']}"
-    print(
+    lines.append(
         f"  overruns        : {s['agent_overruns']} of {s['agent_ticks']} agent ticks; "
         f"plant stalls: {s['plant_stalls']}{barrier}"
     )
-    print(f"  cold start      : {_fmt(s.get('cold_start_s'), ' s', '.2f')}")
-    for f in s.get("faults") or []:
-        print(
-            f"  fault           : {f['signal']} to {f['agent_id']} asked at t = "
-            f"{f['asked_t']:.3f} s, sent at {f['applied_t']:.3f} s, the plant saw it leave at "
-            f"{_fmt(f['noticed_t'], ' s')}"
-        )
+    lines.append(f"  cold start      : {_fmt(s.get('cold_start_s'), ' s', '.2f')}")
+    lines += [f"  fault           : {fault_text(f)}" for f in faults(s)]
+    changes = change_lines(s)
+    if changes:
+        lines.append("  changes of the acting agents, each with its verdict:")
+        lines += [f"    {line}" for line in changes]
     rej = s.get("rejections") or {}
-    print(f"  rejected msgs   : {sum(rej.values())} {rej if rej else ''}")
-    print(
-        f"  record          : {s['record']}"
-        + (f"\n  plot            : {s['plot']}" if s.get("plot") else "")
-    )
+    lines.append(f"  rejected msgs   : {sum(rej.values())} {rej if rej else ''}")
+    lines.append(f"  record          : {s['record']}")
+    if s.get("plot"):
+        lines.append(f"  plot            : {s['plot']}")
+    return lines
+
+
+# --- the formation, the faults and the membership, in words ---------------------------------
+
+FORMATION_SHOWN = 12  # agents listed one by one; a larger formation is shortened
+
+
+def formation_text(formation: list[dict]) -> str:
+    """[{agent_id, angle_deg, r, joins_at}] -> "4 agents: a0 0°, a1 90°, ...; j0 45° joins at
+    t = 1.00 s" ("" for none). A mounting point off the object's rim shows its radius."""
+    if not formation:
+        return ""
+    radii = [float(np.hypot(*a["r"])) for a in formation if a.get("r") is not None]
+    common = radii and max(radii) - min(radii) < 1e-9
+
+    def one(a: dict) -> str:
+        text = f"{a['agent_id']} {float(a['angle_deg']):.4g}°"
+        if not common and a.get("r") is not None:
+            text += f" (|r| = {float(np.hypot(*a['r'])):.3g} m)"
+        if a.get("joins_at") is not None:
+            text += f" joins at t = {float(a['joins_at']):.2f} s"
+        return text
+
+    start = [a for a in formation if a.get("joins_at") is None]
+    later = [a for a in formation if a.get("joins_at") is not None]
+    parts = [one(a) for a in start]
+    if len(parts) > FORMATION_SHOWN:
+        parts = [*parts[:4], "...", *parts[-2:]]
+    text = f"{len(start)} agent{'' if len(start) == 1 else 's'}: {', '.join(parts)}"
+    if common:
+        text += f" at |r| = {radii[0]:.3g} m"
+    if later:
+        text += "; " + ", ".join(one(a) for a in later)
+    return text
+
+
+SIGNAL_KINDS = {"SIGKILL": "kill", "SIGTERM": "leave", "SIGSTOP": "freeze"}
+
+
+def faults(s: dict) -> list[dict]:
+    """The run's faults as {kind, agents, asked_t, applied_t, noticed_t, duration, params}.
+
+    From ``faults``; an entry of one signal to one agent ({agent_id, signal, ...}) is read as
+    its kind. Without ``faults``, the plant's `fault` events in ``membership_events`` (when
+    they were applied; what noticed them is not known there)."""
+    if "faults" in s:
+        out = []
+        for f in s["faults"] or []:
+            if "kind" not in f:  # one signal to one agent
+                signal = str(f.get("signal", ""))
+                f = {
+                    **f,
+                    "kind": SIGNAL_KINDS.get(signal, signal.lower() or "fault"),
+                    "agents": [f["agent_id"]] if f.get("agent_id") else [],
+                }
+            out.append(f)
+        return out
+    return [
+        {
+            "kind": (e.get("data") or {}).get("fault_kind", ""),
+            "agents": list((e.get("data") or {}).get("agents") or []),
+            "asked_t": (e.get("data") or {}).get("asked_t"),
+            "applied_t": e.get("t"),
+            "noticed_t": None,
+            "duration": (e.get("data") or {}).get("duration"),
+            "params": (e.get("data") or {}).get("params") or {},
+        }
+        for e in s.get("membership_events") or []
+        if e.get("kind") == "fault"
+    ]
+
+
+def _t(v: object) -> str:
+    return f"{float(v):.3f} s"  # type: ignore[arg-type]
+
+
+def fault_text(f: dict) -> str:
+    """ "kill a2, a4 asked at t = 1.000 s, applied at 1.000 s, noticed at 1.020 s"."""
+    from plant.verdict import ids_text
+
+    agents = ids_text([str(a) for a in f.get("agents") or []]) or "the run"
+    what = f"{f.get('kind', 'fault')} {agents}"
+    if f.get("duration") is not None:
+        what += f" for {float(f['duration']):g} s"
+    params = f.get("params") or {}
+    if params:
+        what += " (" + ", ".join(f"{k} {v}" for k, v in params.items()) + ")"
+    asked = f.get("asked_t")
+    text = what + ("" if asked is None else f" asked at t = {_t(asked)}")
+    if f.get("applied_t") is None:
+        return text + ", never applied"
+    text += f", applied at {_t(f['applied_t'])}"
+    if f.get("noticed_t") is None:
+        return text + ", the plant noticed nothing"
+    late = float(f["noticed_t"]) - float(f["applied_t"])
+    return text + f", noticed at {_t(f['noticed_t'])} ({1e3 * late:.0f} ms after)"
+
+
+# The plant's own names for the same changes, as the launcher's ``membership`` names them.
+MEMBERSHIP_ALIASES = {
+    "join": "join",
+    "leave": "leave",
+    "stale": "stale",
+    "barrier_timeout": "stale",
+    "fresh": "fresh",
+    "recovered": "fresh",
+    "barrier_rejoin": "fresh",
+}
+
+
+def membership(s: dict) -> list[dict]:
+    """Every membership change {kind: join|leave|stale|fresh, t, agent_id, detail}, in order:
+    ``membership`` if present, else the plant's ``membership_events``."""
+    source = s.get("membership")
+    if source is None:
+        source = s.get("membership_events") or []
+    out = []
+    for e in source:
+        kind = MEMBERSHIP_ALIASES.get(str(e.get("kind")))
+        if kind is not None:
+            out.append(
+                {
+                    "kind": kind,
+                    "t": float(e["t"]),
+                    "agent_id": str(e.get("agent_id") or ""),
+                    "detail": str(e.get("detail") or ""),
+                }
+            )
+    return out
+
+
+def _fault_before(fs: list[dict], agent: str, t: float, kinds: tuple[str, ...]) -> dict | None:
+    """The last fault of one of ``kinds`` on ``agent`` applied (or asked) at or before t."""
+    best = None
+    for f in fs:
+        at = f.get("applied_t", f.get("asked_t"))
+        if f.get("kind") not in kinds or agent not in (f.get("agents") or []) or at is None:
+            continue
+        if float(at) <= t + 1e-9 and (best is None or float(at) >= float(best["_at"])):
+            best = {**f, "_at": at}
+    return best
+
+
+def dropped(s: dict) -> list[dict]:
+    """Each time an agent stopped acting, and how: {agent_id, how, t, stale_t, back_t, why}.
+
+    ``how`` is ``crashed`` (its token went after a kill, or its process exited with an error,
+    or its link's lease expired), ``left`` (its token went after a clean leave, or with no
+    fault asked: the token alone cannot tell a clean exit from a crash), ``stale_back`` (its
+    forces went stale at ``t`` and came back at ``back_t``) or ``stale`` (stale to the end).
+    A stale that ends in a leave is that leave, from ``stale_t``.
+    """
+    fs = faults(s)
+    failed = s.get("agents_failed") or {}
+    out: list[dict] = []
+    stale_since: dict[str, float] = {}
+    for e in membership(s):
+        agent, t = e["agent_id"], e["t"]
+        if e["kind"] == "stale":
+            stale_since.setdefault(agent, t)
+        elif e["kind"] == "fresh" and agent in stale_since:
+            since = stale_since.pop(agent)
+            fault = _fault_before(fs, agent, since, ("freeze", "link_cut", "link_loss"))
+            why = "" if fault is None else f"{fault['kind']}"
+            out.append(dict(agent_id=agent, how="stale_back", t=since, back_t=t, why=why))
+        elif e["kind"] == "leave":
+            since = stale_since.pop(agent, None)
+            kill = _fault_before(fs, agent, since if since is not None else t, ("kill",))
+            clean = _fault_before(fs, agent, since if since is not None else t, ("leave",))
+            detail = e["detail"].lower()
+            if kill is not None and (clean is None or kill["_at"] >= clean["_at"]):
+                how, why = "crashed", "killed"
+            elif clean is not None:
+                how, why = "left", "clean leave"
+            elif agent in failed:
+                how, why = "crashed", f"exited with code {failed[agent]}"
+            elif "lease" in detail:
+                how, why = "crashed", e["detail"]
+            else:
+                how, why = "left", "token withdrawn, no fault asked"
+            out.append(dict(agent_id=agent, how=how, t=t, stale_t=since, why=why))
+    for agent, since in stale_since.items():
+        fault = _fault_before(fs, agent, since, ("freeze", "link_cut", "link_loss", "kill"))
+        why = "" if fault is None else f"{fault['kind']}"
+        out.append(dict(agent_id=agent, how="stale", t=since, why=why))
+    return sorted(out, key=lambda d: (d["t"], d["agent_id"]))
+
+
+def dropped_text(entries: list[dict]) -> str:
+    """The ``dropped`` entries in words, "none" for none."""
+    if not entries:
+        return "none"
+    parts = []
+    for d in entries:
+        why = f" ({d['why']})" if d.get("why") else ""
+        at = f"at t = {d['t']:.2f} s"
+        if d["how"] == "crashed":
+            text = f"{d['agent_id']} crashed {at}{why}"
+        elif d["how"] == "left":
+            text = f"{d['agent_id']} left {at}{why}"
+        elif d["how"] == "stale_back":
+            text = f"{d['agent_id']} went stale {at}{why} and came back at {d['back_t']:.2f} s"
+        else:
+            text = f"{d['agent_id']} went stale {at}{why} and never came back"
+        if d.get("stale_t") is not None and d["stale_t"] < d["t"] - 1e-9:
+            text += f", its forces stale from {d['stale_t']:.2f} s"
+        parts.append(text)
+    return "; ".join(parts)
+
+
+def change_lines(s: dict) -> list[str]:
+    """One line per change of the acting set with its verdict (the plant's ``verdicts``:
+    plant.verdict.summary_line); without verdicts, one line per membership change."""
+    from plant.verdict import summary_line
+
+    if s.get("verdicts"):
+        return [summary_line(d) for d in s["verdicts"]]
+    words = {"join": "joined", "leave": "left", "stale": "went stale", "fresh": "came back"}
+    return [
+        f"t = {e['t']:.2f} s: {e['agent_id']} {words[e['kind']]}"
+        + (f" ({e['detail']})" if e["detail"] else "")
+        for e in membership(s)
+    ]
 
 
 def crowding_note(spec: RunSpec, cpus: int) -> str | None:

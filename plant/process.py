@@ -26,13 +26,13 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from agent_fw.control_law import Gains
 from agent_fw.faults import FaultWindow
 from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, AgentTelemetry
 from bus.scheduling import set_realtime_priority
 from bus.session import Bus, BusConfig
-from agent_fw.control_law import Gains
 from bus.signals import StopSignals
 from plant.core import PlantConfig, PlantCore
 from plant.lockstep import JOIN_WAIT, LockstepBarrier

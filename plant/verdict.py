@@ -232,6 +232,16 @@ class Verdict:
         }
 
 
+IDS_SHOWN = 8  # a longer list of agents is shortened to its first and last few
+
+
+def ids_text(ids: list[str], shown: int = IDS_SHOWN) -> str:
+    """["a0", ..., "a63"] -> "a0, a1, a2, a3, ..., a62, a63 (64 agents)" beyond ``shown``."""
+    if len(ids) <= shown:
+        return ", ".join(ids)
+    return f"{', '.join(ids[:4])}, ..., {', '.join(ids[-2:])} ({len(ids)} agents)"
+
+
 def cause_text(causes: Iterable[tuple[str, str]]) -> str:
     """(a2, killed), (a4, killed), (j0, joined) -> "a2, a4 killed; j0 joined"."""
     grouped: dict[str, list[str]] = {}
@@ -239,7 +249,7 @@ def cause_text(causes: Iterable[tuple[str, str]]) -> str:
         ids = grouped.setdefault(what, [])
         if agent not in ids:
             ids.append(agent)
-    return "; ".join(f"{', '.join(ids)} {what}" for what, ids in grouped.items())
+    return "; ".join(f"{ids_text(ids)} {what}" for what, ids in grouped.items())
 
 
 @dataclass
