@@ -60,6 +60,7 @@ Python's json reads back but strict JSON parsers reject.
 
 from __future__ import annotations
 
+import difflib
 import json
 import logging
 import time
@@ -582,21 +583,24 @@ def _assemble(p: Path, raw: list[tuple[str, bytes]], complete: bool) -> RunRecor
 
 
 RUNS_DIR = Path("runs")  # where `eciton run` writes runs unless --out says otherwise
+RUNS_LISTED = 5  # names a "no such run" error offers
 
 
-def resolve_record_path(run: str | Path) -> Path:
+def resolve_record_path(run: str | Path, runs_dir: str | Path = RUNS_DIR) -> Path:
     """A run given as a file, as a directory holding run.mcap or other *.mcap (newest wins), or
-    by its name alone (a run directory under ./runs, `eciton run`'s default --out).
+    by the name `eciton run` printed (its directory under ``runs_dir``, `eciton run`'s --out).
 
-    Raises FileNotFoundError if the path does not exist or the directory holds no .mcap file.
+    Raises FileNotFoundError if the path does not exist (naming the runs under ``runs_dir``
+    whose names are nearest to it) or the directory holds no .mcap file.
     """
     p = Path(run)
     if p.is_file():
         return p
-    if not p.exists() and len(p.parts) == 1 and (RUNS_DIR / p).is_dir():
-        p = RUNS_DIR / p
+    runs = Path(runs_dir)
+    if not p.exists() and len(p.parts) == 1 and (runs / p).is_dir():
+        p = runs / p
     if not p.exists():
-        raise FileNotFoundError(f"{p}: no such run (neither a .mcap file nor a directory)")
+        raise FileNotFoundError(no_such_run(str(run), runs))
     if not p.is_dir():
         raise FileNotFoundError(f"{p}: not a regular file or a directory")
     preferred = p / "run.mcap"
@@ -609,3 +613,38 @@ def resolve_record_path(run: str | Path) -> Path:
     if len(candidates) > 1:
         log.info("%s: %d .mcap files, using the newest, %s", p, len(candidates), newest.name)
     return newest
+
+
+def run_names(runs_dir: str | Path = RUNS_DIR) -> list[str]:
+    """The runs under ``runs_dir`` (directories holding a .mcap record), newest first."""
+    runs = Path(runs_dir)
+    if not runs.is_dir():
+        return []
+    found = []
+    for d in runs.iterdir():
+        records = [c for c in d.glob("*.mcap") if c.is_file()] if d.is_dir() else []
+        if records:
+            found.append((max(c.stat().st_mtime_ns for c in records), d.name))
+    return [name for _, name in sorted(found, key=lambda x: (-x[0], x[1]))]
+
+
+def nearest_runs(name: str, names: list[str], n: int = RUNS_LISTED) -> list[str]:
+    """Of ``names``, those nearest to ``name``: sharing its start, then alike by difflib."""
+    near = [x for x in names if x.startswith(name) or name.startswith(x)]
+    near += [x for x in difflib.get_close_matches(name, names, n, 0.6) if x not in near]
+    return near[:n]
+
+
+def no_such_run(run: str, runs_dir: Path) -> str:
+    """The error for a run that is neither a file, a directory nor a run under ``runs_dir``."""
+    head = f"{run}: no such run (not a .mcap file, a directory, or a run under {runs_dir}/)"
+    if not runs_dir.is_dir():
+        return f"{head}; {runs_dir}/ does not exist (--runs-dir: where `eciton run --out` wrote)"
+    names = run_names(runs_dir)
+    if not names:
+        return f"{head}; {runs_dir}/ holds no recorded run"
+    near = nearest_runs(Path(run).name, names)
+    if near:
+        return f"{head}; did you mean: {', '.join(near)}?"
+    more = f" (and {len(names) - RUNS_LISTED} more)" if len(names) > RUNS_LISTED else ""
+    return f"{head}; the newest runs there: {', '.join(names[:RUNS_LISTED])}{more}"

@@ -18,22 +18,22 @@ from pathlib import Path
 from typing import Any
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
-from plant.record import RunRecord, read_record, resolve_record_path
+from plant.record import RUNS_DIR, RunRecord, read_record, resolve_record_path
+from plant.run_plot import SETTLING_THRESHOLD, figure
+from plant.verdict import summary_line
 
 log = logging.getLogger(__name__)
 
-SETTLING_THRESHOLD = 0.01  # ||e|| below which a run counts as settled (the plot's dashed line)
 PRESENCE_KINDS = ("join", "leave", "stale")
-EVENT_COLOURS = {"join": "tab:green", "leave": "tab:orange", "stale": "tab:red"}
 MAX_EVENT_ROWS = 100
 MAX_VALUE_CHARS = 90
 
 _RUN_HELP = (
-    "a run record (.mcap), a run directory holding run.mcap (or the newest *.mcap), or a run's "
-    "name under ./runs"
+    "a run record (.mcap), a run directory holding run.mcap (or the newest *.mcap), or the run's "
+    "name as `eciton run` printed it (its directory under --runs-dir)"
 )
+_RUNS_DIR_HELP = "where `eciton run` wrote its runs (its --out; default ./runs)"
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -48,6 +48,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         ),
     )
     show_p.add_argument("run", metavar="RUN", help=_RUN_HELP)
+    show_p.add_argument("--runs-dir", type=Path, default=RUNS_DIR, help=_RUNS_DIR_HELP)
     show_p.add_argument(
         "--json",
         dest="as_json",
@@ -60,12 +61,16 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "plot",
         help="plot a recorded run to a PNG",
         description=(
-            "Plot x, y, theta (dashed: the scenario's target) and ||e|| on a log axis (dashed: "
-            f"the {SETTLING_THRESHOLD} settling threshold) against sim time, with vertical "
-            "markers at join, leave and stale events."
+            "Plot x, y, theta (dashed: the scenario's target), ||e|| on a log axis (dashed: "
+            f"the {SETTLING_THRESHOLD} settling threshold) and each agent's applied force "
+            "against sim time, and the object's x-y path; each fault is marked when it was "
+            "asked for, with its kind and agents, and its detection beside it, with every "
+            "other change of the acting agents and its stability verdict. The title gives N, "
+            "the formation and the gains."
         ),
     )
     plot_p.add_argument("run", metavar="RUN", help=_RUN_HELP)
+    plot_p.add_argument("--runs-dir", type=Path, default=RUNS_DIR, help=_RUNS_DIR_HELP)
     plot_p.add_argument(
         "--out",
         metavar="PNG",
@@ -92,7 +97,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 def _show_command(args: argparse.Namespace) -> int:
     try:
-        print(show(args.run, as_json=args.as_json))
+        print(show(args.run, as_json=args.as_json, runs_dir=args.runs_dir))
     except (FileNotFoundError, ValueError) as exc:
         print(f"eciton show: {exc}", file=sys.stderr)
         return 1
@@ -104,9 +109,10 @@ def _plot_command(args: argparse.Namespace) -> int:
         if args.animate is not None:
             from plant.animate import FPS, animate  # matplotlib's Agg and Pillow, only here
 
-            out = animate(args.run, args.animate, fps=args.fps or FPS)
+            run = resolve_record_path(args.run, args.runs_dir)
+            out = animate(run, args.animate, fps=args.fps or FPS)
         else:
-            out = plot(args.run, out=args.out)
+            out = plot(args.run, out=args.out, runs_dir=args.runs_dir)
     except (FileNotFoundError, ValueError) as exc:
         print(f"eciton plot: {exc}", file=sys.stderr)
         return 1
@@ -117,9 +123,10 @@ def _plot_command(args: argparse.Namespace) -> int:
 # -- show -------------------------------------------------------------------------------------
 
 
-def show(run: str | Path, as_json: bool = False) -> str:
-    """A readable summary of a recorded run, or (as_json) its /summary object as JSON."""
-    path = resolve_record_path(run)
+def show(run: str | Path, as_json: bool = False, runs_dir: str | Path = RUNS_DIR) -> str:
+    """A readable summary of a recorded run, or (as_json) its /summary object as JSON. RUN is a
+    record, a run directory or a run's name under ``runs_dir``."""
+    path = resolve_record_path(run, runs_dir)
     record = read_record(path)
     if as_json:
         return json.dumps(record.summary, indent=2, sort_keys=True)
@@ -171,7 +178,11 @@ def show(run: str | Path, as_json: bool = False) -> str:
 
     if "rejections" in summary:
         lines.append(f"rejections     {_short(summary['rejections'])}")
-    shown = {"final_error", "settling_time", "converged", "rejections"}
+    verdicts = summary.get("verdicts") or []
+    if verdicts:
+        lines.append("changes of the acting agents, each with its verdict")
+        lines.extend(f"  {summary_line(d)}" for d in verdicts)
+    shown = {"final_error", "settling_time", "converged", "rejections", "verdicts"}
     for key, value in summary.items():
         if key not in shown:
             lines.append(f"  {key:<12} {_short(value)}")
@@ -223,65 +234,17 @@ def _short(value: Any) -> str:
 # -- plot -------------------------------------------------------------------------------------
 
 
-def plot(run: str | Path, out: Path | None = None) -> Path:
-    """Plot a run (x, y, theta, ||e||) to a PNG; default next to the record. Returns the path."""
-    path = resolve_record_path(run)
+def plot(run: str | Path, out: Path | None = None, runs_dir: str | Path = RUNS_DIR) -> Path:
+    """Plot a run (plant.run_plot.figure) to a PNG; default next to the record. Returns the
+    path."""
+    path = resolve_record_path(run, runs_dir)
     record = read_record(path)
     if not record.states:
         raise ValueError(f"{path}: no /state messages to plot")
     out = path.with_suffix(".png") if out is None else Path(out)
-
-    t = record.state_array("t")
-    pose = record.state_array("pose")
-    error_norm = record.state_array("error_norm")
-    target = record.scenario.get("target")
-    has_target = isinstance(target, list | tuple) and len(target) == 3
-
-    fig = Figure(figsize=(10, 9), layout="constrained")
+    name = record.scenario.get("run") or record.scenario.get("name") or path.parent.name
+    fig, _info = figure(record, str(name))
     FigureCanvasAgg(fig)
-    axes = fig.subplots(4, 1, sharex=True)
-    for i, (ax, label) in enumerate(zip(axes[:3], ("x [m]", "y [m]", "theta [rad]"), strict=True)):
-        ax.plot(t, pose[:, i], color="tab:blue", label="object")
-        if has_target:
-            ax.axhline(float(target[i]), color="black", linestyle="--", lw=1, label="target")
-        ax.set_ylabel(label)
-    ax_e = axes[3]
-    ax_e.plot(t, error_norm, color="tab:purple", label="||e||")
-    ax_e.set_yscale("log")
-    ax_e.axhline(
-        SETTLING_THRESHOLD,
-        color="black",
-        linestyle="--",
-        lw=1,
-        label=f"settled ({SETTLING_THRESHOLD})",
-    )
-    settling = (record.summary or {}).get("settling_time")
-    if isinstance(settling, int | float):
-        ax_e.axvline(float(settling), color="black", linestyle=":", lw=1, label="settling time")
-    ax_e.set_ylabel("||e||")
-    ax_e.set_xlabel("sim time [s]")
-
-    labelled: set[str] = set()
-    for ev in record.events:
-        kind = ev.get("kind")
-        if kind not in EVENT_COLOURS:
-            continue
-        for ax in axes:
-            ax.axvline(
-                float(ev["t"]),
-                color=EVENT_COLOURS[kind],
-                lw=0.8,
-                alpha=0.7,
-                label=kind if ax is axes[0] and kind not in labelled else None,
-            )
-        labelled.add(kind)
-    axes[0].legend(loc="upper right", fontsize="small")
-    ax_e.legend(loc="upper right", fontsize="small")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-
-    name = record.scenario.get("run") or record.scenario.get("name") or path.stem
-    fig.suptitle(f"{name}" + ("" if record.complete else " (truncated record)"))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     log.info("wrote %s", out)
