@@ -39,8 +39,12 @@ def ev(t: float, kind: str, agent: str = "", detail: str = "", **data) -> dict:
     return {"t": t, "kind": kind, "agent_id": agent, "detail": detail, "data": data}
 
 
-def fault(t: float, kind: str, *agents: str, duration: float | None = None) -> dict:
-    return ev(t, "fault", "", kind, fault_kind=kind, agents=list(agents), asked_t=t,
+def fault(
+    t: float, kind: str, *agents: str, duration: float | None = None, asked: float | None = None
+) -> dict:
+    """A `fault` event at the tick t the plant opened it, asked for at ``asked`` (default t)."""
+    asked_t = t if asked is None else asked
+    return ev(t, "fault", "", kind, fault_kind=kind, agents=list(agents), asked_t=asked_t,
               duration=duration, params={})  # fmt: skip
 
 
@@ -62,7 +66,7 @@ EVENTS = [
     verdict(1.01, ["a0", "a1", "a3"]),
     ev(1.5, "join", "j0", "first join"),
     verdict(1.5, ["a0", "a1", "a3", "j0"]),
-    fault(2.0, "freeze", "a3", duration=1.0),
+    fault(2.01, "freeze", "a3", duration=1.0, asked=2.0),  # due on the tick after it
     ev(2.05, "barrier_timeout", "a3", "no answer to tick 205"),
     verdict(2.05, ["a0", "a1", "j0"], degenerate="all agents on one side of the centre: ..."),
     ev(3.02, "barrier_rejoin", "a3", "answered tick 302 in time"),
@@ -170,8 +174,12 @@ def test_the_figure_draws_every_label_the_forces_of_each_agent_and_the_legend_of
     texts = [t.get_text().strip() for t in fig.axes[0].texts]
     assert texts == [m.label for m in info.marks]
     assert texts.count("kill a2") == 1 and texts.count("kill a4") == 1
-    force_lines = {ln.get_label() for ln in info.time_axes[-1].get_lines()}
-    assert set(info.force_agents) <= force_lines
+    force_lines = {ln.get_label(): ln for ln in info.time_axes[-1].get_lines()}
+    assert set(info.force_agents) <= set(force_lines)
+    a1 = [f for f in record.forces if f["agent_id"] == "a1"]
+    np.testing.assert_allclose(force_lines["a1"].get_ydata(), [np.hypot(*f["f"]) for f in a1])
+    a4 = force_lines["a4"].get_ydata()  # a4 acts until it is killed, then no force is drawn
+    assert np.isfinite(a4[:101]).all() and np.isnan(a4[102:]).all()
     assert info.path_axes is not None and info.legend_axes is not None
     xy = info.path_axes.get_lines()[0]
     np.testing.assert_allclose(xy.get_xdata(), record.state_array("pose")[:, 0])
