@@ -80,8 +80,7 @@ class AgentProcess:
         self._next_housekeeping = 0.0
         alone = len(configs) == 1
         self.nodes = [
-            AgentNode(c, self.keys, clock, alone=alone, on_leave=self.request_stop)
-            for c in configs
+            AgentNode(c, self.keys, clock, alone=alone, on_leave=self.request_stop) for c in configs
         ]
         self._by_id = {node.config.agent_id: node for node in self.nodes}
         executor = RealtimeExecutor if clock == "realtime" else LockstepExecutor

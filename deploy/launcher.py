@@ -197,7 +197,7 @@ class Launcher:
                 spec.secrets_dir,
                 [g[0].agent_id if len(g) == 1 else [a.agent_id for a in g] for g in groups]
                 + [j.agent.agent_id for j in spec.joins],
-                spare=spec.join_slots,
+                spare=spec.join_slots + sum(f.kind == "babbler" for f in spec.faults),
             )
         info = {"run": spec.run, "connect": [self.endpoint], "pid": os.getpid()}
         if spec.listen:
@@ -462,7 +462,7 @@ class Launcher:
 
             argv = hostile.babbler_argv(
                 self.python, self.spec.run, self.endpoint,
-                self._credentials(hostile.BABBLER_USER) if self.secrets else None,
+                str(self.secrets.claim_spare()) if self.secrets else None,
                 fault.rate, fault.duration,
             )  # fmt: skip
             self._start_for(f"babbler-{index}", argv, fault.duration)

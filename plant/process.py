@@ -249,9 +249,7 @@ class PlantProcess:
             if cfg.lockstep:
                 bus.subscribe(keys.all_forces, AgentForce, self._on_force, with_sender=True)
             bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware, with_sender=True)
-            bus.subscribe(
-                keys.all_telemetry, AgentTelemetry, self._on_telemetry, with_sender=True
-            )
+            bus.subscribe(keys.all_telemetry, AgentTelemetry, self._on_telemetry, with_sender=True)
             bus.watch_liveliness(keys.all_alive, self._on_alive)
             bus.declare_token(keys.plant_alive)
             self._wait_for_agents()

@@ -87,9 +87,7 @@ def test_grouped_agents_run_in_real_time_and_each_reports_its_own_counters(make_
     assert r_by_agent == expected
 
 
-def test_a_kill_fault_on_one_member_drops_it_alone_and_its_group_mate_runs_on(
-    make_spec, launch
-):
+def test_a_kill_fault_on_one_member_drops_it_alone_and_its_group_mate_runs_on(make_spec, launch):
     angles = tuple(np.arange(6) * 60.0)
     spec = make_spec(
         angles,
