@@ -140,7 +140,10 @@ def test_a_babbler_is_counted_by_reason_and_the_run_converges(make_spec):
     assert not missing, f"no {missing} counted: {rejections}"
     # Well-formed but refused (section 7): a force and telemetry from an id without a token...
     assert summary["intruders"]["babbler"].keys() == {"AgentForce", "AgentTelemetry"}
-    assert summary["rejected"]["no_token"] == sum(summary["intruders"]["babbler"].values())
+    # (an aim at a victim before its token is in counts under the victim's id)
+    intruders = summary["intruders"]
+    assert summary["rejected"]["no_token"] == sum(sum(n.values()) for n in intruders.values())
+    assert set(intruders) <= {"babbler", *AGENTS}, intruders
     # ... and forces on a live agent's own key, from the babbler's session: never acted.
     assert summary["rejected"]["duplicate_id"] > 0
     assert set(summary["duplicate_ids"]) <= set(AGENTS) and summary["duplicate_ids"]
