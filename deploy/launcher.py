@@ -106,6 +106,7 @@ AGENT_END_GRACE = 1.0  # [s] for agents to exit on the plant's end before they g
 AGENT_HOST_ENV = "ECITON_AGENT_HOST"  # "0": one subprocess per agent, whatever the RunSpec says
 # The plant's events that show a fault: its agent gone, silent, refused or late.
 NOTICED = ("leave", "stale", "barrier_timeout", "duplicate_id", "refused")
+MEMBERSHIP_KINDS = ("join", "leave", "stale", "barrier_timeout", "recovered", "barrier_rejoin")
 
 
 def write_atomically(path: Path, text: str) -> None:
@@ -535,12 +536,14 @@ class Launcher:
         return out
 
     def membership_report(self) -> list[dict[str, Any]]:
-        """The plant's join and leave events, in order."""
+        """The plant's membership events, in order: join, leave, and an agent going stale
+        (``stale``, ``barrier_timeout``) and coming back (``recovered``, ``barrier_rejoin``),
+        each with the plant's detail."""
         events = [] if self.monitor is None else list(self.monitor.events)
         return [
-            {"kind": e.kind, "t": e.t, "agent_id": e.agent_id}
+            {"kind": e.kind, "t": e.t, "agent_id": e.agent_id, "detail": e.detail}
             for e in events
-            if e.kind in ("join", "leave")
+            if e.kind in MEMBERSHIP_KINDS
         ]
 
     def signal_agent(self, agent_id: str, sig: int) -> None:

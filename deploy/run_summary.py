@@ -436,6 +436,14 @@ def behind_note(spec: RunSpec, summary: dict) -> str | None:
     rate = summary.get("real_time_factor")
     if spec.clock != "realtime" or rate is None or rate >= BEHIND_RATE:
         return None
+    # A plant_freeze fault stops the plant on purpose: only the rest of the wall time counts.
+    frozen = sum(f.duration or 0.0 for f in spec.faults if f.kind == "plant_freeze")
+    wall = summary.get("wall_time")
+    if frozen > 0 and wall:
+        running = wall - frozen
+        rate = rate * wall / running if running > 0 else None
+        if rate is None or rate >= BEHIND_RATE:
+            return None
     hint = (
         "; --agents-per-process 8 runs them 8 to a process"
         if spec.agents_per_process == 1 and len(spec.agents) > 1

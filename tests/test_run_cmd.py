@@ -85,6 +85,15 @@ def test_a_real_time_plant_that_fell_behind_is_reported() -> None:
     assert "--agents-per-process" not in run_cmd.behind_note(grouped, {"real_time_factor": 0.5})
 
 
+def test_a_plant_stopped_by_its_own_plant_freeze_fault_is_not_called_overloaded() -> None:
+    frozen = run_cmd.spec_from_args(parse("--fault", "plant_freeze:@2,duration=3"))
+    # 10 s of sim in 13 s of wall, 3 of them stopped on purpose: the plant kept up
+    assert run_cmd.behind_note(frozen, {"real_time_factor": 10 / 13, "wall_time": 13.0}) is None
+    # 5 s of sim in 13 s, 3 stopped: 0.5x real time in the 10 s it ran
+    note = run_cmd.behind_note(frozen, {"real_time_factor": 5 / 13, "wall_time": 13.0})
+    assert note is not None and "0.50x real time" in note
+
+
 def test_a_run_that_lost_cpu_time_to_the_vms_host_says_so() -> None:
     note = run_cmd.steal_note({"host_steal_pct": 21.4})
     assert note is not None and "took 21 % of its CPU time" in note
