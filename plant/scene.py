@@ -129,7 +129,7 @@ class SceneBuilder:
         self.radius: float | None = None
         self.target: list[float] | None = None
         self.mounts: dict[str, tuple[float, float]] = {}  # agent_id -> r_i (object frame)
-        self.faults: list[tuple[float, str, str]] = []  # (t, agent_id, what), by time
+        self.faults: list[tuple[float, str, list[str], str]] = []  # (t, kind, agents, what)
         self.killed: set[str] = set()
         self.presence: dict[str, str] = {}  # agent_id -> last presence event kind
         self.presence_due: list[tuple[int, str, str]] = []  # (log_ns, agent_id, kind)
@@ -185,9 +185,13 @@ class SceneBuilder:
         faults = scenario.get("faults")
         for fault in faults if isinstance(faults, list) else []:
             if isinstance(fault, dict) and "t" in fault:
-                who = "+".join(fault.get("agents") or [])
-                what = f"fault: {fault.get('kind', '?')} {who}".rstrip()
-                self.faults.append((float(fault["t"]), who, what))
+                if "signal" in fault:  # a record of one signal to one agent: 9 was a kill
+                    kind = "kill" if fault["signal"] in (9, "SIGKILL") else str(fault["signal"])
+                    agents = [str(fault.get("agent_id", ""))]
+                else:
+                    kind, agents = str(fault.get("kind", "?")), list(fault.get("agents") or [])
+                what = f"fault: {kind} {'+'.join(agents)}".rstrip()
+                self.faults.append((float(fault["t"]), kind, agents, what))
         self.faults.sort()
 
     def _event(self, log_ns: int, ev: dict) -> Iterator[tuple[str, int, bytes]]:
@@ -202,8 +206,9 @@ class SceneBuilder:
 
     def _faults_due(self, log_ns: int) -> Iterator[tuple[str, int, bytes]]:
         while self.faults and round(self.faults[0][0] * 1e9) <= log_ns:
-            t, agent_id, what = self.faults.pop(0)
-            self.killed.add(agent_id)
+            t, kind, agents, what = self.faults.pop(0)
+            if kind == "kill":
+                self.killed.update(agents)
             yield self._log(round(t * 1e9), LOG_ERROR, what)
 
     def _close_tick(self) -> Iterator[tuple[str, int, bytes]]:

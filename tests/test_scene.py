@@ -30,7 +30,7 @@ SCENARIO = {
     "agents": [{"agent_id": a, "r": r, "index": i} for i, (a, r) in enumerate(MOUNTS.items())],
     "object": {"m": 1.0, "I": 1.0, "R": R},
     "target": TARGET,
-    "faults": [{"t": FAULT_T, "agent_id": "a1", "signal": 9}],
+    "faults": [{"kind": "kill", "t": FAULT_T, "agents": ["a1"]}],
 }
 TICKS = 30
 FAILSAFE_TICKS = range(5, 8)  # a2's force computed from no state (state_seq -1)

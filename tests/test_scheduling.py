@@ -11,6 +11,7 @@ import textwrap
 
 import pytest
 
+from agent_fw import main as agent_main
 from bus import scheduling
 from bus.scheduling import (
     SchedulingError,
@@ -23,6 +24,7 @@ from deploy import run_cmd
 from deploy.bench import runtime as bench_runtime
 from deploy.cli import main
 from deploy.launcher import Launcher, RunSpec, rim_agents
+from plant import process as plant_process
 
 PERMITTED = realtime_permitted(scheduling.MAX_PRIORITY + 1)
 
@@ -99,13 +101,16 @@ def _spec(tmp_path, **kw) -> RunSpec:
 
 
 def test_the_launcher_puts_the_plant_one_above_the_agents(tmp_path) -> None:
-    launcher = Launcher(_spec(tmp_path, rt_priority=10))
-    plant, agent = launcher.plant_command(), launcher.agent_command(launcher.spec.agents[0])
-    assert plant[plant.index("--rt-priority") + 1] == "11"
-    assert agent[agent.index("--rt-priority") + 1] == "10"
-    plain = Launcher(_spec(tmp_path))
-    assert "--rt-priority" not in plain.plant_command()
-    assert "--rt-priority" not in plain.agent_command(plain.spec.agents[0])
+    def priorities(spec: RunSpec) -> tuple[int, int]:
+        """(plant, agent a0) priorities as each reads them from the run's configuration."""
+        launcher = Launcher(spec)
+        path = tmp_path / f"config-{spec.rt_priority}.json"
+        path.write_text(json.dumps(launcher.run_configuration()))
+        plant = plant_process.options_from_config(path)["rt_priority"]
+        return plant, agent_main.options_from_config(path, ["a0"])["rt_priority"]
+
+    assert priorities(_spec(tmp_path, rt_priority=10)) == (11, 10)
+    assert priorities(_spec(tmp_path)) == (0, 0)
     with pytest.raises(SchedulingError):
         _spec(tmp_path, rt_priority=99)
 

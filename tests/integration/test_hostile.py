@@ -211,7 +211,7 @@ def test_a_second_process_with_a_live_agents_id_is_refused_and_the_run_goes_on(m
     dup = summary["duplicate_ids"]
     assert set(dup) == {"a1"} and dup["a1"]["AgentHardware"] > 0 and dup["a1"]["AgentForce"] > 0
     assert summary["rejected"]["duplicate_id"] == sum(dup["a1"].values())
-    assert [e["agent_id"] for e in events_of(record, "join")] == AGENTS  # one join each
+    assert sorted(e["agent_id"] for e in events_of(record, "join")) == AGENTS  # one join each
     assert not events_of(record, "leave") and not events_of(record, "stale")
     assert summary["rejections"] == {} and summary["intruders"] == {}
 

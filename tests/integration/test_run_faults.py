@@ -1,9 +1,9 @@
 """Injected faults as `eciton run --json` reports them: asked, sent and noticed, on the tick.
 
-In lockstep the launcher's monitor follows every tick's state and sends the fault on the first
-tick at or past its time, so the signal goes out at exactly that sim time in every repeat, and
-the plant, which cannot close the next tick without the dead agent's answer, sees it leave on
-that tick or the next.
+In lockstep the agent's firmware carries out its kill on the first tick at or past its time,
+so it dies at exactly that sim time in every repeat, and the plant, which cannot close the next
+tick without the dead agent's answer, sees it leave on that tick or the next. A join is started
+ahead of its tick and the plant holds that tick until the agent is in.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def test_a_lockstep_kill_is_sent_on_its_tick_in_every_repeat(tmp_path):
     for repeat in range(2):
         s = run_json(tmp_path, unique_run(f"fault{repeat}"))
         [fault] = s["faults"]
-        assert (fault["agent_id"], fault["signal"], fault["asked_t"]) == ("a1", "SIGKILL", KILL_AT)
+        assert (fault["kind"], fault["agents"], fault["asked_t"]) == ("kill", ["a1"], KILL_AT)
         assert fault["applied_t"] == pytest.approx(KILL_AT, abs=1e-9)  # the tick itself
         noticed = fault["noticed_t"]
         assert noticed is not None and KILL_AT - 1e-9 <= noticed <= KILL_AT + 1.0 / RATE + 1e-9
@@ -47,8 +47,9 @@ def test_a_lockstep_kill_is_sent_on_its_tick_in_every_repeat(tmp_path):
         assert formation["a1"]["angle_deg"] == pytest.approx(120.0)
         assert formation["j0"]["angle_deg"] == pytest.approx(60.0)
         assert formation["j0"]["joins_at"] == 0.2
-        # (j0's join is started at the launcher's next poll, which a fast lockstep run may
-        # outrun: only the starting agents' joins and a1's leave are certain)
+        # j0 is started early and the plant holds its join's tick until it is in
         changes = [(m["kind"], m["agent_id"]) for m in s["membership"]]
         assert {("join", "a0"), ("join", "a1"), ("join", "a2"), ("leave", "a1")} <= set(changes)
         assert changes.index(("join", "a1")) < changes.index(("leave", "a1"))
+        [j0] = [m for m in s["membership"] if (m["kind"], m["agent_id"]) == ("join", "j0")]
+        assert j0["t"] == pytest.approx(0.2, abs=1e-9)
