@@ -165,8 +165,7 @@ class AgentNode:
         try:
             if self.clock == "realtime":
                 self._publish(out, time.monotonic())
-            if self.joined:
-                self.publish_telemetry()
+            self.publish_telemetry()
         except Exception:  # the bus may already be gone; shutting down regardless
             logger.debug("final publish failed", exc_info=True)
 

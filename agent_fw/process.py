@@ -100,18 +100,15 @@ class AgentProcess:
                 node.joined = True  # the plant holds its declaration: no more repeats
 
     def housekeeping(self) -> None:
-        """Once a TELEMETRY_PERIOD of wall time: every member node's telemetry, and the
-        hardware declaration of each node the plant has not counted in yet (its telemetry
-        would reach a plant that may not have seen its token: refused as from no one); is
-        the parent alive?"""
+        """Once a TELEMETRY_PERIOD of wall time: every node's telemetry, and its hardware
+        declaration again until the plant has counted it in; is the parent alive?"""
         wall = time.monotonic()
         if wall < self._next_housekeeping:
             return
         self._next_housekeeping = wall + TELEMETRY_PERIOD
         for node in self.nodes:
-            if node.joined:
-                node.publish_telemetry()
-            else:
+            node.publish_telemetry()
+            if not node.joined:
                 node.declare_hardware()
         if self.exit_with_parent and os.getppid() != self._parent:
             self.request_stop("parent process exited")

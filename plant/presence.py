@@ -147,6 +147,21 @@ class Presence:
             self.refuse(agent_id, NO_TOKEN, what)
         return False
 
+    def admit_status(self, agent_id: str, sender: str = "") -> bool:
+        """May a telemetry message (status only, it moves nothing) of ``agent_id`` from session
+        ``sender`` be counted? From a live token (also before its declaration is in), from the
+        session whose declaration waits for its token (Zenoh may hand the plant a put before
+        the token declared ahead of it) and the last one of an agent that has just left; from
+        anyone else it is refused (no_token), and so is a second session's for a member's id
+        (duplicate_id)."""
+        if not self.from_claimant(agent_id, sender, "AgentTelemetry"):
+            return False
+        if agent_id in self.tokens or agent_id in self.left:
+            return True
+        if agent_id in self.held_sender and self.held_sender[agent_id] == sender:
+            return True
+        return self.admit(agent_id, "AgentTelemetry")
+
     def refuse(self, agent_id: str, reason: str, what: str, sender: str = "") -> None:
         """Count a refused message; reported in the record once per (id, reason)."""
         self.rejected[reason] += 1

@@ -189,17 +189,7 @@ class PlantProcess:
 
     def _on_telemetry(self, _key: str, msg: AgentTelemetry, sender: str) -> None:
         with self.cond:
-            # Status only: from any live token (also before its declaration is in) and the last
-            # one of an agent that has just left; from anyone else it is refused (no_token), and
-            # so is a second session's for a member's id (duplicate_id).
-            presence, agent_id = self.presence, msg.agent_id
-            if not presence.from_claimant(agent_id, sender, "AgentTelemetry"):
-                return
-            if (
-                agent_id in presence.tokens
-                or agent_id in presence.left
-                or presence.admit(agent_id, "AgentTelemetry")
-            ):
+            if self.presence.admit_status(msg.agent_id, sender):
                 self.metrics.on_telemetry(msg)
 
     def request_stop(self, reason: str) -> None:

@@ -320,3 +320,17 @@ def test_realtime_refuses_a_force_for_a_member_from_another_session():
     assert s.arrive("a0", 3, sender="?") == []
     assert s.presence.rejected == {"duplicate_id": 2}
     assert s.presence.duplicates == {"a0": {"AgentForce": 2}}
+
+
+def test_status_from_a_declaration_waiting_for_its_token_is_no_intruder_but_from_others_is():
+    rig = Rig([])
+    with rig.cond:
+        rig.presence.on_hardware(AgentHardware("a0", (0.0, 0.2)), "first")  # token not in yet
+        assert rig.presence.admit_status("a0", "first")  # its put overtook its token
+        assert not rig.presence.admit_status("a0", "other")  # another session: no token
+        assert not rig.presence.admit_status("ghost", "first")  # no declaration, no token
+        rig.presence.on_alive("a0", True)
+        assert rig.presence.admit_status("a0", "first")
+        assert not rig.presence.admit_status("a0", "other")  # a second session, a member's id
+    assert rig.presence.rejected == {"no_token": 2, "duplicate_id": 1}
+    assert rig.presence.intruders == {"a0": {"AgentTelemetry": 1}, "ghost": {"AgentTelemetry": 1}}
