@@ -6,6 +6,7 @@ fake in a test or a benchmark), so the drivers that use them run without a bus.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -31,7 +32,10 @@ class EventSink(Protocol):
 class EventLog:
     """The plant's events (join, leave, stale, barrier_timeout, ...): recorded, then published.
 
-    A publication that fails is logged and dropped: the record is the authority. Each of
+    The record keeps an event's ``data`` as it is given; on the wire (PlantEvent's ``data``
+    holds flat scalars) a value that is not one, such as a verdict's list of acting agents or
+    its eigenvalues, goes as its JSON text (``wire_data``). A publication that fails is logged
+    and dropped: the record is the authority. Each of
     ``listeners`` (e.g. plant.verdict.VerdictObserver.on_event) is then shown the event, on the
     emitting thread; it must return at once, and one that fails is logged, never raised.
     """
@@ -47,7 +51,7 @@ class EventLog:
         ev = {"t": t, "kind": kind, "agent_id": agent_id, "detail": detail, "data": data}
         self.sink.event(ev)
         try:
-            self.outlet.put(PlantEvent(kind, t, agent_id, detail, data))
+            self.outlet.put(PlantEvent(kind, t, agent_id, detail, wire_data(data)))
         except Exception:
             logger.warning("could not publish %s event", kind, exc_info=True)
         for listener in self.listeners:
@@ -55,6 +59,15 @@ class EventLog:
                 listener(ev)
             except Exception:
                 logger.warning("an event listener failed on %s", kind, exc_info=True)
+
+
+def wire_data(data: dict[str, Any]) -> dict[str, Any]:
+    """An event's data as PlantEvent carries it: scalars as they are, anything else (a list,
+    a map) as its JSON text."""
+    return {
+        k: v if v is None or isinstance(v, bool | int | float | str) else json.dumps(v)
+        for k, v in data.items()
+    }
 
 
 class StatePublisher:
