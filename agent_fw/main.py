@@ -24,6 +24,7 @@ import numpy as np
 from agent_fw.control_law import Gains
 from agent_fw.faults import FaultWindow, windows_for
 from agent_fw.firmware import CONTROLLERS, AgentConfig
+from agent_fw.live_faults import LiveFaults, live_dir
 from agent_fw.node import CLOCKS
 from agent_fw.process import AgentProcess, set_process_title
 from bus import security_options
@@ -373,6 +374,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     set_process_title([c.agent_id for c in configs])  # `ps -o pid,comm`: eciton-a3
     agent = AgentProcess(configs, args.run, bus_config, args.clock)
     agent.exit_with_parent = args.exit_with_parent
+    if args.config is not None:  # a run's agent: `eciton fault` may inject into it live
+        agent.live = LiveFaults(live_dir(args.config.parent))
+        agent.live.install()
     try:
         with StopSignals(agent.request_stop):  # SIGTERM / SIGINT stop it, off the main thread
             return agent.run()

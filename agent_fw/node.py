@@ -31,6 +31,7 @@ import numpy as np
 from agent_fw.clock import LoopStats
 from agent_fw.faults import windows_for
 from agent_fw.firmware import AgentConfig, Command, Firmware, Inputs, Outputs, Phase, PlantSample
+from agent_fw.live_faults import window_at
 from agent_fw.node_faults import NodeFaults
 from bus.keys import RunKeys
 from bus.messages import (
@@ -182,6 +183,21 @@ class AgentNode:
         self._state, self._state_arrived = msg, arrived
 
     # --- faults that hit this node (agent_fw/node_faults.py) ----------------------------
+    @property
+    def sim_t(self) -> float:
+        """Sim time of the newest plant state this node has taken (0 before any)."""
+        states = [s.t for s in (self._state, self._tick_state) if s is not None]
+        return max([self.faults.sim_t, *states])
+
+    def add_live_fault(self, fault: dict) -> float:
+        """Carry out live fault ``fault`` (agent_fw.live_faults) from this node's sim time on;
+        returns that time."""
+        with self._lock:  # lockstep: no answer is being computed meanwhile
+            t = self.sim_t
+            self.faults.add(window_at(fault, t))
+        logger.warning("agent %s: live fault %s from t = %.4f", self.config.agent_id, fault, t)
+        return t
+
     def _process_fault(self, t: float) -> bool:
         """Carry out a kill, leave or own freeze due at sim time t; True if one ended or
         froze the node."""

@@ -26,6 +26,7 @@ from agent_fw.control_law import DegenerateFormationError
 from agent_fw.executor import TELEMETRY_PERIOD, Executor, LockstepExecutor, RealtimeExecutor
 from agent_fw.firmware import AgentConfig
 from agent_fw.group import check_members
+from agent_fw.live_faults import LiveFaults, firmware_takes
 from agent_fw.node import CLOCKS, AgentNode
 from bus.keys import RunKeys
 from bus.messages import PlantEvent
@@ -76,6 +77,7 @@ class AgentProcess:
         self.stop = threading.Event()
         self.stop_reason = ""
         self.exit_with_parent = False
+        self.live: LiveFaults | None = None  # faults injected while the run goes, on SIGUSR1
         self._parent = os.getppid()
         self._next_housekeeping = 0.0
         alone = len(configs) == 1
@@ -101,7 +103,10 @@ class AgentProcess:
 
     def housekeeping(self) -> None:
         """Once a TELEMETRY_PERIOD of wall time: every node's telemetry, and its hardware
-        declaration again until the plant has counted it in; is the parent alive?"""
+        declaration again until the plant has counted it in; is the parent alive? And at each
+        call, the live faults signalled since the last."""
+        if self.live is not None and self.live.signalled:
+            self.take_live_faults()
         wall = time.monotonic()
         if wall < self._next_housekeeping:
             return
@@ -112,6 +117,18 @@ class AgentProcess:
                 node.declare_hardware()
         if self.exit_with_parent and os.getppid() != self._parent:
             self.request_stop("parent process exited")
+
+    def take_live_faults(self) -> None:
+        """Hand each new live fault to the nodes it hits whose firmware carries it out."""
+        assert self.live is not None
+        alone = len(self.nodes) == 1
+        for n, fault in self.live.take():
+            if not firmware_takes(str(fault.get("kind")), alone):
+                continue
+            for agent_id in fault.get("agents") or ():
+                node = self._by_id.get(agent_id)
+                if node is not None:
+                    self.live.acknowledge(n, agent_id, node.add_live_fault(fault))
 
     def run(self) -> int:
         """Boot every node, run until stopped, shut every node down. The exit code."""

@@ -532,7 +532,7 @@ class Launcher:
                 "kind": f.kind, "agents": list(f.agents), "duration": f.duration,
                 "params": params, "asked_t": f.t, "applied_t": applied, "noticed_t": noticed,
             })  # fmt: skip
-        return out
+        return out + _live_fault_report(events)
 
     def membership_report(self) -> list[dict[str, Any]]:
         """The plant's join and leave events, in order."""
@@ -629,8 +629,10 @@ class Launcher:
 
     @property
     def _killed(self) -> set[str]:
-        """The agents a kill fault ends with SIGKILL: their exit is no failure."""
-        return {a for f in self.spec.faults if f.kind == "kill" for a in f.agents}
+        """The agents a kill fault ends with SIGKILL, scheduled or injected live (`eciton
+        fault`): their exit is no failure."""
+        live = [] if self.monitor is None else _live_faults_of(list(self.monitor.events))
+        return {a for f in [*self.spec.faults, *live] if f.kind == "kill" for a in f.agents}
 
     def _check_agents(self, killed: set[str]) -> None:
         """Report (once) every agent that exited on its own with an error."""
@@ -738,6 +740,38 @@ def _is_event_of(event: Any, fault: FaultWindow) -> bool:
         and data.get("asked_t") == fault.t
         and data.get("agents") == ",".join(fault.agents)
     )
+
+
+def _live_faults_of(events: list[Any]) -> list[FaultWindow]:
+    """The faults injected live (`eciton fault`) that the plant's ``fault`` events show."""
+    out = []
+    for e in events:
+        data = e.data or {}
+        if e.kind == "fault" and data.get("live"):
+            agents = tuple(a for a in str(data.get("agents", "")).split(",") if a)
+            kind, duration = str(data.get("fault_kind")), data.get("duration")
+            with contextlib.suppress(ValueError):  # a kind of a newer plant: not ours to read
+                params = json.loads(str(data.get("params") or "{}"))
+                out.append(FaultWindow(kind, e.t, agents, duration, **params))
+    return out
+
+
+def _live_fault_report(events: list[Any]) -> list[dict[str, Any]]:
+    """``fault_report``'s entries of the faults injected live: applied when the plant took
+    them (its ``fault`` event), noticed at the first NOTICED event of one of their agents."""
+    out = []
+    for f in _live_faults_of(events):
+        noticed = next(
+            (e.t for e in events if e.kind in NOTICED and e.agent_id in f.agents and e.t >= f.t),
+            None,
+        )
+        item = f.to_dict()
+        params = {k: v for k, v in item.items() if k not in ("kind", "t", "agents", "duration")}
+        out.append({
+            "kind": f.kind, "agents": list(f.agents), "duration": f.duration, "params": params,
+            "asked_t": None, "applied_t": f.t, "noticed_t": noticed, "live": True,
+        })  # fmt: skip
+    return out
 
 
 def _angle_deg(agent: AgentSpec) -> float:

@@ -152,6 +152,7 @@ def faults(s: dict) -> list[dict]:
             "noticed_t": None,
             "duration": (e.get("data") or {}).get("duration"),
             "params": (e.get("data") or {}).get("params") or {},
+            "live": bool((e.get("data") or {}).get("live")),
         }
         for e in s.get("membership_events") or []
         if e.get("kind") == "fault"
@@ -174,7 +175,10 @@ def fault_text(f: dict) -> str:
     if params:
         what += " (" + ", ".join(f"{k} {v}" for k, v in params.items()) + ")"
     asked = f.get("asked_t")
-    text = what + ("" if asked is None else f" asked at t = {_t(asked)}")
+    if f.get("live"):  # `eciton fault`: no time was asked, it acted when the plant took it
+        text = what + " injected live"
+    else:
+        text = what + ("" if asked is None else f" asked at t = {_t(asked)}")
     if f.get("applied_t") is None:
         return text + ", never applied"
     text += f", applied at {_t(f['applied_t'])}"

@@ -31,6 +31,7 @@ import math
 from collections.abc import Sequence
 
 from agent_fw.faults import PARAMS, FaultSpecError, FaultWindow
+from agent_fw.live_faults import LiveFaults, window_at
 from plant.core import clamp_to_rating
 
 Vec2 = tuple[float, float]
@@ -61,6 +62,15 @@ class ActuatorModel:
                 self._of[agent_id] = (*self._of.get(agent_id, ()), (i, w))
         self._last: dict[str, Vec2] = {}  # agent -> the force last applied (faulted agents)
         self._stuck: dict[tuple[int, str], Vec2] = {}  # (window index, agent) -> held force
+
+    def add(self, w: FaultWindow) -> None:
+        """A window injected while the run goes (live injection); other kinds are ignored."""
+        if w.where != ACTUATOR:
+            return
+        i = len(self.windows)
+        self.windows = (*self.windows, w)
+        for agent_id in w.agents:
+            self._of[agent_id] = (*self._of.get(agent_id, ()), (i, w))
 
     def apply(self, agent_id: str, f, f_max: float | None, t: float) -> tuple[Vec2, bool]:
         """(the force the motor applies at sim time t, whether a rating clipped it)."""
@@ -135,6 +145,12 @@ class FaultTimeline:
         self.faults = tuple(faults)
         self._begun: set[int] = set()
         self._ended: set[int] = set()
+        self.live: set[int] = set()  # id() of the windows injected live (``add``)
+
+    def add(self, w: FaultWindow) -> None:
+        """A window injected while the run goes: reported from the next ``due`` on."""
+        self.faults = (*self.faults, w)
+        self.live.add(id(w))
 
     def due(self, t: float) -> list[tuple[str, FaultWindow]]:
         out: list[tuple[str, FaultWindow]] = []
@@ -153,13 +169,41 @@ class FaultTimeline:
         return out
 
 
-def emit_due(events, timeline: FaultTimeline, t: float) -> None:
-    """Emit (on a plant.outlets.EventLog) the fault and fault_end events due at sim time t."""
+def emit_due(
+    events,
+    timeline: FaultTimeline,
+    t: float,
+    live: LiveFaults | None = None,
+    actuators: ActuatorModel | None = None,
+) -> None:
+    """Emit (on a plant.outlets.EventLog) the fault and fault_end events due at sim time t.
+
+    With ``live`` (agent_fw.live_faults) signalled, the faults injected since start at t
+    first: into the timeline and the motor model, each acknowledged once its event is out.
+    """
+    taken: list[int] = []
+    if live is not None and live.signalled:
+        for n, fault in live.take():
+            try:
+                w = window_at(fault, t)
+            except FaultSpecError:
+                continue  # the injector checked it; a file that is not a fault is nobody's
+            timeline.add(w)
+            if actuators is not None:
+                actuators.add(w)
+            taken.append(n)
     for kind, w in timeline.due(t):
         agent_id = w.agents[0] if len(w.agents) == 1 else ""
         who = ", ".join(w.agents) or "the run"
-        if kind == "fault":
+        live_one = id(w) in timeline.live
+        if kind == "fault" and live_one:
+            detail = f"{w.kind} on {who}, injected live at t = {w.t:g} s"
+        elif kind == "fault":
             detail = f"{w.kind} on {who}, asked for t = {w.t:g} s"
         else:
             detail = f"{w.kind} on {who} over after {w.duration:g} s"
-        events.emit(kind, agent_id, detail, **fault_event_data(w))
+        data = fault_event_data(w) | ({"live": True} if live_one else {})
+        events.emit(kind, agent_id, detail, **data)
+    for n in taken:
+        assert live is not None
+        live.acknowledge(n, "plant", t)

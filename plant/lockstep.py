@@ -25,6 +25,7 @@ import time
 from collections.abc import Sequence
 
 from agent_fw.faults import FaultWindow
+from agent_fw.live_faults import LiveFaults
 from bus.messages import AgentForce
 from plant.actuators import ActuatorModel, FaultTimeline, emit_due
 from plant.core import ForceSlot, PlantCore
@@ -54,6 +55,7 @@ class LockstepBarrier:
         faults: Sequence[FaultWindow] = (),
         joins: Sequence[tuple[float, str]] = (),
         join_wait: float = JOIN_WAIT,
+        live: LiveFaults | None = None,
     ) -> None:
         self.core = core
         self.cond = cond
@@ -66,6 +68,7 @@ class LockstepBarrier:
         self.timeout = timeout  # [s] wall per tick
         self.actuators = ActuatorModel(faults)  # each answer acts through its agent's motor
         self.faults = FaultTimeline(faults)  # fault / fault_end events as their ticks open
+        self.live = live  # faults injected while the run goes (agent_fw.live_faults)
         self.joins = sorted((float(t), a) for t, a in joins)  # (sim time, agent) not yet due
         self.join_wait = join_wait  # [s] wall
         self.holding_until: float | None = None  # a tick held for its joiners, until then
@@ -168,7 +171,7 @@ class LockstepBarrier:
             self._apply_presence()
         if self.joins and self._hold_for_joiners():
             return
-        emit_due(self.events, self.faults, self.core.t)
+        emit_due(self.events, self.faults, self.core.t, self.live, self.actuators)
         self.open_tick = self.core.seq
         self.answers = {}
         self.waiting = self.presence.live - self.released

@@ -28,6 +28,7 @@ from typing import Any
 
 from agent_fw.control_law import Gains
 from agent_fw.faults import FaultWindow
+from agent_fw.live_faults import LiveFaults, live_dir
 from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, AgentTelemetry
@@ -91,6 +92,9 @@ class PlantRunConfig:
     # None: no verdict).
     gains: Gains | None = None
     controller: str = "decentralized"
+    # Faults injected while the run goes, from this directory on SIGUSR1 (agent_fw.live_faults;
+    # None: none are taken).
+    live_faults: Path | None = None
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -125,6 +129,7 @@ class PlantProcess:
         self.cond = threading.Condition()
         self.metrics = RunMetrics(config.expected_agents)
         self.barrier: LockstepBarrier | None = None  # lockstep only: the answers drive it
+        self.live = None if config.live_faults is None else LiveFaults(config.live_faults)
 
     def wire(
         self,
@@ -154,7 +159,7 @@ class PlantProcess:
             self.barrier = LockstepBarrier(
                 core, self.cond, self.stop, self.presence, self.metrics, self.record,
                 self.events, publisher, cfg.barrier_timeout, faults=cfg.faults, joins=cfg.joins,
-                join_wait=cfg.join_wait,
+                join_wait=cfg.join_wait, live=self.live,
             )  # fmt: skip
             self.driver = self.barrier
         else:
@@ -163,7 +168,7 @@ class PlantProcess:
             self.record = TickRecorder(recorder, period, 1)
             self.driver = RealtimeStepper(
                 core, self.stop, self.presence, inbox, self.metrics, self.record, self.events,
-                publisher, faults=cfg.faults,
+                publisher, faults=cfg.faults, live=self.live,
             )  # fmt: skip
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
@@ -527,6 +532,7 @@ def config_from_args(args: argparse.Namespace) -> PlantRunConfig:
         record_writer=args.record_writer,
         faults=tuple(FaultWindow.from_dict(f) for f in scenario.get("faults", ())),
         joins=tuple((j["t"], j["agent_id"]) for j in scenario.get("joins", ())),
+        live_faults=None if args.config is None else live_dir(args.config.parent),
         **verdict_fields(scenario),
     )
 
@@ -558,6 +564,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"plant: error: {exc}", file=sys.stderr)
         return 2
     plant = PlantProcess(config)
+    if plant.live is not None:
+        plant.live.install()  # SIGUSR1: `eciton fault` wrote a live fault
     watching = (
         None if args.parent_pid is None else watch_parent(args.parent_pid, plant.request_stop)
     )

@@ -37,6 +37,7 @@ from typing import Protocol
 import numpy as np
 
 from agent_fw.faults import FaultWindow
+from agent_fw.live_faults import LiveFaults
 from bus.messages import AgentForce
 from plant.actuators import ActuatorModel, FaultTimeline, emit_due
 from plant.core import PlantCore
@@ -126,11 +127,13 @@ class RealtimeStepper:
         events: EventLog,
         state: StatePublisher,
         faults: Sequence[FaultWindow] = (),
+        live: LiveFaults | None = None,
     ) -> None:
         self.core = core
         self.stop = stop
         self.actuators = ActuatorModel(faults)  # each force acts through its agent's motor
         self.faults = FaultTimeline(faults)  # fault / fault_end events at each tick
+        self.live = live  # faults injected while the run goes (agent_fw.live_faults)
         self.presence = presence
         self.inbox = inbox
         self.metrics = metrics
@@ -162,7 +165,7 @@ class RealtimeStepper:
                 t0 = time.monotonic() - (core.seq + 1) * period
                 tick_start = t0 + core.seq * period
             self.presence.apply()
-            emit_due(self.events, self.faults, core.t)
+            emit_due(self.events, self.faults, core.t, self.live, self.actuators)
             arrivals = self.take_arrivals()
             was_live, live = live, self.presence.live_now()
             pending.add(a for a in arrivals if a[1].agent_id in live)
