@@ -300,7 +300,7 @@ def inject(run: LiveRun, w: FaultWindow, p: Plan, out=sys.stdout) -> int:
             at = "" if t is None else f" at t = {t:.2f} s"
             print(f"{who}: {what(w)}{at} ({done})", file=out, flush=True)
         elif w.where != "process":
-            print(f"{who}: {what(w)} at t = {t_plant:.2f} s (the plant's {w.where})", file=out)
+            print(f"{who}: {what(w)} at t = {t_plant:.2f} s (the plant's motor model)", file=out)
     signal_all(p.direct, w, t_plant, out)
     if missing:
         print(f"no acknowledgement from {', '.join(missing)}", file=out, flush=True)
