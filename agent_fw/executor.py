@@ -81,6 +81,7 @@ class LockstepExecutor:
         self.nodes = tuple(nodes)
         self.keys = keys
         self.stop = stop
+        self.before_answer: Callable[[], None] = lambda: None  # on each tick, before the nodes
 
     def attach(self, bus: Bus) -> None:
         """Subscribe to the plant's state: every tick is answered on arrival."""
@@ -90,6 +91,7 @@ class LockstepExecutor:
         """Plant tick ``msg.seq`` (on Zenoh's thread): every node answers it."""
         if self.stop.is_set():
             return  # shutting down: no answer after the stop
+        self.before_answer()
         for node in self.nodes:
             node.answer(msg)
 

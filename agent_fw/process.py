@@ -87,6 +87,9 @@ class AgentProcess:
         self._by_id = {node.config.agent_id: node for node in self.nodes}
         executor = RealtimeExecutor if clock == "realtime" else LockstepExecutor
         self.executor: Executor = executor(self.nodes, self.keys, self.stop)
+        self._live_lock = threading.Lock()  # lockstep: taken on Zenoh's thread and this one
+        if isinstance(self.executor, LockstepExecutor):  # on the tick, not every half second
+            self.executor.before_answer = self.take_live_faults
 
     def request_stop(self, reason: str) -> None:
         if not self.stop.is_set():
@@ -105,8 +108,7 @@ class AgentProcess:
         """Once a TELEMETRY_PERIOD of wall time: every node's telemetry, and its hardware
         declaration again until the plant has counted it in; is the parent alive? And at each
         call, the live faults signalled since the last."""
-        if self.live is not None and self.live.signalled:
-            self.take_live_faults()
+        self.take_live_faults()
         wall = time.monotonic()
         if wall < self._next_housekeeping:
             return
@@ -119,16 +121,20 @@ class AgentProcess:
             self.request_stop("parent process exited")
 
     def take_live_faults(self) -> None:
-        """Hand each new live fault to the nodes it hits whose firmware carries it out."""
-        assert self.live is not None
+        """Once signalled, hand each new live fault to the nodes it hits whose firmware
+        carries it out (agent_fw/live_faults.py)."""
+        live = self.live
+        if live is None or not live.signalled:
+            return
         alone = len(self.nodes) == 1
-        for n, fault in self.live.take():
-            if not firmware_takes(str(fault.get("kind")), alone):
-                continue
-            for agent_id in fault.get("agents") or ():
-                node = self._by_id.get(agent_id)
-                if node is not None:
-                    self.live.acknowledge(n, agent_id, node.add_live_fault(fault))
+        with self._live_lock:
+            for n, fault in live.take():
+                if not firmware_takes(str(fault.get("kind")), alone):
+                    continue
+                for agent_id in fault.get("agents") or ():
+                    node = self._by_id.get(agent_id)
+                    if node is not None:
+                        live.acknowledge(n, agent_id, node.add_live_fault(fault))
 
     def run(self) -> int:
         """Boot every node, run until stopped, shut every node down. The exit code."""

@@ -42,6 +42,7 @@ from typing import Any
 
 from agent_fw.faults import KINDS, FaultSpecError, FaultWindow
 from agent_fw.live_faults import LIVE_SIGNAL, ack_path, firmware_takes, live_dir, write_live_fault
+from deploy.run_spec import REALTIME_ONLY
 from plant.record import RUNS_DIR, nearest_runs
 
 EXIT_REFUSED = 2
@@ -134,6 +135,8 @@ class LiveRun:
     agents: dict[str, int]  # agent id -> pid of its process
     connect: str
     secrets: str | None
+    clock: str = "realtime"
+    f_max: float | None = None
 
     @classmethod
     def open(cls, run_dir: Path) -> LiveRun:
@@ -147,6 +150,8 @@ class LiveRun:
                 {str(a): int(p) for a, p in pids["agents"].items()},
                 str(config["launch"]["connect"]),
                 config["launch"].get("secrets"),
+                str(config["scenario"].get("clock", "realtime")),
+                config["scenario"].get("f_max"),
             )
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise RefusedError(f"{run_dir}: not a run started by `eciton run`: {exc!r}") from None
@@ -228,6 +233,15 @@ def plan(run: LiveRun, w: FaultWindow) -> Plan:
         pid = run.agents[a]
         if not pid_alive(pid) or not comm(pid).startswith("eciton-"):
             raise RefusedError(f"agent {a} (pid {pid}) is not running")
+    if w.kind in REALTIME_ONLY and run.clock == "lockstep":
+        raise RefusedError(
+            f"{w.kind} needs a real-time run; run {run.name} is lockstep (every agent waits "
+            "for every message, so a lost or late one only holds the barrier for its timeout)"
+        )
+    if w.kind == "motor_weak" and run.f_max is None:
+        raise RefusedError(
+            f"motor_weak lowers the rated force f_max, and run {run.name} has none (--fmax)"
+        )
     notify = {run.plant: "plant"}
     acks = ["plant"]
     direct: list[tuple[str, int]] = []

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 
 import pytest
 
@@ -120,6 +121,18 @@ def test_whom_each_kind_signals(live_run):
     p = plan(live_run, window("plant_freeze", "--for", "1"))
     assert (p.notify, p.direct) == ({100: "plant"}, (("plant", 100),))
     assert live_run.mates("a1") == ["a2"] and not live_run.grouped("a0")
+
+
+def test_what_the_run_cannot_hold_is_refused(live_run):
+    lockstep = replace(live_run, clock="lockstep")
+    for kind in ("link_cut", "plant_freeze"):
+        target = () if kind == "plant_freeze" else ("a0",)
+        with pytest.raises(RefusedError, match=f"{kind} needs a real-time run"):
+            plan(lockstep, window(*target, kind, "--for", "1"))
+    plan(lockstep, window("a0", "sensor_noise", "--sigma", "0.1"))
+    with pytest.raises(RefusedError, match="motor_weak lowers the rated force"):
+        plan(live_run, window("a0", "motor_weak", "--share", "0.5"))
+    plan(replace(live_run, f_max=2.0), window("a0", "motor_weak", "--share", "0.5"))
 
 
 def test_agents_that_are_unknown_gone_or_deaf_are_refused(live_run):

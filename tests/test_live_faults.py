@@ -109,7 +109,10 @@ def test_an_agent_process_gives_a_live_fault_to_the_member_it_hits(tmp_path):
         node.feed_state(state(2.5), 0.0)
     write_live_fault(tmp_path, {"kind": "link_cut", "agents": ["a1"], "duration": 1.0})
     write_live_fault(tmp_path, {"kind": "motor_dead", "agents": ["a0"]})  # the plant's
-    proc.take_live_faults()  # what housekeeping() calls once signalled
+    proc.take_live_faults()
+    assert all(node.faults.empty for node in proc.nodes)  # not signalled: nothing taken
+    proc.live.signalled = True
+    proc.take_live_faults()
     n0, n1 = proc.nodes
     assert n0.faults.empty
     [w] = n1.faults.faults
@@ -120,9 +123,15 @@ def test_an_agent_process_gives_a_live_fault_to_the_member_it_hits(tmp_path):
     assert n0.faults.link_in(state(2.6), 0.0) is not None
 
 
+def test_in_lockstep_the_firmware_takes_live_faults_on_the_tick():
+    proc = AgentProcess(AgentConfig("a0", (0.2, 0.0)), "r1", BusConfig(), "lockstep")
+    assert proc.executor.before_answer == proc.take_live_faults
+
+
 def test_a_lone_agent_leaves_its_process_faults_to_signals(tmp_path):
     proc = AgentProcess(AgentConfig("a0", (0.2, 0.0)), "r1", BusConfig(), "realtime")
     proc.live = LiveFaults(tmp_path)
     write_live_fault(tmp_path, {"kind": "kill", "agents": ["a0"]})
+    proc.live.signalled = True
     proc.take_live_faults()
     assert proc.nodes[0].faults.empty and not ack_path(tmp_path, 1, "a0").exists()
