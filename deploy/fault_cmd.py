@@ -322,6 +322,11 @@ def inject(run: LiveRun, w: FaultWindow, p: Plan, out=sys.stdout) -> int:
     return 0
 
 
+def hold(seconds: float) -> None:
+    """Let a freeze last: its own length, not a wait for anything (Ctrl-C cuts it short)."""
+    time.sleep(seconds)
+
+
 def signal_all(direct: tuple[tuple[str, int], ...], w: FaultWindow, t: float, out) -> None:
     """kill, leave, freeze or plant_freeze of the processes ``direct`` (name, pid): a freeze
     is continued after its duration, whatever happens meanwhile (Ctrl-C too)."""
@@ -340,7 +345,7 @@ def signal_all(direct: tuple[tuple[str, int], ...], w: FaultWindow, t: float, ou
             os.kill(pid, signal.SIGSTOP)
             stopped.append(pid)
             print(head + " ...", end="" if len(direct) == 1 else "\n", file=out, flush=True)
-        time.sleep(float(w.duration or 0.0))  # the fault's own length, not a wait for anything
+        hold(float(w.duration or 0.0))
     finally:
         for pid in stopped:
             with contextlib.suppress(ProcessLookupError):

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
 
 import pytest
@@ -142,3 +143,33 @@ def test_agents_that_are_unknown_gone_or_deaf_are_refused(live_run):
         plan(live_run, window("a3", "kill"))
     with pytest.raises(RefusedError, match=r"a4 \(pid 103\) does not take live faults"):
         plan(live_run, window("a4", "link_cut", "--for", "1"))
+
+
+def test_a_freeze_is_continued_also_when_the_wait_is_cut_short(monkeypatch, capsys):
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+
+        def ctrl_c(_seconds: float) -> None:
+            deadline = time.monotonic() + 10.0  # a signal is delivered, not done, by kill()
+            while state(child.pid) != "T":
+                assert time.monotonic() < deadline, "never stopped"
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(fault_cmd, "hold", ctrl_c)
+        with pytest.raises(KeyboardInterrupt):
+            fault_cmd.signal_all(
+                (("a0", child.pid),), window("a0", "freeze", "--for", "5"), 1.5, sys.stdout
+            )
+        assert state(child.pid) != "T"
+        assert capsys.readouterr().out == (
+            f"a0 (pid {child.pid}): freeze for 5 s at t = 1.50 s (SIGSTOP) ..."
+            " continued (SIGCONT)\n"
+        )
+    finally:
+        child.kill()
+        child.wait(timeout=10)
+
+
+def state(pid: int) -> str:
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[-1].split()[0]
