@@ -285,13 +285,17 @@ def what(w: FaultWindow) -> str:
     return text
 
 
-def inject(run: LiveRun, w: FaultWindow, p: Plan, out=sys.stdout) -> int:
+def inject(run: LiveRun, w: FaultWindow, p: Plan, out=None) -> int:
     """Write the fault, signal whom ``p`` says, print one line per action; the exit code."""
+    out = out or sys.stdout
     directory = live_dir(run.run_dir)
     fault = {k: v for k, v in w.to_dict().items() if k != "t"}
     n, _ = write_live_fault(directory, fault)
-    for pid in p.notify:
-        os.kill(pid, LIVE_SIGNAL)
+    for pid, who in p.notify.items():
+        try:
+            os.kill(pid, LIVE_SIGNAL)
+        except ProcessLookupError:
+            print(f"{who} (pid {pid}) exited meanwhile", file=out, flush=True)
     taken = {who: await_ack(directory, n, who) for who in p.acks}
     missing = [who for who, t in taken.items() if t is None]
     t_plant = taken["plant"]
@@ -313,7 +317,7 @@ def inject(run: LiveRun, w: FaultWindow, p: Plan, out=sys.stdout) -> int:
             done = "its firmware" if t is not None else "no word from its firmware"
             at = "" if t is None else f" at t = {t:.2f} s"
             print(f"{who}: {what(w)}{at} ({done})", file=out, flush=True)
-        elif w.where != "process":
+        elif w.where == "actuator":
             print(f"{who}: {what(w)} at t = {t_plant:.2f} s (the plant's motor model)", file=out)
     signal_all(p.direct, w, t_plant, out)
     if missing:
