@@ -26,6 +26,7 @@ from agent_fw.control_law import DegenerateFormationError
 from agent_fw.executor import TELEMETRY_PERIOD, Executor, LockstepExecutor, RealtimeExecutor
 from agent_fw.firmware import AgentConfig
 from agent_fw.group import check_members
+from agent_fw.live_faults import LiveFaults, firmware_takes
 from agent_fw.node import CLOCKS, AgentNode
 from bus.keys import RunKeys
 from bus.messages import PlantEvent
@@ -76,6 +77,7 @@ class AgentProcess:
         self.stop = threading.Event()
         self.stop_reason = ""
         self.exit_with_parent = False
+        self.live: LiveFaults | None = None  # faults injected while the run goes, on SIGUSR1
         self._parent = os.getppid()
         self._next_housekeeping = 0.0
         alone = len(configs) == 1
@@ -85,6 +87,9 @@ class AgentProcess:
         self._by_id = {node.config.agent_id: node for node in self.nodes}
         executor = RealtimeExecutor if clock == "realtime" else LockstepExecutor
         self.executor: Executor = executor(self.nodes, self.keys, self.stop)
+        self._live_lock = threading.Lock()  # lockstep: taken on Zenoh's thread and this one
+        if isinstance(self.executor, LockstepExecutor):  # on the tick, not every half second
+            self.executor.before_answer = self.take_live_faults
 
     def request_stop(self, reason: str) -> None:
         if not self.stop.is_set():
@@ -101,7 +106,9 @@ class AgentProcess:
 
     def housekeeping(self) -> None:
         """Once a TELEMETRY_PERIOD of wall time: every node's telemetry, and its hardware
-        declaration again until the plant has counted it in; is the parent alive?"""
+        declaration again until the plant has counted it in; is the parent alive? And at each
+        call, the live faults signalled since the last."""
+        self.take_live_faults()
         wall = time.monotonic()
         if wall < self._next_housekeeping:
             return
@@ -112,6 +119,22 @@ class AgentProcess:
                 node.declare_hardware()
         if self.exit_with_parent and os.getppid() != self._parent:
             self.request_stop("parent process exited")
+
+    def take_live_faults(self) -> None:
+        """Once signalled, hand each new live fault to the nodes it hits whose firmware
+        carries it out (agent_fw/live_faults.py)."""
+        live = self.live
+        if live is None or not live.signalled:
+            return
+        alone = len(self.nodes) == 1
+        with self._live_lock:
+            for n, fault in live.take():
+                if not firmware_takes(str(fault.get("kind")), alone):
+                    continue
+                for agent_id in fault.get("agents") or ():
+                    node = self._by_id.get(agent_id)
+                    if node is not None:
+                        live.acknowledge(n, agent_id, node.add_live_fault(fault))
 
     def run(self) -> int:
         """Boot every node, run until stopped, shut every node down. The exit code."""
