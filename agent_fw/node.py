@@ -166,7 +166,8 @@ class AgentNode:
         try:
             if self.clock == "realtime":
                 self._publish(out, time.monotonic())
-            self.publish_telemetry()
+            if self.joined:
+                self.publish_telemetry()
         except Exception:  # the bus may already be gone; shutting down regardless
             logger.debug("final publish failed", exc_info=True)
 

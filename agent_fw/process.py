@@ -105,17 +105,21 @@ class AgentProcess:
                 node.joined = True  # the plant holds its declaration: no more repeats
 
     def housekeeping(self) -> None:
-        """Once a TELEMETRY_PERIOD of wall time: every node's telemetry, and its hardware
-        declaration again until the plant has counted it in; is the parent alive? And at each
-        call, the live faults signalled since the last."""
+        """Once a TELEMETRY_PERIOD of wall time: the telemetry of every node the plant has
+        counted in (its `join` event came), and the hardware declaration again of each node it
+        has not (telemetry before that can reach the plant ahead of the token and the
+        declaration, on a subscriber that Zenoh announced first, and be refused as from no
+        one); is the parent alive? And at each call, the live faults signalled since the
+        last."""
         self.take_live_faults()
         wall = time.monotonic()
         if wall < self._next_housekeeping:
             return
         self._next_housekeeping = wall + TELEMETRY_PERIOD
         for node in self.nodes:
-            node.publish_telemetry()
-            if not node.joined:
+            if node.joined:
+                node.publish_telemetry()
+            else:
                 node.declare_hardware()
         if self.exit_with_parent and os.getppid() != self._parent:
             self.request_stop("parent process exited")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import pytest
 
 from bus.keys import RunKeys
-from bus.messages import AgentForce, AgentTelemetry, PlantState
+from bus.messages import AgentForce, AgentTelemetry, PlantEvent, PlantState
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 from tests.integration.conftest import pid_alive, unique_run
 
@@ -43,7 +43,8 @@ class Heard:
 
 
 class FakePlant:
-    """Publishes PlantState every STATE_PERIOD while ``streaming`` is set; hears the agent."""
+    """Publishes PlantState (and the agent's `join` event) every STATE_PERIOD while
+    ``streaming`` is set; hears the agent."""
 
     def __init__(self, bus: Bus, keys: RunKeys, agent_id: str) -> None:
         self.bus, self.keys = bus, keys
@@ -54,6 +55,8 @@ class FakePlant:
         self.seq = 0
         self._lock = threading.Lock()  # held while a state is put
         self._pub = bus.publisher(keys.state)
+        self._events = bus.publisher(keys.events)
+        self.agent_id = agent_id
         bus.subscribe(keys.force(agent_id), AgentForce, self._on_message)
         bus.subscribe(keys.telemetry(agent_id), AgentTelemetry, self._on_message)
         self._thread = threading.Thread(target=self._stream, daemon=True)
@@ -71,6 +74,8 @@ class FakePlant:
                     self.seq += 1
                     z = (0.0, 0.0, 0.0)
                     self._pub.put(PlantState(self.seq, self.seq * STATE_PERIOD, E, z, z, z))
+                    # counted in, as the plant says it (repeats are ignored): telemetry follows
+                    self._events.put(PlantEvent("join", self.seq * STATE_PERIOD, self.agent_id))
                     self.last_put = time.monotonic()
             self.closed.wait(STATE_PERIOD)  # the plant's own clock, not a synchronisation
 
