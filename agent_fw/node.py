@@ -81,6 +81,7 @@ class AgentNode:
         )
         self._bus: Bus | None = None
         self._gone = False  # crashed or left by a fault: no tick, no answer, no last force
+        self._gone_reason = ""  # why, for the status line (its process runs on)
         self._frozen_until = 0.0  # monotonic time a node's own freeze ends
         self.keys = keys
         self.clock = clock
@@ -203,6 +204,7 @@ class AgentNode:
         if fault.kind == "leave" and self.clock == "realtime":
             self._publish(self.firmware.shutdown(time.monotonic()), time.monotonic())
         self._gone = True
+        self._gone_reason = f"fault: {fault.kind} at t = {t:g} s"
         if self._bus is not None:
             self._bus.withdraw_token(self.keys.alive(agent_id))
         return True
@@ -330,11 +332,12 @@ class AgentNode:
         )
 
     def status(self, stop_reason: str, session_closed: bool) -> dict[str, object]:
-        """The counters the process prints for this agent at exit."""
+        """The counters the process prints for this agent at exit (the stop reason its own
+        when a kill or leave fault ended the node alone in a shared process)."""
         c, rep = self.firmware.counters, self.loop_stats.report()
         return {
             "agent_id": self.config.agent_id,
-            "stop_reason": stop_reason,
+            "stop_reason": self._gone_reason or stop_reason,
             "ticks": c.ticks,
             "running_ticks": c.running_ticks,
             "failsafe_ticks": c.failsafe_ticks,
