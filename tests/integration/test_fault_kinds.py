@@ -290,8 +290,12 @@ def test_an_inverted_motor_pushes_against_its_command(make_spec):
     applied = applied_by_seq(record, "a1")
     during = [k for k in applied if k >= k0]
     assert len(during) == len(record.states) - k0
-    assert all(np.hypot(*wire[k]) < F_MAX for k in during)  # unclamped: exactly the negation
-    assert all(applied[k] == (-wire[k][0], -wire[k][1]) for k in during)
+    free = [k for k in during if np.hypot(*wire[k]) < F_MAX]
+    assert free, "every command was clipped"
+    assert all(applied[k] == (-wire[k][0], -wire[k][1]) for k in free)  # exactly the negation
+    for k in set(during) - set(free):  # the clamped command, negated
+        scale = -F_MAX / np.hypot(*wire[k])
+        np.testing.assert_allclose(applied[k], np.multiply(wire[k], scale), rtol=1e-12)
     assert all(applied[k] == wire[k] for k in applied if k0 - 20 <= k < k0)
     assert summary["end_reason"] == "duration", summary
 
