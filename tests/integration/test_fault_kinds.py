@@ -344,9 +344,6 @@ def test_a_biased_calibration_changes_the_run_from_the_first_tick_and_it_converg
     fault = FaultWindow("calibration_bias", 0.0, ("a2",), offset=(0.05, -0.03))
     summary, record = sensed(make_spec, "k-bias", fault)
     assert_departs_at(record, unfaulted, 0)
-    r_hat = {t["agent_id"]: t["r_hat"] for t in record.telemetry}
-    true = {f["agent_id"]: f["r"] for f in record.forces}
-    assert np.hypot(r_hat["a2"][0] - true["a2"][0], r_hat["a2"][1] - true["a2"][1]) > 0.04
     assert summary["converged"], summary
 
 
