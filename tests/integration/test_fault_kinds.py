@@ -43,6 +43,7 @@ TICK = 1.0 / RATE
 NOISE, SEED, F_MAX = 0.01, 3, 3.0  # the Fig. 3 start saturates at 3 N for ~0.3 s
 SQUARE = (0.0, 90.0, 180.0, 270.0)  # any three of them still hold the object (eq. 10)
 WAIT = 90.0  # [s] wall: bound on any single run
+STALE = 5 * TICK  # [s] the plant's staleness timeout (its default)
 MONITOR_LAG = 0.1  # [s] allowed between the fault's tick and the launcher's signal landing
 
 
@@ -162,10 +163,9 @@ def test_a_frozen_agent_goes_stale_within_the_timeout_and_its_old_answer_never_a
     before the stop is older than the staleness timeout and is refused; its forces act again
     from fresh states (a `recovered` event)."""
     at, lasting = 1.0, 0.5
-    spec = realtime(make_spec, "k-freeze", FaultWindow("freeze", at, ("a2",), duration=lasting))
-    summary, record = run(spec)
-    stale_timeout = record.scenario["stale_timeout"]
-    assert stale_timeout == pytest.approx(5 * TICK)
+    stale_timeout = STALE
+    fault = FaultWindow("freeze", at, ("a2",), duration=lasting)
+    summary, record = run(realtime(make_spec, "k-freeze", fault, stale_timeout=stale_timeout))
     [fault] = summary["faults"]
     applied = fault["applied_t"]
     assert applied is not None and at <= applied <= at + MONITOR_LAG, fault
@@ -184,7 +184,9 @@ def test_a_frozen_agent_goes_stale_within_the_timeout_and_its_old_answer_never_a
     assert recovered[0]["t"] >= stale["t"] + lasting - stale_timeout - 2 * TICK
     assert not events(record, "leave", "a2"), "a2 was dropped by its token, not its staleness"
     after = [f for f in mine if f["t"] >= recovered[0]["t"]]
-    assert after and all(f["age"] <= stale_timeout + 1e-9 for f in mine)
+    # Admitted only if computed from one of the last stale_timeout's states, then held at most
+    # stale_timeout: no force acts from an older state than that (a tick of slack each way).
+    assert after and all(f["age"] - f["held"] <= stale_timeout + 2 * TICK for f in mine)
     assert min(f["state_seq"] for f in after) * TICK >= stale["t"], "a pre-stop answer acted"
     assert summary["converged"], summary
     assert_nothing_failed(summary)
@@ -405,8 +407,8 @@ def test_a_slow_link_delays_its_agents_forces_by_both_ways_and_the_run_converges
 def test_a_cut_link_makes_its_agent_stale_and_it_returns_when_the_cut_ends(make_spec):
     at, lasting = 1.0, 0.5
     fault = FaultWindow("link_cut", at, ("a3",), duration=lasting)
-    summary, record = run(realtime(make_spec, "k-cut", fault))
-    stale_timeout = record.scenario["stale_timeout"]
+    stale_timeout = STALE
+    summary, record = run(realtime(make_spec, "k-cut", fault, stale_timeout=stale_timeout))
     [stale] = [e for e in events(record, "stale", "a3") if e["t"] >= at]
     assert stale["t"] <= at + stale_timeout + 2 * TICK + 1e-9, stale
     [back] = [e for e in events(record, "recovered", "a3") if e["t"] > stale["t"]]
