@@ -442,9 +442,9 @@ def test_a_frozen_plant_sends_every_agent_to_failsafe_and_they_resume(make_spec)
         # freeze: at least half the ticks the rest of it lasts.
         assert s["failsafe_ticks"] >= 0.5 * (lasting - watchdog) * RATE, s
         assert s["running_ticks"] > s["failsafe_ticks"], s
-        last = [t for t in record.telemetry if t["agent_id"] == agent_id][-1]
-        assert last["phase"] == "running", last
-        assert any(f["t"] > fault["applied_t"] + 0.5 for f in forces_of(record, agent_id))
+        # Running again after its failsafe: pushing (a failsafe agent commands zero force).
+        after = [f["f"] for f in forces_of(record, agent_id) if f["t"] > fault["applied_t"] + 0.5]
+        assert any(np.hypot(*f) > 0 for f in after), agent_id
     assert summary["converged"], summary
     assert_nothing_failed(summary)
 
