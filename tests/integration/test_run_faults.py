@@ -38,7 +38,7 @@ def test_a_lockstep_kill_is_sent_on_its_tick_in_every_repeat(tmp_path):
     for repeat in range(2):
         s = run_json(tmp_path, unique_run(f"fault{repeat}"))
         [fault] = s["faults"]
-        assert (fault["agent_id"], fault["signal"], fault["asked_t"]) == ("a1", "SIGKILL", KILL_AT)
+        assert (fault["kind"], fault["agents"], fault["asked_t"]) == ("kill", ["a1"], KILL_AT)
         assert fault["applied_t"] == pytest.approx(KILL_AT, abs=1e-9)  # the tick itself
         noticed = fault["noticed_t"]
         assert noticed is not None and KILL_AT - 1e-9 <= noticed <= KILL_AT + 1.0 / RATE + 1e-9
