@@ -23,6 +23,7 @@ def _command_modules() -> list:
     for name in (
         "deploy.paper_cmd",
         "deploy.run_cmd",
+        "deploy.faults_cmd",
         "deploy.agent_cmd",
         "deploy.plant_cmd",
         "deploy.router",
