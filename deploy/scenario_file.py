@@ -71,6 +71,11 @@ def load(path: str | Path) -> dict[str, Any]:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioFileError(f"{path}: not valid TOML: {exc}") from None
+    if "campaign" in doc:
+        raise ScenarioFileError(
+            f"{path}: a campaign file (it has a [campaign] table); run it with "
+            f"`eciton faults {path}`"
+        )
     try:
         return fields_from_doc(doc)
     except (RunSpecError, FaultSpecError) as exc:

@@ -4,6 +4,7 @@ cannot run is refused before a process starts, naming the file, the field and wh
 from __future__ import annotations
 
 import argparse
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -94,6 +95,8 @@ def test_every_shipped_scenario_loads_into_a_run_and_says_what_it_shows() -> Non
     kinds = set()
     for path in files:
         assert path.read_text().startswith("# "), f"{path.name}: no comment saying what it shows"
+        if "campaign" in tomllib.loads(path.read_text()):
+            continue  # a campaign file (`eciton faults`): tests/test_campaign.py expands it
         spec = run_cmd.spec_from_args(parse(str(path)))
         kinds |= {f.kind for f in spec.faults}
         if spec.joins:
