@@ -288,14 +288,13 @@ def report_markdown(
     campaign's answers and the plots."""
     rows = aggregate(results)
     done = finished(results)
-    n_base = sum(bool(r.get("baseline")) for r in results)
+    n_base = len({r["baseline_run"] for r in results if r.get("baseline_run")})
     lines = [
         "# Fault campaign",
         "",
         f"`{meta.get('command', 'eciton faults')}`",
         "",
-        f"{len(done)} of {len(results)} runs finished ({n_base} "
-        f"baselines), seeds {meta.get('seeds')}, {meta.get('jobs')} side by side, wall time "
+        f"{len(done)} of {len(results)} runs finished ({n_base} of them baselines), seeds {meta.get('seeds')}, {meta.get('jobs')} side by side, wall time "
         f"{_f(meta.get('wall_s'), '.1f')} s." + (" **Interrupted**: the runs that had finished are "
         "kept below." if meta.get("interrupted") else ""),
         "",

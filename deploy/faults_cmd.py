@@ -323,7 +323,8 @@ def run(args: argparse.Namespace) -> int:
     runnable = sum(p.spec is not None for p in planned)
     print(
         f"campaign {out_dir}: {len(scenarios)} scenarios, {runnable} runs "
-        f"({sum(p.baseline for p in planned)} baselines), {jobs} side by side",
+        f"({len({p.baseline_run for p in planned if p.baseline_run})} of them baselines), "
+        f"{jobs} side by side",
         file=sys.stderr,
         flush=True,
     )
