@@ -294,7 +294,8 @@ def report_markdown(
         "",
         f"`{meta.get('command', 'eciton faults')}`",
         "",
-        f"{len(done)} of {len(results)} runs finished ({n_base} of them baselines), seeds {meta.get('seeds')}, {meta.get('jobs')} side by side, wall time "
+        f"{len(done)} of {len(results)} runs finished ({n_base} of them baselines), seeds "
+        f"{meta.get('seeds')}, {meta.get('jobs')} side by side, wall time "
         f"{_f(meta.get('wall_s'), '.1f')} s." + (" **Interrupted**: the runs that had finished are "
         "kept below." if meta.get("interrupted") else ""),
         "",
