@@ -169,7 +169,7 @@ class CampaignRunner:
             out |= {"status": status, "error": f"{type(exc).__name__}: {exc}"}
         out["wall_s"] = time.monotonic() - t0
         pids = _read_json(p.spec.run_dir / "pids.json")
-        if summary is None:
+        if out["status"] is not None:  # interrupted or failed: not checked, but no leftovers
             out["leftovers"] = campaign.leftover_pids(pids, pid_alive)
             return out
         write_atomically(p.spec.run_dir / "summary.json", json.dumps(summary, indent=2))
@@ -256,6 +256,10 @@ def execute(
             _say(bar, f"stopping the campaign ({type(exc).__name__}): closing every run")
             pool.shutdown(wait=False, cancel_futures=True)
             runner.stop()
+            # A future cancelled in the queue never counts as done for cf.wait: take it out.
+            cancelled = {f for f in pending if f.cancelled()}
+            collect(cancelled)
+            pending -= cancelled
             deadline = time.monotonic() + STOP_BOUND
             try:
                 while pending and time.monotonic() < deadline:
