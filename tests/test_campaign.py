@@ -344,3 +344,43 @@ def test_the_files_hold_every_run_and_the_report_names_the_flagged_and_failed_on
 
 def test_campaign_error_is_a_value_error():
     assert issubclass(CampaignError, ValueError)
+
+
+# --- the runner, with a launcher that fails ------------------------------------------------------
+
+
+class FailingLauncher:
+    """Stands in for deploy.launcher.Launcher: its plant never comes up."""
+
+    closed: list[str] = []
+
+    def __init__(self, spec) -> None:
+        self.spec = spec
+        self.plant = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        FailingLauncher.closed.append(self.spec.run)
+
+    def start(self) -> None:
+        raise RuntimeError("the plant did not come up: plant exited with code 1")
+
+
+def test_a_run_that_fails_says_which_and_why_and_the_others_still_run(tmp_path, monkeypatch):
+    from deploy import faults_cmd
+
+    monkeypatch.setattr(faults_cmd, "Launcher", FailingLauncher)
+    FailingLauncher.closed = []
+    sc = Scenario("k", RANDOM_KILL, "k.toml")
+    planned = campaign.plan([sc], 2, tmp_path / "runs") + [
+        campaign.PlannedRun("bad-s0", "bad", 0, False, None, error="bad.toml: not valid TOML")
+    ]
+    results, stopped = faults_cmd.execute(planned, 2, tmp_path, progress=False)
+    assert stopped is None
+    assert [r["status"] for r in results] == ["failed"] * 4 + ["bad input"]
+    assert all("RuntimeError: the plant did not come up" in r["error"] for r in results[:4])
+    assert sorted(FailingLauncher.closed) == sorted(p.run for p in planned[:4])
+    lines = (tmp_path / faults_cmd.RESULTS_STREAM).read_text().splitlines()
+    assert len(lines) == 4  # each run's line as it ended
