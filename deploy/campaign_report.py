@@ -372,9 +372,12 @@ def write_plots(results: list[Mapping[str, Any]], out_dir: Path) -> list[str]:
             c = curve(r)
             if c is not None:
                 ax.plot(*c, color=color, lw=1.2, label=f"seed {r['seed']}")
-            for start, end in r.get("fault_windows") or []:
-                stop = end if end is not None else (c[0][-1] if c is not None else start)
-                ax.axvspan(start, max(stop, start + 1e-3), color="tab:red", alpha=0.06)
+        windows = {(s, e) for r in runs for s, e in r.get("fault_windows") or []}
+        mine = [curves[r["run"]] for r in runs if r["run"] in curves]
+        t_max = max((c[0][-1] for c in mine if c[0].size), default=1.0)
+        for start, end in sorted(windows, key=lambda w: (w[0], w[1] or math.inf)):
+            stop = t_max if end is None else end  # to the end: the fault lasts
+            ax.axvspan(start, max(stop, start + 1e-3), color="tab:red", alpha=0.08)
         ax.axhline(0.01, color="k", lw=0.6, ls=":")
         ax.set_yscale("log")
         ax.set_xlabel("t [s sim]")
