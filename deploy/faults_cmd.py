@@ -234,9 +234,11 @@ def execute(
                 results[p.run] |= {"status": "interrupted", "error": "not started"}
                 continue
             exc = fut.exception()
-            r = results[p.run] | (
-                fut.result() if exc is None else {"status": "failed", "error": repr(exc)}
-            )
+            if exc is None:
+                r = results[p.run] | fut.result()
+            else:  # a launcher closed under its worker at a stop is no failure of the run
+                status = "interrupted" if runner.stopping.is_set() else "failed"
+                r = results[p.run] | {"status": status, "error": repr(exc)}
             results[p.run] = r
             with stream.open("a") as f:
                 f.write(json.dumps(r) + "\n")
@@ -266,11 +268,15 @@ def execute(
                     done, pending = cf.wait(pending, timeout=0.5)
                     collect(done)
             except BaseException:  # a second signal: no more waiting for the plants
+                _say(bar, "stopping now: closing every launcher")
                 runner.close_all()
-                raise
-            if pending:
-                runner.close_all()
+            else:
+                if pending:
+                    runner.close_all()
             collect({f for f in pending if f.done()})
+            for p in todo:
+                if results[p.run]["status"] is None:
+                    results[p.run] |= {"status": "interrupted", "error": "closed at the stop"}
     finally:
         pool.shutdown(wait=stopped is None)
         if bar is not None:
