@@ -24,6 +24,7 @@ def _command_modules() -> list:
         "deploy.paper_cmd",
         "deploy.run_cmd",
         "deploy.fault_cmd",
+        "deploy.faults_cmd",
         "deploy.agent_cmd",
         "deploy.plant_cmd",
         "deploy.router",
