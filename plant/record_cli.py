@@ -207,8 +207,10 @@ def _event_table(events: list[dict]) -> list[str]:
 
 
 def _agents_seen(record: RunRecord) -> list[str]:
-    ids: set[str] = set()
-    for msgs in (record.forces, record.events, record.telemetry):
+    """The members of the run: the agents the plant counted in (a `join` event) or took a
+    force or telemetry from; an id that was only refused (an intruder's) is not one."""
+    ids: set[str] = {str(e["agent_id"]) for e in record.events if e.get("kind") == "join"}
+    for msgs in (record.forces, record.telemetry):
         ids.update(str(m["agent_id"]) for m in msgs if m.get("agent_id"))
     return sorted(ids)
 

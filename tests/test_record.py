@@ -87,7 +87,8 @@ def _forces(k: int, agents: list[str]) -> dict:
 def _write_run(
     path: Path, ticks: int = 200, summary: bool = True, writer: Any = None
 ) -> dict[str, list[dict]]:
-    """A run: 4 agents join, a2 goes stale at tick 120, an end event; returns what was written.
+    """A run: 4 agents join, an intruder is refused at tick 60, a2 goes stale at tick 120, an
+    end event; returns what was written.
 
     ``writer`` is RunRecorder's (None: the MCAP file in this process).
     """
@@ -99,6 +100,11 @@ def _write_run(
             written["events"].append(ev)
         for k in range(ticks):
             alive = 3 if k >= 120 else 4
+            if k == 60:  # refused, never a member: not one of the agents seen
+                ev = {"t": k * DT, "kind": "intruder", "agent_id": "ghost",
+                      "detail": "refused: no_token", "data": {"reason": "no_token"}}  # fmt: skip
+                rec.event(ev)
+                written["events"].append(ev)
             if k == 120:
                 ev = {
                     "t": k * DT,
