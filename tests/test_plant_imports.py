@@ -20,8 +20,11 @@ def test_the_plant_process_does_not_import_scipy_integrate():
     assert done.returncode == 0, done.stderr
 
 
-# The plant takes the firmware's pure functions and shared vocabulary, nothing of its runtime.
-PLANT_MAY_IMPORT = ("agent_fw.adaptive", "agent_fw.control_law", "agent_fw.faults")
+# The plant takes the firmware's pure functions and shared vocabulary (the faults, and how a
+# live fault is written down for the processes it hits), nothing of its runtime.
+PLANT_MAY_IMPORT = (
+    "agent_fw.adaptive", "agent_fw.control_law", "agent_fw.faults", "agent_fw.live_faults",
+)  # fmt: skip
 
 
 def agent_fw_imports(source: str) -> set[str]:
