@@ -8,6 +8,7 @@ Layout (see ``bus/PROTOCOL.md``)::
 
     eciton/<run>/plant/state               PlantState      plant -> agents
     eciton/<run>/plant/progress            PlantState      plant -> monitors (sub-sampled)
+    eciton/<run>/plant/view                PlantView       plant -> viewers (a few per s)
     eciton/<run>/plant/events              PlantEvent      plant -> anyone
     eciton/<run>/plant/alive               liveliness token of the plant
     eciton/<run>/agent/<id>/hardware       AgentHardware   agent -> plant (declared on joining)
@@ -110,6 +111,16 @@ class RunKeys:
         receives costs it a wake-up (a third of a core at 800 lockstep ticks per second).
         """
         return f"{self.root}/plant/progress"
+
+    @property
+    def view(self) -> str:
+        """Key of PlantView: a tick's pose, error and applied forces, for a live view.
+
+        Published at a bounded wall rate off the plant's tick (plant.outlets.ViewPublisher), so
+        a viewer follows the forces without subscribing to any agent's force key (each such
+        subscription makes the plant, as the agents' router, deliver every force twice).
+        """
+        return f"{self.root}/plant/view"
 
     @property
     def events(self) -> str:

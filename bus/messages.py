@@ -21,7 +21,8 @@ short tuple, with no dataclass reflection.
 Two decoders: msgspec's is fast on the hot path, the Python checks say why a payload is bad.
 
 The fast path (every type but
-PlantEvent, whose free-form ``data`` has no typed equivalent) is one msgspec call built from
+PlantEvent, whose free-form ``data`` has no typed equivalent, and PlantView, a viewer's
+message a few times a second) is one msgspec call built from
 the same field kinds; it only ever accepts: whatever it rejects goes through the Python checks,
 which decide and name the reason, so the reasons and the leniencies above are those of the
 Python path. One rule for numbers: every float a message carries (a float or duration field,
@@ -41,7 +42,7 @@ import sys
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from types import MappingProxyType
-from typing import Annotated, Any, Literal, TypeVar, get_args
+from typing import Annotated, Any, Literal, NamedTuple, TypeVar, get_args
 
 import msgpack
 import msgspec
@@ -204,6 +205,41 @@ class ForceCommand:
     f: Vec2
 
 
+class ViewForce(NamedTuple):
+    """One agent's force as it acted on a PlantView's tick: ``f`` [N] at ``r`` [m], both in
+    the object frame, computed from PlantState ``state_seq`` (-1: from no state, failsafe)."""
+
+    f: Vec2
+    r: Vec2
+    state_seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class PlantView:
+    """What a viewer draws of one plant tick, published by the plant at a bounded wall rate
+    (plant/view): the pose, the error and each acting agent's applied force.
+
+    ``forces`` maps agent id to its ViewForce, as many as fit in MAX_PAYLOAD_BYTES in id
+    order (``view_force_bytes``); ``omitted`` counts the acting agents left out.
+    """
+
+    seq: int
+    t: float
+    pose: Vec3
+    e: Vec3
+    forces: Mapping[str, ViewForce] = field(default_factory=dict)
+    omitted: int = 0
+
+
+VIEW_BASE_BYTES = 160
+"""At least the size of a PlantView's payload without its forces (133 bytes at most)."""
+
+
+def view_force_bytes(agent_id: str) -> int:
+    """At least the size of one PlantView force entry of ``agent_id`` on the wire."""
+    return len(agent_id.encode()) + 51  # str header <= 3, array 1, 4 floats 36, int <= 9
+
+
 Message = (
     PlantState
     | AgentForce
@@ -212,6 +248,7 @@ Message = (
     | PlantEvent
     | AgentAttachment
     | ForceCommand
+    | PlantView
 )
 M = TypeVar(
     "M",
@@ -222,6 +259,7 @@ M = TypeVar(
     PlantEvent,
     AgentAttachment,
     ForceCommand,
+    PlantView,
 )
 
 MESSAGE_TYPES: tuple[type, ...] = get_args(Message)  # in the order of the union above
@@ -359,6 +397,25 @@ def _check_data(name: str, v: Any) -> dict[str, EventValue]:
     return out
 
 
+def _check_forces(name: str, v: Any) -> dict[str, ViewForce]:
+    if type(v) is not dict:
+        raise DecodeError("bad_field_type", f"{name}: expected map, got {type(v).__name__}")
+    out: dict[str, ViewForce] = {}
+    for k, x in v.items():
+        if type(k) is not str:
+            raise DecodeError("bad_field_type", f"{name}: key {repr(k)[:40]} is not a str")
+        if not is_valid_agent_id(k):
+            raise DecodeError("bad_value", f"{name}: key {k[:40]!r} is not a valid agent id")
+        where = f"{name}[{k!r}]"
+        if type(x) is not tuple:
+            raise DecodeError("bad_field_type", f"{where}: expected array of 5")
+        if len(x) != 5:
+            raise DecodeError("bad_shape", f"{where}: expected 5 elements, got {len(x)}")
+        fx, fy, rx, ry = (_check_float(where, c) for c in x[:4])
+        out[k] = ViewForce((fx, fy), (rx, ry), _check_int(where, x[4]))
+    return out
+
+
 def _to_float(v: Any) -> float:
     return float(v)
 
@@ -409,6 +466,13 @@ def _to_data(v: Any) -> dict[str, EventValue]:
     return out
 
 
+def _to_forces(v: Any) -> dict[str, list[float | int]]:
+    out: dict[str, list[float | int]] = {}
+    for k, (f, r, state_seq) in v.items():
+        out[_to_str(k)] = [*_to_vec2(f), *_to_vec2(r), _to_int(state_seq)]
+    return out
+
+
 _Checker = Callable[[str, Any], Any]
 _Coercer = Callable[[Any], Any]
 _KINDS: Mapping[str, tuple[_Checker, _Coercer]] = MappingProxyType(
@@ -426,6 +490,7 @@ _KINDS: Mapping[str, tuple[_Checker, _Coercer]] = MappingProxyType(
         "vec2": (_vec_checker(2), _to_vec2),
         "vec3": (_vec_checker(3), _to_vec3),
         "data": (_check_data, _to_data),
+        "forces": (_check_forces, _to_forces),
     }
 )
 
@@ -480,6 +545,14 @@ _FIELD_KINDS: Mapping[type, tuple[tuple[str, str], ...]] = MappingProxyType(
             ("agent_id", "agent_id"),
             ("seq", "count"),
             ("f", "vec2"),
+        ),
+        PlantView: (
+            ("seq", "count"),
+            ("t", "float"),
+            ("pose", "vec3"),
+            ("e", "vec3"),
+            ("forces", "forces"),
+            ("omitted", "count"),
         ),
     }
 )

@@ -14,11 +14,12 @@ Three parts, each testable alone:
   newest frame whenever there is one newer than the last sent).
 
 ``LiveFeed`` is the live source: a bus client with the run's observer credentials that follows
-``plant/progress`` (the state a few times per wall second, not every tick), every agent's
-``force`` (only the newest per agent is kept) and ``plant/events``, and composes a frame on its
-own thread at every progress message. Its Zenoh callbacks only store; nothing it does is on
-the plant's tick. ``RecordFeed`` plays a finished record into a slot at sim-time pace and then
-holds its last frame.
+``plant/view`` (PlantView: a tick's pose, error and the forces that acted on it, published by
+the plant at most 30 times per wall second from a thread of its own) and ``plant/events``,
+and composes a frame on its own thread at each view message. It subscribes to no agent's
+key: the plant, as the agents' router, would deliver each force a second time to it. Its
+Zenoh callbacks only store; nothing it does is on the plant's tick. ``RecordFeed`` plays a
+finished record into a slot at sim-time pace and then holds its last frame.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from importlib import resources
 from typing import Any
 
 from bus.keys import RunKeys
-from bus.messages import AgentForce, PlantEvent, PlantState
+from bus.messages import PlantEvent, PlantView
 from bus.session import Bus, BusConfig
 from plant.scene import TOPIC_LOG, TOPIC_SCENE, TOPIC_TF, SceneBuilder, page_frame
 
@@ -44,7 +45,6 @@ logger = logging.getLogger(__name__)
 HOST = "127.0.0.1"
 HISTORY_POINTS = 600  # ||e|| samples kept for the page's plot (older ones thinned out)
 EVENTS_KEPT = 12  # latest log lines the page lists
-FORCE_FRESH = 0.5  # [s] wall: a live force older than this no longer acts in the view
 CONNECT_TIMEOUT = 20.0  # [s]
 SSE_WAIT = 1.0  # [s] an SSE stream sends a comment after this long without a frame
 VIEW_MARGIN = 1.6  # the view box reaches this many R beyond the start pose and the target
@@ -253,6 +253,33 @@ class ViewServer:
             self._thread.join(timeout=5.0)
 
 
+def compose_view(
+    composer: FrameComposer, view: PlantView, events: Iterable[PlantEvent] = ()
+) -> dict | None:
+    """The page frame of one PlantView (after ``events``), drawn as the record's tick would be.
+
+    Each frame's agents carry ``force_seq``: the state seq their force was computed from.
+    """
+    log_ns = round(view.t * 1e9)
+    for ev in events:
+        record = {"t": ev.t, "kind": ev.kind, "agent_id": ev.agent_id, "detail": ev.detail}
+        composer.feed("/events", min(log_ns, round(ev.t * 1e9)), _dumps(record))
+    acting = {}
+    for agent_id, force in view.forces.items():
+        # an agent that joined before the view saw its join event: joined now
+        composer.builder.presence.setdefault(agent_id, "join")
+        acting[agent_id] = {"f": list(force.f), "r": list(force.r), "state_seq": force.state_seq}
+    record_state = {"seq": view.seq, "t": view.t, "pose": list(view.pose), "e": list(view.e)}
+    composer.feed("/state", log_ns, _dumps(record_state))
+    composer.feed("/forces", log_ns, _dumps({"t": view.t, "seq": view.seq, "forces": acting}))
+    frame = composer.flush()
+    if frame is not None:
+        seqs = {a: f["state_seq"] for a, f in acting.items()}
+        for agent in frame["agents"]:
+            agent["force_seq"] = seqs.get(agent["id"])
+    return frame
+
+
 class LiveFeed:
     """A running swarm's frames into a FrameSlot, off the bus (see the module doc)."""
 
@@ -267,8 +294,7 @@ class LiveFeed:
         self.slot = slot
         self.composer = FrameComposer(scenario)
         self._lock = threading.Lock()
-        self._state: PlantState | None = None
-        self._forces: dict[str, tuple[float, AgentForce]] = {}  # id -> (arrival, newest)
+        self._view: PlantView | None = None
         self._events: list[PlantEvent] = []
         self._new = threading.Event()
         self._stop = threading.Event()
@@ -280,20 +306,16 @@ class LiveFeed:
                 credentials_file=credentials_file,
             )
         )
-        self.bus.subscribe(keys.progress, PlantState, self._on_state)
-        self.bus.subscribe(keys.all_forces, AgentForce, self._on_force)
+        self.subscriptions = (keys.view, keys.events)  # what the feed declares, and nothing else
+        self.bus.subscribe(keys.view, PlantView, self._on_view)
         self.bus.subscribe(keys.events, PlantEvent, self._on_event)
         self._thread = threading.Thread(target=self._loop, name="live-view", daemon=True)
         self._thread.start()
 
-    def _on_state(self, _key: str, msg: PlantState) -> None:
+    def _on_view(self, _key: str, msg: PlantView) -> None:
         with self._lock:
-            self._state = msg
+            self._view = msg
         self._new.set()
-
-    def _on_force(self, _key: str, msg: AgentForce) -> None:
-        with self._lock:
-            self._forces[msg.agent_id] = (time.monotonic(), msg)
 
     def _on_event(self, _key: str, msg: PlantEvent) -> None:
         with self._lock:
@@ -313,37 +335,13 @@ class LiveFeed:
                 self.slot.publish(frame)
 
     def compose(self) -> dict | None:
-        """One frame from the newest state, the fresh forces and the events since the last."""
+        """One frame from the newest view message and the events since the last."""
         with self._lock:
-            state, events, self._events = self._state, self._events, []
-            forces = dict(self._forces)
-        if state is None:
+            view, events, self._events = self._view, self._events, []
+            self._view = None
+        if view is None:
             return None
-        composer = self.composer
-        log_ns = round(state.t * 1e9)
-        for ev in events:
-            record = {"t": ev.t, "kind": ev.kind, "agent_id": ev.agent_id, "detail": ev.detail}
-            composer.feed("/events", min(log_ns, round(ev.t * 1e9)), _dumps(record))
-        now = time.monotonic()
-        acting = {}
-        for agent_id, (arrived, force) in forces.items():
-            if now - arrived > FORCE_FRESH:
-                continue
-            # an agent that joined before the view saw its join event: joined now
-            composer.builder.presence.setdefault(agent_id, "join")
-            acting[agent_id] = {"f": list(force.f), "state_seq": force.seq, "seq": force.seq}
-        record_state = {
-            "seq": state.seq, "t": state.t, "pose": list(state.pose), "e": list(state.e),
-            "e_dot": list(state.e_dot), "velocity": list(state.velocity),
-        }  # fmt: skip
-        composer.feed("/state", log_ns, _dumps(record_state))
-        composer.feed("/forces", log_ns, _dumps({"t": state.t, "seq": state.seq, "forces": acting}))
-        frame = composer.flush()
-        if frame is not None:
-            seqs = {a: f["seq"] for a, f in acting.items()}
-            for agent in frame["agents"]:
-                agent["force_seq"] = seqs.get(agent["id"])
-        return frame
+        return compose_view(self.composer, view, events)
 
     def close(self) -> None:
         self._stop.set()

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from agent_fw.faults import FaultWindow
 from bus.messages import AgentForce
@@ -31,7 +31,7 @@ from plant.core import ForceSlot, PlantCore
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
-from plant.tick_record import TickRecorder, snapshot
+from plant.tick_record import TickRecord, TickRecorder, snapshot
 
 BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a barrier waiting longer flushes the record
 JOIN_WAIT = 30.0  # [s] wall: how long a tick waits for an agent due to join at it
@@ -54,6 +54,7 @@ class LockstepBarrier:
         faults: Sequence[FaultWindow] = (),
         joins: Sequence[tuple[float, str]] = (),
         join_wait: float = JOIN_WAIT,
+        tick_observers: Sequence[Callable[[TickRecord], None]] = (),
     ) -> None:
         self.core = core
         self.cond = cond
@@ -68,6 +69,8 @@ class LockstepBarrier:
         self.faults = FaultTimeline(faults)  # fault / fault_end events as their ticks open
         self.joins = sorted((float(t), a) for t, a in joins)  # (sim time, agent) not yet due
         self.join_wait = join_wait  # [s] wall
+        # Shown each closed tick after the metrics and the record; each must return at once.
+        self.tick_observers = tuple(tick_observers)
         self.holding_until: float | None = None  # a tick held for its joiners, until then
         # Guarded by cond:
         self.open_tick = -1  # the tick whose answers count, -1 while none is open
@@ -223,6 +226,8 @@ class LockstepBarrier:
         tick = snapshot(core, live, time.monotonic())
         self.metrics.on_tick(tick)
         self.record.on_tick(tick)
+        for observe in self.tick_observers:
+            observe(tick)
         core.advance_tick(core.resultant(only_seq=k))
         core.observe()
         reason = core.finished()

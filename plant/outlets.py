@@ -1,23 +1,37 @@
-"""What the plant sends out: its state every tick, and its events (to the record and the bus).
+"""What the plant sends out: its state every tick, its events (to the record and the bus), and
+a live view's frames.
 
-Both take their publishers as plain objects with a ``put(msg)`` (a bus.session.Publisher, or a
+They take their publishers as plain objects with a ``put(msg)`` (a bus.session.Publisher, or a
 fake in a test or a benchmark), so the drivers that use them run without a bus.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from bus.messages import Message, PlantEvent, PlantState
+from bus.messages import (
+    MAX_PAYLOAD_BYTES,
+    VIEW_BASE_BYTES,
+    Message,
+    PlantEvent,
+    PlantState,
+    PlantView,
+    ViewForce,
+    view_force_bytes,
+)
 from plant.core import PlantCore
 from plant.metrics import RunMetrics
+from plant.tick_record import TickRecord
 
 logger = logging.getLogger(__name__)
 
 PROGRESS_PERIOD = 0.05  # [s] wall: the state goes to plant/progress at most this often
+VIEW_PERIOD = 1.0 / 30  # [s] wall: a tick goes to plant/view at most this often
+VIEW_IDLE_WAIT = 0.5  # [s] the view's publisher thread looks at its stop flag this often
 
 
 class Outlet(Protocol):
@@ -97,3 +111,121 @@ class StatePublisher:
         if now >= self.next_progress:
             self.progress.put(state)
             self.next_progress = now + PROGRESS_PERIOD
+
+
+def view_message(tick: TickRecord) -> PlantView:
+    """The PlantView of one tick: its pose, error and the forces that acted on it, as many as
+    fit in one payload (in agent-id order; the rest counted in ``omitted``)."""
+    y, e = tick.y, tick.e
+    forces: dict[str, ViewForce] = {}
+    room = MAX_PAYLOAD_BYTES - VIEW_BASE_BYTES
+    omitted = 0
+    for agent_id in sorted(tick.forces):
+        room -= view_force_bytes(agent_id)
+        if room < 0:
+            omitted += 1
+            continue
+        slot = tick.forces[agent_id]
+        forces[agent_id] = ViewForce(slot.f, slot.r, slot.seq)
+    return PlantView(
+        seq=tick.seq,
+        t=tick.t,
+        pose=(float(y[0]), float(y[1]), float(y[2])),
+        e=(float(e[0]), float(e[1]), float(e[2])),
+        forces=forces,
+        omitted=omitted,
+    )
+
+
+class ViewPublisher:
+    """A live view's frames, off the plant's tick: at most one tick per ``period`` of wall
+    time goes out on plant/view as a PlantView.
+
+    ``on_tick`` (a tick observer, on the driver's thread) only compares the clock and, when a
+    frame is due, puts the tick (a TickRecord the driver built anyway) into a one-place slot
+    and wakes this publisher's own thread, which builds and publishes the message. A tick
+    offered while the previous one is still in the slot replaces it (``replaced``): the newest
+    tick only, nothing queued, nothing waited for. A thread that cannot publish (an outlet
+    that blocks or fails) holds up only itself. With ``skip_unmatched``, the thread builds
+    nothing while the outlet has no subscriber (a bus.session.Publisher's ``matched``).
+    ``start()`` starts the thread, ``close()`` ends it.
+    """
+
+    def __init__(
+        self,
+        outlet: Outlet,
+        period: float = VIEW_PERIOD,
+        clock: Callable[[], float] = time.monotonic,
+        skip_unmatched: bool = False,
+    ) -> None:
+        if not period > 0:
+            raise ValueError(f"the view's period must be > 0 s, got {period!r}")
+        self.outlet = outlet
+        self.period = period
+        self.clock = clock
+        self.skip_unmatched = skip_unmatched
+        self.next_due = 0.0  # clock time from which the next tick is taken
+        self._lock = threading.Lock()
+        self._pending: TickRecord | None = None
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.offered = 0  # ticks put into the slot
+        self.replaced = 0  # of those, taken out of the slot unpublished by a newer one
+        self.published = 0
+        self.unmatched = 0  # taken from the slot while nobody subscribed: not built
+        self.failed = 0
+
+    def on_tick(self, tick: TickRecord) -> None:
+        """A tick closed (the driver's thread): keep it if a frame is due. Never blocks."""
+        now = self.clock()
+        if now < self.next_due:
+            return
+        self.next_due = now + self.period
+        with self._lock:  # held for two assignments by either thread
+            if self._pending is not None:
+                self.replaced += 1
+            self._pending = tick
+            self.offered += 1
+        self._wake.set()
+
+    def take(self) -> TickRecord | None:
+        """The tick in the slot, emptying it (None if it is empty)."""
+        with self._lock:
+            tick, self._pending = self._pending, None
+        return tick
+
+    def publish_pending(self) -> bool:
+        """Build and publish the tick in the slot, if any; whether one went out."""
+        tick = self.take()
+        if tick is None:
+            return False
+        try:
+            if self.skip_unmatched and not getattr(self.outlet, "matched", True):
+                self.unmatched += 1
+                return False
+            self.outlet.put(view_message(tick))
+        except Exception:
+            self.failed += 1
+            if self.failed == 1:
+                logger.warning("could not publish a view frame", exc_info=True)
+            return False
+        self.published += 1
+        return True
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            if self._wake.wait(VIEW_IDLE_WAIT):
+                self._wake.clear()
+                self.publish_pending()
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="plant-view", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None

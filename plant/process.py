@@ -5,8 +5,9 @@ physics): the real-time stepper (plant.realtime: physics on the wall clock, each
 force held until it is replaced, it goes stale or the agent leaves) or the lockstep barrier
 (plant.lockstep: tick k+1 follows once every live agent has answered tick k, or its deadline
 passed). Presence (plant.presence) comes from the agents' liveliness tokens. Each closed tick is
-handed to the run metrics (plant.metrics) and to the recorder adapter (plant.tick_record);
-events and the state go out through plant.outlets.
+handed to the run metrics (plant.metrics), to the recorder adapter (plant.tick_record) and to
+the live view's publisher (a few ticks a second on plant/view, from a thread of its own); events
+and the state go out through plant.outlets.
 
 The run ends on settling (||e|| in the band for settle_hold) or at the duration; the plant then
 publishes an `end` event, on which agents shut down, and writes the summary into the record.
@@ -38,7 +39,7 @@ from plant.core import PlantConfig, PlantCore
 from plant.lockstep import JOIN_WAIT, LockstepBarrier
 from plant.metrics import RunMetrics
 from plant.model import ObjectParams
-from plant.outlets import EventLog, Outlet, StatePublisher
+from plant.outlets import EventLog, Outlet, StatePublisher, ViewPublisher
 from plant.presence import Presence
 from plant.realtime import ForceInbox, RealtimeStepper
 from plant.record import RunRecorder
@@ -133,10 +134,13 @@ class PlantProcess:
         progress: Outlet,
         events: Outlet,
         inbox: ForceInbox | None = None,
+        view: ViewPublisher | None = None,
     ) -> None:
         """Build the pieces around the core: run() does it once the bus is open, a benchmark
-        with stand-in outlets. Real time reads its forces from ``inbox``."""
+        with stand-in outlets. Real time reads its forces from ``inbox``; each tick is shown
+        to ``view`` (the live view's frames, plant/view)."""
         cfg, core = self.config, self.core
+        observers = () if view is None else (view.on_tick,)
         self.events = EventLog(core, recorder, events)
         self.presence = Presence(self.cond, core, self.events, cfg.declare_timeout)
         self.verdict: VerdictObserver | None = None
@@ -154,7 +158,7 @@ class PlantProcess:
             self.barrier = LockstepBarrier(
                 core, self.cond, self.stop, self.presence, self.metrics, self.record,
                 self.events, publisher, cfg.barrier_timeout, faults=cfg.faults, joins=cfg.joins,
-                join_wait=cfg.join_wait,
+                join_wait=cfg.join_wait, tick_observers=observers,
             )  # fmt: skip
             self.driver = self.barrier
         else:
@@ -163,7 +167,7 @@ class PlantProcess:
             self.record = TickRecorder(recorder, period, 1)
             self.driver = RealtimeStepper(
                 core, self.stop, self.presence, inbox, self.metrics, self.record, self.events,
-                publisher, faults=cfg.faults,
+                publisher, faults=cfg.faults, tick_observers=observers,
             )  # fmt: skip
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
@@ -229,12 +233,16 @@ class PlantProcess:
             if not cfg.lockstep:
                 capacity = force_inbox_capacity(cfg.expected_agents)
                 inbox = bus.inbox(keys.all_forces, AgentForce, capacity=capacity)
+            # The live view's frames: built and published on a thread of their own, and only
+            # while someone subscribes to plant/view.
+            view = ViewPublisher(bus.publisher(keys.view), skip_unmatched=True)
             self.wire(
                 recorder,
                 bus.publisher(keys.state),
                 bus.publisher(keys.progress),
                 bus.publisher(keys.events),
                 inbox,
+                view,
             )
             if cfg.lockstep:
                 bus.subscribe(keys.all_forces, AgentForce, self._on_force, with_sender=True)
@@ -246,7 +254,11 @@ class PlantProcess:
             self.presence.apply()
             self.events.emit("start", detail=cfg.clock, agents=len(self.presence.seen))
             sim_wall_start = time.monotonic()
-            reason = self.driver.run() or self.stop_reason or "stopped"
+            view.start()
+            try:
+                reason = self.driver.run() or self.stop_reason or "stopped"
+            finally:
+                view.close()
             sim_wall = time.monotonic() - sim_wall_start
             self.presence.apply(final=True)
             summary = self.summary(reason, sim_wall, wall_start, bus.rejections.snapshot())

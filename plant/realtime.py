@@ -31,7 +31,7 @@ import bisect
 import logging
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -43,7 +43,7 @@ from plant.core import PlantCore
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
-from plant.tick_record import TickRecorder, snapshot
+from plant.tick_record import TickRecord, TickRecorder, snapshot
 
 logger = logging.getLogger(__name__)
 
@@ -126,6 +126,7 @@ class RealtimeStepper:
         events: EventLog,
         state: StatePublisher,
         faults: Sequence[FaultWindow] = (),
+        tick_observers: Sequence[Callable[[TickRecord], None]] = (),
     ) -> None:
         self.core = core
         self.stop = stop
@@ -137,6 +138,8 @@ class RealtimeStepper:
         self.record = record
         self.events = events
         self.state = state
+        # Shown each tick after the metrics and the record; each must return at once.
+        self.tick_observers = tuple(tick_observers)
         self.warned_foreign_stamps = False
         self.last_seq: dict[str, int] = {}  # agent -> seq of its last admitted force
 
@@ -188,6 +191,8 @@ class RealtimeStepper:
             tick = snapshot(core, self.presence.live_now(), time.monotonic(), judged_at)
             self.metrics.on_tick(tick)
             self.record.on_tick(tick)
+            for observe in self.tick_observers:
+                observe(tick)
             self.record.write_due()
             self.state.publish()
             reason = core.finished()
