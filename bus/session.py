@@ -413,6 +413,14 @@ class Bus:
             return BusClosedError(f"{what}: the bus is closed ({exc})")
         return BusError(f"{what}: {exc}")
 
+    @property
+    def subscribed_key_exprs(self) -> list[str]:
+        """The key expressions this session subscribes to (message and liveliness
+        subscriptions, in the order declared)."""
+        with self._lock:
+            declared = list(self._declared)
+        return [str(obj.key_expr) for obj in declared if isinstance(obj, zenoh.Subscriber)]
+
     def _track(self, obj: Any) -> None:
         with self._lock:
             if self._closing:

@@ -306,7 +306,6 @@ class LiveFeed:
                 credentials_file=credentials_file,
             )
         )
-        self.subscriptions = (keys.view, keys.events)  # what the feed declares, and nothing else
         self.bus.subscribe(keys.view, PlantView, self._on_view)
         self.bus.subscribe(keys.events, PlantEvent, self._on_event)
         self._thread = threading.Thread(target=self._loop, name="live-view", daemon=True)

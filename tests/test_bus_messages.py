@@ -28,8 +28,10 @@ from bus.messages import (
     ForceCommand,
     PlantEvent,
     PlantState,
+    PlantView,
     Vec2,
     Vec3,
+    ViewForce,
     _decode_checked,
     _decode_fast,
     decode,
@@ -89,6 +91,19 @@ MESSAGES = st.one_of(
     ),
     st.builds(AgentAttachment, agent_id=IDS, r_hat=VEC2),
     st.builds(ForceCommand, agent_id=IDS, seq=COUNTS, f=VEC2),
+    st.builds(
+        PlantView,
+        seq=COUNTS,
+        t=FLOATS,
+        pose=VEC3,
+        e=VEC3,
+        forces=st.dictionaries(
+            IDS,
+            st.builds(ViewForce, VEC2, VEC2, st.integers(-1, 2**63 - 1)),
+            max_size=4,
+        ),
+        omitted=COUNTS,
+    ),
 )
 
 STATE = PlantState(7, 0.07, (0.1, 0.2, 0.3), (0.0, -1.0, 2.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
@@ -102,6 +117,9 @@ SAMPLES: dict[type, Any] = {
     PlantEvent: PlantEvent("join", 1.0, "a1", "joined", {"n": 3, "x": 1.5, "ok": True}),
     AgentAttachment: AgentAttachment("a1", (0.3, 0.1)),
     ForceCommand: ForceCommand("a1", 7, (1.0, 2.0)),
+    PlantView: PlantView(
+        7, 0.07, (1.0, 2.0, 0.5), (0.1, 0.2, 0.3), {"a1": ViewForce((1.5, -2.0), (0.2, 0.0), 7)}
+    ),
 }
 
 
@@ -354,6 +372,8 @@ FLOAT_SLOTS = [
         if kind in VECTOR_KINDS
         else ["x"]
         if kind == "data"
+        else [("a1", i) for i in range(4)]  # a view force's f and r
+        if kind == "forces"
         else []
     )
 ]
@@ -380,6 +400,10 @@ def with_float(cls: type, name: str, slot: Any, value: float) -> bytes:
         d[name] = value
     elif isinstance(slot, int):
         d[name] = [value if i == slot else x for i, x in enumerate(d[name])]
+    elif isinstance(slot, tuple):  # (key, index) of a float in a map of arrays
+        key, index = slot
+        entry = [value if i == index else x for i, x in enumerate(d[name][key])]
+        d[name] = {**d[name], key: entry}
     else:
         d[name] = {**d[name], slot: value}
     return pack(d)
@@ -413,6 +437,36 @@ def test_every_float_slot_of_a_fast_path_type_is_seen_by_the_fast_path() -> None
     assert {(PlantState, "e_dot", 2), (AgentTelemetry, "loop_time_p50_us", None)} <= {
         (c, n, s) for c, n, s in FLOAT_SLOTS
     }
+
+
+@pytest.mark.parametrize(
+    ("forces", "reason"),
+    [
+        ({"a/1": [1.0, 2.0, 0.2, 0.0, 7]}, "bad_value"),  # not an agent id
+        ({1: [1.0, 2.0, 0.2, 0.0, 7]}, "bad_field_type"),  # not a str key
+        ({"a1": [1.0, 2.0, 0.2, 0.0]}, "bad_shape"),
+        ({"a1": {"f": 1.0}}, "bad_field_type"),
+        ({"a1": [1.0, 2.0, 0.2, 0.0, 7.0]}, "bad_field_type"),  # state_seq is an int
+        ({"a1": [1.0, "x", 0.2, 0.0, 7]}, "bad_field_type"),
+        ([[1.0, 2.0, 0.2, 0.0, 7]], "bad_field_type"),
+    ],
+)
+def test_a_view_force_entry_is_checked_as_the_protocol_says(forces: Any, reason: str) -> None:
+    d = as_map(SAMPLES[PlantView])
+    d["forces"] = forces
+    assert reason_of(pack(d), PlantView) == reason
+
+
+def test_a_view_force_is_an_array_of_f_r_and_state_seq_and_failsafe_is_minus_one() -> None:
+    msg = PlantView(
+        3, 0.03, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), {"a1": ViewForce((1, 2), (0, 0), -1)}
+    )
+    assert as_map(msg)["forces"] == {"a1": [1.0, 2.0, 0.0, 0.0, -1]}
+    out = decode(encode(msg), PlantView)
+    assert out.forces["a1"] == ViewForce((1.0, 2.0), (0.0, 0.0), -1)
+    d = as_map(msg)
+    del d["forces"], d["omitted"]  # both optional
+    assert decode(pack(d), PlantView) == replace(msg, forces={}, omitted=0)
 
 
 def test_encode_does_not_judge_but_receivers_reject_nan() -> None:

@@ -4,7 +4,9 @@ The plant and four agent processes through deploy.launcher, the LiveView attache
 observer's credentials once the plant is up. A consumer thread keeps every frame it gets from
 the slot; afterwards each frame's agents must sit at the scenario's mounting points and each
 arrow must equal the force the record holds for that agent and that tick (the record is the
-plant's own account of the forces it applied).
+plant's own account of the forces it applied). The feed's session subscribes to the plant's
+view and events keys and to nothing else: no agent's force key (the plant, as the agents'
+router, would deliver each force to it a second time), and the observer may read plant/view.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from bus.keys import RunKeys
 from deploy.launcher import Launcher
 from deploy.live_view import LiveView
 from plant.record import read_record
@@ -49,6 +52,8 @@ def test_live_frames_show_the_agents_at_their_mounts_with_the_applied_forces(mak
     try:
         with Launcher(spec, on_plant_up=view.attach) as launcher:
             launcher.start()
+            assert view.feed is not None
+            subscribed = view.feed.bus.subscribed_key_exprs
             summary = launcher.wait(timeout=90.0)
             pids = [p.pid for p in launcher.children()]
     finally:
@@ -56,6 +61,8 @@ def test_live_frames_show_the_agents_at_their_mounts_with_the_applied_forces(mak
         consumer.join(timeout=5.0)
         view.close()
     assert not [pid for pid in pids if pid_alive(pid)]
+    keys = RunKeys(spec.run)
+    assert subscribed == [keys.view, keys.events]
     assert len(frames) >= 2, "the view drew nothing"
     record = read_record(Path(summary["record"]))
     applied = {(f["agent_id"], f["state_seq"]): f["f"] for f in record.forces}
