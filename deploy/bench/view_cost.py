@@ -3,7 +3,11 @@
 The same lockstep scenario is run ``--repeats`` times each way, interleaved (off, on, off, on,
 ...) so that a machine's load drifts over both alike; each run's wall time per tick comes from
 its own summary (1 / (rate x real_time_factor)). With the view, deploy/live_view.py's LiveView
-follows the run and one client reads its SSE stream as a browser would. Prints a markdown table
+follows the run (the plant's PlantView frames on plant/view, and its events) and one client
+reads its SSE stream as a browser would; the frames that client received are counted, so a
+view that drew nothing cannot pass for a free one. Prints a markdown table: per way the median,
+the spread (min-max) and the single runs, then the median of the paired differences (each
+"on" run less the "off" run just before it) with their spread
 (``eciton bench view [--agents 4] [--duration 5] [--repeats 3]``).
 """
 
@@ -22,22 +26,27 @@ from deploy.launcher import Launcher, RunSpec, rim_agents
 from deploy.live_view import LiveView
 
 
-def _reader(port: int, stop: threading.Event) -> None:
-    """A browser's share of the work: read the SSE stream until told to stop."""
+def _reader(port: int, stop: threading.Event, frames: list[int]) -> None:
+    """A browser's share of the work: read the SSE stream until told to stop, counting the
+    frames in ``frames[0]``."""
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
     conn.request("GET", "/frames")
     resp = conn.getresponse()
     while not stop.is_set():
         try:
-            if not resp.readline():
-                break
+            line = resp.readline()
         except TimeoutError:
             continue
+        if not line:
+            break
+        if line.startswith(b"data: "):
+            frames[0] += 1
     conn.close()
 
 
-def one_run(agents: int, duration: float, view: bool, out: Path) -> float:
-    """One lockstep run; returns its wall time per tick [ms]."""
+def one_run(agents: int, duration: float, view: bool, out: Path) -> tuple[float, int]:
+    """One lockstep run; returns its wall time per tick [ms] and the frames the SSE reader
+    received (0 without the view)."""
     spec = RunSpec(
         run=f"view-cost-{'on' if view else 'off'}-{time.monotonic_ns()}",
         agents=rim_agents([360.0 * k / agents for k in range(agents)], 0.2),
@@ -48,9 +57,12 @@ def one_run(agents: int, duration: float, view: bool, out: Path) -> float:
     )
     live = LiveView(0) if view else None
     stop = threading.Event()
+    frames = [0]
     reader = None
     if live is not None:
-        reader = threading.Thread(target=_reader, args=(live.server.port, stop), daemon=True)
+        reader = threading.Thread(
+            target=_reader, args=(live.server.port, stop, frames), daemon=True
+        )
         reader.start()
     try:
         with Launcher(spec, on_plant_up=None if live is None else live.attach) as launcher:
@@ -62,7 +74,7 @@ def one_run(agents: int, duration: float, view: bool, out: Path) -> float:
             live.close()
         if reader is not None:
             reader.join(timeout=10)
-    return 1000.0 / (spec.rate * summary["real_time_factor"])
+    return 1000.0 / (spec.rate * summary["real_time_factor"]), frames[0]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -76,17 +88,29 @@ def run(args: argparse.Namespace) -> int:
         print("eciton bench view: --agents >= 1, --duration > 0, --repeats >= 1", file=sys.stderr)
         return 2
     times: dict[bool, list[float]] = {False: [], True: []}
+    frames: list[int] = []
     with tempfile.TemporaryDirectory(prefix="view-cost-") as tmp:
         for _ in range(args.repeats):
             for view in (False, True):
-                times[view].append(one_run(args.agents, args.duration, view, Path(tmp)))
+                ms, n = one_run(args.agents, args.duration, view, Path(tmp))
+                times[view].append(ms)
+                if view:
+                    frames.append(n)
     print(f"lockstep, {args.agents} agents, {args.duration:g} sim s, {args.repeats} runs each\n")
-    print("| view | wall per tick [ms], median | runs [ms] |")
-    print("| ---- | -------------------------- | --------- |")
+    print("| view | wall per tick [ms], median | spread (min-max) [ms] | runs [ms] |")
+    print("| ---- | -------------------------- | --------------------- | --------- |")
     for view in (False, True):
-        runs = ", ".join(f"{v:.3f}" for v in times[view])
+        ms = times[view]
+        runs = ", ".join(f"{v:.3f}" for v in ms)
         name = "on (LiveView + one SSE reader)" if view else "off"
-        print(f"| {name} | {statistics.median(times[view]):.3f} | {runs} |")
+        spread = f"{min(ms):.3f}-{max(ms):.3f}"
+        print(f"| {name} | {statistics.median(ms):.3f} | {spread} | {runs} |")
+    diffs = [on - off for off, on in zip(times[False], times[True], strict=True)]
+    print(
+        f"\non - off, paired runs: median {statistics.median(diffs):+.3f} ms per tick "
+        f"(min {min(diffs):+.3f}, max {max(diffs):+.3f}); frames the SSE reader received per "
+        f"run with the view: {', '.join(str(n) for n in frames)}"
+    )
     return 0
 
 
