@@ -148,7 +148,8 @@ class ViewPublisher:
     tick only, nothing queued, nothing waited for. A thread that cannot publish (an outlet
     that blocks or fails) holds up only itself. With ``skip_unmatched``, the thread builds
     nothing while the outlet has no subscriber (a bus.session.Publisher's ``matched``).
-    ``start()`` starts the thread, ``close()`` ends it.
+    ``start()`` starts the thread; ``close()`` ends it and then publishes the run's last tick
+    if it has not gone out, so a view ends on the final state.
     """
 
     def __init__(
@@ -170,6 +171,8 @@ class ViewPublisher:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.last: TickRecord | None = None  # the newest tick shown, taken or not
+        self.sent: TickRecord | None = None  # the newest tick published
         self.offered = 0  # ticks put into the slot
         self.replaced = 0  # of those, taken out of the slot unpublished by a newer one
         self.published = 0
@@ -178,6 +181,7 @@ class ViewPublisher:
 
     def on_tick(self, tick: TickRecord) -> None:
         """A tick closed (the driver's thread): keep it if a frame is due. Never blocks."""
+        self.last = tick  # for close(): the run's last tick is drawn too
         now = self.clock()
         if now < self.next_due:
             return
@@ -205,6 +209,7 @@ class ViewPublisher:
                 self.unmatched += 1
                 return False
             self.outlet.put(view_message(tick))
+            self.sent = tick
         except Exception:
             self.failed += 1
             if self.failed == 1:
@@ -224,8 +229,16 @@ class ViewPublisher:
         self._thread.start()
 
     def close(self, timeout: float = 2.0) -> None:
+        """End the thread, then publish the last tick shown if it has not gone out (the run
+        is over: this no longer holds up a tick)."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
+            if self._thread.is_alive():
+                return  # its put is stuck: leave the outlet to it
             self._thread = None
+        if self.last is not None and self.last is not self.sent:
+            with self._lock:
+                self._pending = self.last
+            self.publish_pending()

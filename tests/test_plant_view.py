@@ -104,6 +104,20 @@ def test_a_consumer_that_blocks_holds_up_only_the_publishers_thread():
     assert view.published == 2
 
 
+def test_closing_publishes_the_last_tick_once():
+    clock, outlet = Clock(), Outlet()
+    view = ViewPublisher(outlet, period=1 / 16, clock=clock)
+    view.start()
+    for k in range(10):  # only tick 0 is due
+        clock.now = k / 1024
+        view.on_tick(tick(k))
+    assert outlet.done.acquire(timeout=WAIT)
+    view.close()
+    assert [m.seq for m in outlet.put_msgs] == [0, 9]
+    view.close()  # nothing new since: nothing more
+    assert [m.seq for m in outlet.put_msgs] == [0, 9]
+
+
 def test_nothing_is_built_while_nobody_subscribes():
     clock, outlet = Clock(), Outlet(matched=False)
     view = ViewPublisher(outlet, period=0.05, clock=clock, skip_unmatched=True)
