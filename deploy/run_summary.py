@@ -4,6 +4,8 @@ the sampling or the control delay destabilises, a plant behind real time, the VM
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from agent_fw.control_law import (
@@ -14,6 +16,7 @@ from agent_fw.control_law import (
 )
 from deploy.host_cpu import STEAL_NOTE_PCT
 from deploy.run_spec import RunSpec
+from plant.actuators import fault_event_agents
 from plant.stability import delay_margin, sampled_stability, stability
 
 # Real time, one process per agent: beyond this many per CPU the machine is mostly waking
@@ -146,17 +149,27 @@ def faults(s: dict) -> list[dict]:
     return [
         {
             "kind": (e.get("data") or {}).get("fault_kind", ""),
-            "agents": list((e.get("data") or {}).get("agents") or []),
+            "agents": fault_event_agents(e.get("data") or {}, str(e.get("agent_id") or "")),
             "asked_t": (e.get("data") or {}).get("asked_t"),
             "applied_t": e.get("t"),
             "noticed_t": None,
             "duration": (e.get("data") or {}).get("duration"),
-            "params": (e.get("data") or {}).get("params") or {},
+            "params": _params((e.get("data") or {}).get("params")),
             "live": bool((e.get("data") or {}).get("live")),
         }
         for e in s.get("membership_events") or []
         if e.get("kind") == "fault"
     ]
+
+
+def _params(v: object) -> dict:
+    """A fault event's params: the JSON text the plant sends, or a map already."""
+    if isinstance(v, str):
+        try:
+            v = json.loads(v)
+        except ValueError:
+            return {}
+    return v if isinstance(v, dict) else {}
 
 
 def _t(v: object) -> str:

@@ -132,6 +132,18 @@ def fault_event_data(w: FaultWindow) -> dict[str, float | int | str | bool | Non
     }
 
 
+def fault_event_agents(data: dict, agent_id: str = "") -> list[str]:
+    """The agents of a ``fault`` / ``fault_end`` event from its data (``fault_event_data``'s
+    comma-joined ids; a list, as a hand-written record may hold, is taken as it is), else
+    the event's own ``agent_id``."""
+    agents = data.get("agents")
+    if isinstance(agents, str):
+        return [a for a in agents.split(",") if a]
+    if agents:
+        return [str(a) for a in agents]
+    return [agent_id] if agent_id else []
+
+
 class FaultTimeline:
     """Which windows of a run begin or end at a tick: each once, in the order they were given.
 

@@ -25,6 +25,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from plant.actuators import fault_event_agents
 from plant.record import RunRecord
 from plant.verdict import ids_text
 
@@ -111,7 +112,7 @@ def event_marks(events: Iterable[dict]) -> list[Mark]:
             started = True
         elif kind in ("fault", "fault_end"):
             fault_kind = str(data.get("fault_kind") or ev.get("detail") or "fault")
-            agents = tuple(str(a) for a in data.get("agents") or ([agent] if agent else []))
+            agents = tuple(fault_event_agents(data, agent))
             who = f" {ids_text(agents)}" if agents else ""
             if kind == "fault_end":
                 marks.append(Mark(t, "fault_end", f"{fault_kind}{who} ends", agents))

@@ -39,6 +39,7 @@ from agent_fw.control_law import (
     full_jacobian,
     resultant_map,
 )
+from plant.actuators import fault_event_agents
 from plant.model import ObjectParams
 from plant.stability import delay_margin, sampled_stability, stability
 
@@ -313,7 +314,7 @@ class VerdictObserver:
             return [(agent, "recovered")]
         elif kind in ("fault", "fault_end"):
             fault_kind = str(data.get("fault_kind", ""))
-            agents = [str(a) for a in data.get("agents") or ([agent] if agent else [])]
+            agents = fault_event_agents(data, agent)
             if fault_kind == "motor_dead":
                 (self.dead.update if kind == "fault" else self.dead.difference_update)(agents)
                 return [(a, "motor dead" if kind == "fault" else "motor back") for a in agents]

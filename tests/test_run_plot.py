@@ -44,7 +44,7 @@ def fault(
 ) -> dict:
     """A `fault` event at the tick t the plant opened it, asked for at ``asked`` (default t)."""
     asked_t = t if asked is None else asked
-    return ev(t, "fault", "", kind, fault_kind=kind, agents=list(agents), asked_t=asked_t,
+    return ev(t, "fault", "", kind, fault_kind=kind, agents=",".join(agents), asked_t=asked_t,
               duration=duration, params={})  # fmt: skip
 
 

@@ -154,17 +154,27 @@ def test_a_fault_of_one_signal_to_one_agent_is_read_as_its_kind():
 
 def test_faults_from_the_plants_events_when_the_summary_has_none():
     ev = {
-        "t": 1.0, "kind": "fault", "agent_id": "", "detail": "motor_dead",
-        "data": {"fault_kind": "motor_dead", "agents": ["a0"], "asked_t": 0.995,
-                 "duration": None, "params": {}},
-    }  # fmt: skip
+        "t": 1.0,
+        "kind": "fault",
+        "agent_id": "",
+        "detail": "motor_dead",
+        "data": {
+            "fault_kind": "motor_weak",
+            "agents": "a0,a3",
+            "asked_t": 0.995,
+            "duration": None,
+            "params": '{"share": 0.3}',
+        },
+    }  # fmt: skip  (the agents comma-separated, as the plant sends them)
     (f,) = faults({"membership_events": [ev]})
     assert (f["kind"], f["agents"], f["asked_t"], f["applied_t"]) == (
-        "motor_dead",
-        ["a0"],
+        "motor_weak",
+        ["a0", "a3"],
         0.995,
         1.0,
     )
+    assert f["params"] == {"share": 0.3}
+    assert fault_text(f).startswith("motor_weak a0, a3 (share 0.3) asked at t = 0.995 s")
 
 
 def test_the_formation_lists_angles_and_the_later_joins():

@@ -58,7 +58,7 @@ class Run:
             "",
             kind,
             fault_kind=kind,
-            agents=list(agents),
+            agents=",".join(agents),  # as the plant sends it (bus/PROTOCOL.md, PlantEvent)
             asked_t=self.t,
             duration=None,
             params={},
