@@ -14,6 +14,7 @@ from agent_fw.control_law import (
     centralized_pinv,
     resultant_map,
 )
+from agent_fw.executor import TELEMETRY_PERIOD
 from deploy.host_cpu import STEAL_NOTE_PCT
 from deploy.run_spec import RunSpec
 from plant.actuators import fault_event_agents
@@ -73,10 +74,12 @@ def summary_lines(s: dict) -> list[str]:
         )
         if s.get("answers_after_leave"):
             barrier += f", answers after their agent left: {s['answers_after_leave']}"
-    lines.append(
-        f"  overruns        : {s['agent_overruns']} of {s['agent_ticks']} agent ticks; "
-        f"plant stalls: {s['plant_stalls']}{barrier}"
+    overruns = (
+        f"{s['agent_overruns']} of {s['agent_ticks']} agent ticks"
+        if s["agent_ticks"]
+        else f"none known (agents report every {TELEMETRY_PERIOD:g} s of wall time; none did)"
     )
+    lines.append(f"  overruns        : {overruns}; plant stalls: {s['plant_stalls']}{barrier}")
     lines.append(f"  cold start      : {_fmt(s.get('cold_start_s'), ' s', '.2f')}")
     lines += [f"  fault           : {fault_text(f)}" for f in faults(s)]
     changes = change_lines(s)

@@ -265,3 +265,10 @@ def test_each_leave_takes_the_last_fault_before_it():
         membership=[change("leave", 1.21, "a1", TOKEN)],
     )
     assert dropped(hung)[0]["why"] == "killed"
+
+
+def test_a_run_too_short_for_any_agent_telemetry_does_not_claim_zero_agent_ticks() -> None:
+    assert any("0 of 660 agent ticks" in line for line in summary_lines(base()))
+    lines = summary_lines(base(agent_ticks=0))
+    [line] = [x for x in lines if x.strip().startswith("overruns")]
+    assert "none known" in line and "agent ticks" not in line
