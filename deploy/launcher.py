@@ -592,6 +592,9 @@ class Launcher:
                     self.plant.terminate()
                     deadline = time.monotonic() + STOP_GRACE + PLANT_READY_TIMEOUT
                 t, err, alive = self.monitor.snapshot()
+                if progress:
+                    for line in self.monitor.take_warnings():
+                        (bar.write if bar is not None else print)(line, file=sys.stderr)
                 while not self._due_joins.empty():
                     self.start_agent(self._due_joins.get().agent)
                 self._check_agents(killed=self._killed)

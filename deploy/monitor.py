@@ -14,6 +14,17 @@ from bus.session import Bus, BusConfig
 PLANT_READY_TIMEOUT = 20.0  # [s] for the plant's session to come up
 
 
+def verdict_warning(msg: PlantEvent) -> str | None:
+    """The line to say at once for a `verdict` event that leaves an unstable or degenerate
+    formation (its detail says it in words); None for any other event."""
+    if msg.kind != "verdict":
+        return None
+    d = msg.data
+    if d.get("degenerate") or d.get("stable") is False or d.get("sampled_stable") is False:
+        return f"warning: t = {msg.t:.2f} s: {msg.detail}"
+    return None
+
+
 class Monitor:
     """The launcher's own bus client: live progress from the plant's progress and events.
 
@@ -39,6 +50,7 @@ class Monitor:
         self.error_norm = float("nan")
         self.agents_alive: set[str] = set()
         self.events: list[PlantEvent] = []
+        self._warnings: list[str] = []  # said at once by the launcher's progress
         self.plant_up = threading.Event()
         self.coordinator_up = threading.Event()
         self.ended = threading.Event()
@@ -77,6 +89,9 @@ class Monitor:
     def _on_event(self, _key: str, msg: PlantEvent) -> None:
         with self.lock:
             self.events.append(msg)
+            line = verdict_warning(msg)
+            if line is not None:
+                self._warnings.append(line)
         if msg.kind == "end":
             self.ended.set()
 
@@ -95,6 +110,12 @@ class Monitor:
             return
         with self.lock:
             (self.agents_alive.add if alive else self.agents_alive.discard)(agent_id)
+
+    def take_warnings(self) -> list[str]:
+        """The warnings heard since the last call (``verdict_warning``), in order."""
+        with self.lock:
+            out, self._warnings = self._warnings, []
+        return out
 
     def snapshot(self) -> tuple[float, float, int]:
         with self.lock:
