@@ -27,6 +27,7 @@ from typing import Any
 from deploy import campaign, campaign_report
 from deploy.campaign import PlannedRun
 from deploy.launcher import STOP_GRACE, Launcher, write_atomically
+from deploy.scenario_args import positive_int
 
 SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
 STUDY = "study.toml"  # the paper's campaign: run only when named
@@ -59,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--seeds",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="K",
         help="K seeds per scenario, from its own seed on (default: a campaign file's seeds, "
@@ -67,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--jobs",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="J",
         help="runs side by side (default: the number of CPUs)",
@@ -87,16 +88,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=run)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return v
 
 
 def pid_alive(pid: int) -> bool:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import uuid
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -48,6 +49,22 @@ def make_spec(tmp_path: Path) -> Callable[..., RunSpec]:
         return replace(spec, **kw)
 
     return make
+
+
+@contextmanager
+def started_launcher(spec: RunSpec, **options) -> Iterator[Launcher]:
+    """A started launcher (``options``: the Launcher's own); on the way out every process it
+    started is gone."""
+    launcher = Launcher(spec, **options)
+    pids: list[int] = []
+    try:
+        launcher.start()
+        yield launcher
+    finally:
+        pids = [p.pid for p in launcher.children()]
+        launcher.close()
+    left = [pid for pid in pids if pid_alive(pid)]
+    assert not left, f"processes left behind: {left}"
 
 
 @pytest.fixture

@@ -16,8 +16,6 @@ and duplicate_id (test_hostile.py).
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import replace
 from typing import Any
 
@@ -32,7 +30,7 @@ from deploy.launcher import Launcher
 from deploy.run_spec import AgentSpec, Join, RunSpec, rim_agents
 from plant.record import RunRecord, read_record
 from plant.reference import simulate_record
-from tests.integration.conftest import pid_alive, unique_run
+from tests.integration.conftest import started_launcher, unique_run
 from tests.integration.test_agent_group import status_lines
 from tests.integration.test_lockstep import FIG3, state_matrix
 
@@ -67,22 +65,8 @@ class WireForces:
         self.bus.close(timeout=2.0)
 
 
-@contextmanager
-def started(spec: RunSpec, on_plant_up: Callable[[Launcher], None] | None = None):
-    """A started launcher; on the way out every process it started is gone."""
-    launcher = Launcher(spec, on_plant_up=on_plant_up)
-    try:
-        launcher.start()
-        yield launcher
-    finally:
-        pids = [p.pid for p in launcher.children()]
-        launcher.close()
-    left = [pid for pid in pids if pid_alive(pid)]
-    assert not left, f"processes left behind: {left}"
-
-
 def run(spec: RunSpec) -> tuple[dict[str, Any], RunRecord]:
-    with started(spec) as launcher:
+    with started_launcher(spec) as launcher:
         summary = launcher.wait(timeout=WAIT)
     record = read_record(summary["record"])
     assert record.complete and record.summary is not None
@@ -93,7 +77,10 @@ def run_hearing(spec: RunSpec, agent_id: str) -> tuple[dict[str, Any], RunRecord
     """run(), with agent_id's forces on the wire heard from before the first tick."""
     wires: list[WireForces] = []
     try:
-        with started(spec, on_plant_up=lambda ln: wires.append(WireForces(ln, agent_id))) as ln:
+        def listen(ln: Launcher) -> None:
+            wires.append(WireForces(ln, agent_id))
+
+        with started_launcher(spec, on_plant_up=listen) as ln:
             summary = ln.wait(timeout=WAIT)
     finally:
         for w in wires:
@@ -203,7 +190,7 @@ def test_a_member_of_a_shared_process_leaves_cleanly_and_its_group_mate_runs_on(
         make_spec, "k-leave", FaultWindow("leave", at, ("a1",)), angles=(0.0, 72, 144, 216, 288),
         agents_per_process=2, end_on_settle=False, duration=1.5,
     )  # fmt: skip
-    with started(spec) as launcher:
+    with started_launcher(spec) as launcher:
         summary = launcher.wait(timeout=WAIT)
         assert launcher.agents["a0"] is launcher.agents["a1"]
     record = read_record(summary["record"])

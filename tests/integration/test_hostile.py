@@ -31,7 +31,7 @@ from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 from deploy.hostile import babbler_argv
 from deploy.launcher import Launcher, SideProcess
 from plant.record import read_record
-from tests.integration.conftest import pid_alive
+from tests.integration.conftest import started_launcher
 from tests.integration.test_lockstep import FIG3, Watch, events_of
 
 pytestmark = pytest.mark.timeout(120)
@@ -56,21 +56,6 @@ DECODE_REASONS = (
     "bad_value",  # a negative seq, negative ticks
     "key_mismatch",  # another agent's id on the babbler's own key
 )
-
-
-@contextmanager
-def run_with(spec, side: list[SideProcess]):
-    """A started launcher with side processes; on the way out every process is gone."""
-    launcher = Launcher(spec, side_processes=side)
-    pids: list[int] = []
-    try:
-        launcher.start()
-        yield launcher
-    finally:
-        pids = [p.pid for p in launcher.children()]
-        launcher.close()
-    left = [pid for pid in pids if pid_alive(pid)]
-    assert not left, f"processes left behind: {left}"
 
 
 class ObserverWatch(Watch):
@@ -127,7 +112,7 @@ def test_a_babbler_is_counted_by_reason_and_the_run_converges(make_spec):
     side = [
         SideProcess("babbler", babbler_argv(sys.executable, spec.run, endpoint, None, RATE, 60))
     ]
-    with run_with(spec, side) as launcher:
+    with started_launcher(spec, side_processes=side) as launcher:
         summary = launcher.wait(timeout=WAIT)
         babbler = launcher.helpers["babbler"]
         assert babbler.poll() is None, "the babbler stopped before the run did"
@@ -170,7 +155,7 @@ def test_a_babbler_with_a_spare_credential_is_held_to_its_own_keys_and_an_outsid
             + ["--connect-timeout", "2"],
         ),
     ]
-    with run_with(spec, side) as launcher:
+    with started_launcher(spec, side_processes=side) as launcher:
         summary = launcher.wait(timeout=WAIT)
         outsider = launcher.helpers["outsider"]
         outsider.wait(timeout=20)  # it gives up after its connect timeout
@@ -193,7 +178,7 @@ def test_a_babbler_with_a_spare_credential_is_held_to_its_own_keys_and_an_outsid
 
 def test_a_second_process_with_a_live_agents_id_is_refused_and_the_run_goes_on(make_spec):
     spec = make_spec(FIG3, prefix="dup", secure=True, duration=6.0, end_on_settle=False)
-    with run_with(spec, []) as launcher, observing(launcher) as watch:
+    with started_launcher(spec) as launcher, observing(launcher) as watch:
         assert watch.sim_time(0.2).wait(WAIT), "the run did not start"
         refused = watch.event("duplicate_id", "a1")
         duplicate = launcher.start_helper("duplicate", launcher.agent_command(spec.agents[1]))
