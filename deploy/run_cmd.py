@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ import numpy as np
 from agent_fw.faults import KINDS as FAULT_KINDS
 from agent_fw.faults import FaultSpecError, FaultWindow
 from bus.scheduling import SchedulingError, not_permitted_message, realtime_permitted
-from deploy import scenario_args, scenario_file
+from deploy import layout, scenario_args, scenario_file
 from deploy.host_cpu import StealWindow
 from deploy.launcher import (
     AgentSpec,
@@ -29,8 +28,8 @@ from deploy.launcher import (
     rim_agents,
     write_atomically,
 )
+from deploy.layout import PROCESSES_PER_CPU
 from deploy.run_summary import (
-    PROCESSES_PER_CPU,
     behind_note,
     crowding_note,
     diverged_note,
@@ -183,7 +182,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="K",
         help="run the agents K to a process, sharing its Zenoh session and clock, for swarms "
-        "too large for one process each (1: every agent its own process). A fault still hits "
+        "too large for one process each (1: every agent its own process). Default: 1 while "
+        "this machine's CPUs can wake one process per agent every tick at --rate, else the run "
+        "groups them itself and says so (deploy/layout.py). A fault still hits "
         "only the agent it names: its node crashes, leaves or freezes, its group-mates run "
         "on; see agent_fw/group.py",
     )
@@ -341,8 +342,18 @@ def _flag_fields(args: argparse.Namespace) -> dict:
     return out
 
 
-def spec_from_args(args: argparse.Namespace) -> RunSpec:
-    """The run's RunSpec: the scenario file's or the replayed run's fields, then the flags."""
+def spec_from_args(args: argparse.Namespace, cpus: int | None = None) -> RunSpec:
+    """The run's RunSpec: the scenario file's or the replayed run's fields, then the flags;
+    ``agents_per_process`` chosen for ``cpus`` (default: this machine's) when none of them
+    gives it (``spec_and_layout_note``)."""
+    return spec_and_layout_note(args, cpus)[0]
+
+
+def spec_and_layout_note(
+    args: argparse.Namespace, cpus: int | None = None
+) -> tuple[RunSpec, str | None]:
+    """``spec_from_args``, and the one line that says how the agents were grouped when the
+    run chose it itself (deploy/layout.py), else None."""
     if args.replay is not None and args.scenario is not None:
         raise ValueError("give a scenario file or --replay RUN, not both")
     fields: dict = {}
@@ -388,8 +399,18 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
             )
         )
     fields["faults"], fields["joins"] = tuple(faults), tuple(joins)
+    note = None
+    if "agents_per_process" not in fields and fields.get("agent_program", "agent_fw") == (
+        "agent_fw"
+    ):
+        cpus = cpus or layout.usable_cpus()
+        rate = fields.get("rate", RunSpec.__dataclass_fields__["rate"].default)
+        k = layout.auto_agents_per_process(len(agents), rate, cpus)
+        fields["agents_per_process"] = k  # recorded: --replay runs the same layout
+        if k > 1:
+            note = layout.layout_note(len(agents), k, rate, cpus)
     try:
-        return RunSpec(
+        spec = RunSpec(
             run=args.run_name or time.strftime("run-%Y%m%d-%H%M%S"),
             out_dir=Path(args.out),
             **fields,
@@ -398,22 +419,23 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         if args.scenario is not None:
             raise ValueError(f"{args.scenario}: {exc}") from None
         raise
+    return spec, note
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        spec = spec_from_args(args)
+        spec, layout_text = spec_and_layout_note(args)
         if spec.rt_priority and not realtime_permitted(spec.rt_priority + 1):
             raise SchedulingError(not_permitted_message(spec.rt_priority + 1))
     except ValueError as exc:
         print(f"eciton run: error: {exc}", file=sys.stderr)
         return 2
-    note = formation_note(spec)
-    if note:
-        print(note, file=sys.stderr)
+    for note in (layout_text, formation_note(spec)):
+        if note:
+            print(note, file=sys.stderr)
     if not args.json:
         per = spec.agents_per_process
-        note = crowding_note(spec, os.cpu_count() or 1)
+        note = crowding_note(spec, layout.usable_cpus())
         if note:
             print(note, file=sys.stderr)
         print(

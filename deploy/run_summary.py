@@ -16,13 +16,10 @@ from agent_fw.control_law import (
 )
 from agent_fw.executor import TELEMETRY_PERIOD
 from deploy.host_cpu import STEAL_NOTE_PCT
+from deploy.layout import auto_agents_per_process, process_budget
 from deploy.run_spec import RunSpec
 from plant.actuators import fault_event_agents
 from plant.stability import delay_margin, sampled_stability, stability
-
-# Real time, one process per agent: beyond this many per CPU the machine is mostly waking
-# processes (see `eciton bench runtime`), so `eciton run` suggests --agents-per-process.
-PROCESSES_PER_CPU = 16
 
 
 def _fmt(v: object, unit: str = "", spec: str = ".3f") -> str:
@@ -332,10 +329,16 @@ def change_lines(s: dict) -> list[str]:
 
 
 def crowding_note(spec: RunSpec, cpus: int) -> str | None:
-    """A hint when a real-time run has more agent processes than the machine can wake in time."""
+    """A hint when a real-time run has more agent processes than the machine can wake in time
+    (deploy/layout.py; `eciton run` groups such a swarm itself unless told one per process)."""
     n = len(spec.agents)
-    if spec.clock != "realtime" or spec.agents_per_process != 1 or n <= PROCESSES_PER_CPU * cpus:
+    if (
+        spec.clock != "realtime"
+        or spec.agents_per_process != 1
+        or n <= process_budget(cpus, spec.rate)
+    ):
         return None
+    k = auto_agents_per_process(n, spec.rate, cpus)
     rt = (
         ""
         if spec.rt_priority
@@ -344,8 +347,8 @@ def crowding_note(spec: RunSpec, cpus: int) -> str | None:
     )
     return (
         f"note: {n} agent processes on {cpus} CPUs: in real time expect late ticks (waking "
-        f"each process costs CPU time at every tick); --agents-per-process 8 runs them 8 "
-        f"to a process{rt}"
+        f"each process costs CPU time at every tick); --agents-per-process {k} (what the run "
+        f"chooses without the flag) runs them {k} to a process{rt}"
     )
 
 

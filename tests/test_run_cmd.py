@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import replace
 
 import pytest
@@ -33,17 +34,19 @@ def test_agents_per_process_must_be_a_positive_integer(
 
 
 def test_a_crowded_real_time_run_suggests_sharing_processes() -> None:
-    crowded = run_cmd.spec_from_args(parse("--agents", "64"))
+    crowded = run_cmd.spec_from_args(parse("--agents", "64", "--agents-per-process", "1"))
     note = run_cmd.crowding_note(crowded, cpus=2)
     assert note is not None and "64 agent processes on 2 CPUs" in note
-    assert "--agents-per-process" in note and "--rt-priority 10" in note
+    assert "--agents-per-process 32" in note and "--rt-priority 10" in note
     already = run_cmd.crowding_note(replace(crowded, rt_priority=10), cpus=2)
     assert already is not None and "--rt-priority" not in already
     assert run_cmd.crowding_note(crowded, cpus=8) is None
     assert run_cmd.crowding_note(replace(crowded, clock="lockstep"), cpus=2) is None
     assert run_cmd.crowding_note(replace(crowded, agents_per_process=8), cpus=2) is None
-    fits = run_cmd.spec_from_args(parse("--agents", "32"))
+    fits = run_cmd.spec_from_args(parse("--agents", "32", "--agents-per-process", "1"))
     assert run_cmd.crowding_note(fits, cpus=2) is None
+    slow = run_cmd.spec_from_args(parse("--agents", "64", "--agents-per-process", "1"))
+    assert run_cmd.crowding_note(replace(slow, rate=50.0), cpus=2) is None  # budget 64 at 50 Hz
 
 
 def test_run_spec_checks_agents_per_process() -> None:
@@ -74,7 +77,7 @@ def test_keep_cpus_awake_is_a_bench_option_not_a_run_option(
 
 
 def test_a_real_time_plant_that_fell_behind_is_reported() -> None:
-    spec = run_cmd.spec_from_args(parse("--agents", "64"))
+    spec = run_cmd.spec_from_args(parse("--agents", "64", "--agents-per-process", "1"))
     note = run_cmd.behind_note(spec, {"real_time_factor": 0.146, "plant_stalls": 56})
     assert note is not None and "0.15x real time" in note and "--agents-per-process" in note
     assert run_cmd.behind_note(spec, {"real_time_factor": 0.999, "plant_stalls": 0}) is None
@@ -252,3 +255,63 @@ def test_run_spec_checks_its_limits_for_every_caller(tmp_path) -> None:
         with pytest.raises(RunSpecError) as exc:
             replace(base, **{field: bad})
         assert says in str(exc.value)
+
+
+# --- the layout `eciton run` chooses when not told (deploy/layout.py) ------------------------
+
+
+def test_a_small_swarm_keeps_one_process_per_agent() -> None:
+    for argv in ((), ("--agents", "4"), ("--agents", "32")):
+        spec, note = run_cmd.spec_and_layout_note(parse(*argv), cpus=2)
+        assert spec.agents_per_process == 1 and note is None
+    assert run_cmd.spec_and_layout_note(parse("--agents", "33"), cpus=2)[0].agents_per_process > 1
+
+
+def test_a_large_swarm_is_grouped_with_one_line_that_says_how_to_undo_it() -> None:
+    spec, note = run_cmd.spec_and_layout_note(parse("--agents", "256"), cpus=2)
+    assert spec.agents_per_process == 32 and len(spec.agent_processes()) == 8
+    assert note is not None and "\n" not in note
+    assert "256 agents" in note and "32 to a process (8 processes)" in note
+    assert "--agents-per-process 1" in note
+    # each process costs a round trip per tick in lockstep too
+    lockstep, note = run_cmd.spec_and_layout_note(
+        parse("--agents", "256", "--clock", "lockstep"), cpus=2
+    )
+    assert lockstep.agents_per_process == 32 and note is not None
+    # the budget follows the cores and the rate
+    assert run_cmd.spec_and_layout_note(parse("--agents", "256"), cpus=16)[1] is None
+    assert run_cmd.spec_and_layout_note(parse("--agents", "64"), cpus=2)[0].agents_per_process > 1
+    slow, note = run_cmd.spec_and_layout_note(parse("--agents", "64", "--rate", "50"), cpus=2)
+    assert (slow.agents_per_process, note) == (1, None)  # 2 cores wake 64 processes at 50 Hz
+
+
+def test_an_explicit_agents_per_process_is_always_obeyed(tmp_path) -> None:
+    for k in ("1", "4", "64"):
+        spec, note = run_cmd.spec_and_layout_note(
+            parse("--agents", "256", "--agents-per-process", k), cpus=2
+        )
+        assert (spec.agents_per_process, note) == (int(k), None)
+    scenario = tmp_path / "big.toml"
+    scenario.write_text("agents = 256\nagents_per_process = 1\n")
+    spec, note = run_cmd.spec_and_layout_note(parse(str(scenario)), cpus=2)
+    assert (len(spec.agents), spec.agents_per_process, note) == (256, 1, None)
+    scenario.write_text("agents = 256\n")  # a file that does not say is laid out like a flag
+    spec, note = run_cmd.spec_and_layout_note(parse(str(scenario)), cpus=2)
+    assert spec.agents_per_process == 32 and note is not None
+
+
+def test_the_chosen_layout_is_in_the_config_and_a_replay_keeps_it(tmp_path) -> None:
+    from deploy.launcher import Launcher
+
+    spec, _ = run_cmd.spec_and_layout_note(
+        parse("--agents", "256", "--out", str(tmp_path), "--run-name", "big"), cpus=2
+    )
+    config = Launcher(spec).run_configuration()
+    assert config["scenario"]["agents_per_process"] == 32
+    spec.run_dir.mkdir(parents=True)
+    (spec.run_dir / "config.json").write_text(json.dumps(config))
+    # replayed on a machine with more cores, the recorded layout still holds
+    again, note = run_cmd.spec_and_layout_note(
+        parse("--replay", "big", "--out", str(tmp_path)), cpus=64
+    )
+    assert (again.agents_per_process, note) == (32, None)
