@@ -27,6 +27,7 @@ import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from re import fullmatch
 from typing import Any
 
 import numpy as np
@@ -234,13 +235,40 @@ class Verdict:
 
 
 IDS_SHOWN = 8  # a longer list of agents is shortened to its first and last few
+RUNS_SHOWN = 4  # a longer list written as up to this many ranges (a0..a31, a64..a95)
+
+
+def _id_key(agent_id: str) -> tuple[str, int]:
+    """ "a12" -> ("a", 12): ids in their numbers' order (a2 before a10); (id, -1) without."""
+    m = fullmatch(r"(.*?)(\d+)", agent_id)
+    return (agent_id, -1) if m is None else (m.group(1), int(m.group(2)))
+
+
+def _ranges(ids: list[str]) -> list[str]:
+    """Sorted ids -> consecutive numbers with the same prefix as "a0..a31", others alone."""
+    out: list[list[str]] = []
+    for agent_id in ids:
+        prefix, number = _id_key(agent_id)
+        if out and number >= 0:
+            last_prefix, last_number = _id_key(out[-1][-1])
+            if last_prefix == prefix and last_number == number - 1:
+                out[-1].append(agent_id)
+                continue
+        out.append([agent_id])
+    return [run[0] if len(run) == 1 else f"{run[0]}..{run[-1]}" for run in out]
 
 
 def ids_text(ids: list[str], shown: int = IDS_SHOWN) -> str:
-    """["a0", ..., "a63"] -> "a0, a1, a2, a3, ..., a62, a63 (64 agents)" beyond ``shown``."""
+    """The ids as given up to ``shown`` of them; beyond, in their numbers' order, as ranges
+    ("a0..a31, a64..a95 (64 agents)") when a few ranges say it, else shortened to the first
+    and last few ("a0, a1, a2, a3, ..., a254, a255 (128 agents)")."""
     if len(ids) <= shown:
         return ", ".join(ids)
-    return f"{', '.join(ids[:4])}, ..., {', '.join(ids[-2:])} ({len(ids)} agents)"
+    ordered = sorted(dict.fromkeys(ids), key=_id_key)
+    ranges = _ranges(ordered)
+    if len(ranges) <= RUNS_SHOWN:
+        return f"{', '.join(ranges)} ({len(ordered)} agents)"
+    return f"{', '.join(ordered[:4])}, ..., {', '.join(ordered[-2:])} ({len(ordered)} agents)"
 
 
 def cause_text(causes: Iterable[tuple[str, str]]) -> str:
