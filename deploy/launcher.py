@@ -611,6 +611,8 @@ class Launcher:
         mono = summary.get("all_forces_monotonic")
         summary["cold_start_s"] = None if mono is None else mono - self.launched_at
         summary["record"] = str(spec.record_path)
+        with contextlib.suppress(OSError):
+            summary["record_bytes"] = spec.record_path.stat().st_size
         summary["agents_failed"] = dict(self.failed)
         summary["stopped_at_timeout_s"] = stopped_at
         summary["faults"] = self.fault_report()

@@ -85,10 +85,28 @@ def summary_lines(s: dict) -> list[str]:
         lines += [f"    {line}" for line in changes]
     rej = s.get("rejections") or {}
     lines.append(f"  rejected msgs   : {sum(rej.values())} {rej if rej else ''}")
-    lines.append(f"  record          : {s['record']}")
+    lines.append(f"  record          : {s['record']}{record_size_text(s)}")
     if s.get("plot"):
         lines.append(f"  plot            : {s['plot']}")
     return lines
+
+
+def _megabytes(n: float) -> str:
+    return f"{n / 1e6:.2f} MB" if n < 1e9 else f"{n / 1e9:.2f} GB"
+
+
+def record_size_text(s: dict) -> str:
+    """ " (7.31 MB: 1.46 MB per sim s, 0.18 MB per wall s)" from ``record_bytes`` and the
+    run's sim and wall time ("" without ``record_bytes``): what an hour of this swarm takes."""
+    size = s.get("record_bytes")
+    if size is None:
+        return ""
+    rates = [
+        f"{_megabytes(size / float(s[key]))} per {word} s"
+        for key, word in (("sim_time", "sim"), ("wall_time", "wall"))
+        if isinstance(s.get(key), int | float) and s[key] > 0
+    ]
+    return f" ({_megabytes(size)}" + (f": {', '.join(rates)}" if rates else "") + ")"
 
 
 # --- the formation, the faults and the membership, in words ---------------------------------
@@ -291,10 +309,47 @@ def dropped(s: dict) -> list[dict]:
     return sorted(out, key=lambda d: (d["t"], d["agent_id"]))
 
 
+DROPS_LISTED = 8  # drops listed one by one; beyond, those of one kind and cause are summed up
+DROPS_OF_A_KIND_LISTED = 3  # ... except a kind with no more than this many drops
+DROP_WORDS = {
+    "crashed": "crashed",
+    "left": "left",
+    "stale_back": "went stale and came back",
+    "stale": "went stale and never came back",
+}
+
+
 def dropped_text(entries: list[dict]) -> str:
-    """The ``dropped`` entries in words, "none" for none."""
+    """The ``dropped`` entries in words, "none" for none. Up to DROPS_LISTED one by one; more
+    (an overloaded swarm's agents going stale and back by the hundred) as one part per kind
+    and cause: its agents (plant.verdict.ids_text), how often, and from when to when; a kind
+    with only a few drops (a fault's) is still listed one by one."""
     if not entries:
         return "none"
+    if len(entries) <= DROPS_LISTED:
+        return _drops_one_by_one(entries)
+    from plant.verdict import ids_text
+
+    kinds: dict[tuple[str, str], list[dict]] = {}
+    for d in entries:
+        kinds.setdefault((d["how"], d.get("why") or ""), []).append(d)
+    parts = []
+    for (how, why), ds in kinds.items():
+        if len(ds) <= DROPS_OF_A_KIND_LISTED:
+            parts.append(_drops_one_by_one(ds))
+            continue
+        agents = ids_text([d["agent_id"] for d in ds])
+        first, last = min(d["t"] for d in ds), max(d["t"] for d in ds)
+        because = f" ({why})" if why else ""
+        parts.append(
+            f"{agents} {DROP_WORDS[how]}{because}: {len(ds)} times from t = {first:.2f} s to "
+            f"{last:.2f} s"
+        )
+    agents = len({d["agent_id"] for d in entries})
+    return f"{len(entries)} times, {agents} agents: " + "; ".join(parts)
+
+
+def _drops_one_by_one(entries: list[dict]) -> str:
     parts = []
     for d in entries:
         why = f" ({d['why']})" if d.get("why") else ""
@@ -319,12 +374,32 @@ def change_lines(s: dict) -> list[str]:
     from plant.verdict import summary_line
 
     if s.get("verdicts"):
-        return [summary_line(d) for d in s["verdicts"]]
+        return _first_and_last([summary_line(d) for d in s["verdicts"]], "verdicts")
     words = {"join": "joined", "leave": "left", "stale": "went stale", "fresh": "came back"}
+    return _first_and_last(
+        [
+            f"t = {e['t']:.2f} s: {e['agent_id']} {words[e['kind']]}"
+            + (f" ({e['detail']})" if e["detail"] else "")
+            for e in membership(s)
+        ],
+        "membership",
+    )
+
+
+CHANGES_SHOWN = (8, 3)  # beyond their sum, the first and the last changes of the acting set
+
+
+def _first_and_last(lines: list[str], key: str) -> list[str]:
+    """``lines`` whole, or their first and last few around one line that says how many are
+    left out and where they all are (the run's summary.json, under ``key``)."""
+    head, tail = CHANGES_SHOWN
+    if len(lines) <= head + tail + 1:
+        return lines
+    left_out = len(lines) - head - tail
     return [
-        f"t = {e['t']:.2f} s: {e['agent_id']} {words[e['kind']]}"
-        + (f" ({e['detail']})" if e["detail"] else "")
-        for e in membership(s)
+        *lines[:head],
+        f"... {left_out} more changes (every one is in the run's summary.json, {key})",
+        *lines[-tail:],
     ]
 
 

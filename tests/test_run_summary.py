@@ -272,3 +272,48 @@ def test_a_run_too_short_for_any_agent_telemetry_does_not_claim_zero_agent_ticks
     lines = summary_lines(base(agent_ticks=0))
     [line] = [x for x in lines if x.strip().startswith("overruns")]
     assert "none known" in line and "agent ticks" not in line
+
+
+# --- a summary of 512 agents stays readable -----------------------------------------------
+
+
+def test_hundreds_of_drops_are_summed_up_per_kind_and_a_faults_few_are_listed():
+    """512 agents of an overloaded run going stale and back, three of them twice, and one
+    killed: one part per kind of drop, the kill still named with its time."""
+    members = [change("stale", 1.0, f"a{i}") for i in range(512)]
+    members += [change("fresh", 1.1, f"a{i}") for i in range(512)]
+    members += [change("stale", 2.0, f"a{i}") for i in range(3)]
+    members += [change("fresh", 2.1, f"a{i}") for i in range(3)]
+    members += [change("leave", 3.0, "a7", TOKEN)]
+    s = base(faults=[fault("kill", "a7", at=3.0, noticed=3.0)], membership=members)
+    assert len(dropped(s)) == 516
+    line = agents_line(s)
+    assert len(line) < 300, line
+    assert "dropped: 516 times, 512 agents: " in line
+    assert "a0..a511 (512 agents) went stale and came back: 515 times from t = 1.00 s to " in line
+    assert "a7 crashed at t = 3.00 s (killed)" in line
+    # a few drops are still each in words
+    few = base(membership=[change("stale", 1.0, "a1"), change("fresh", 1.5, "a1")])
+    assert agents_line(few).endswith("dropped: a1 went stale at t = 1.00 s and came back at 1.50 s")
+
+
+def test_hundreds_of_changes_show_the_first_and_the_last_and_say_where_the_rest_are():
+    s = base(verdicts=[verdict(0.01 * k, f"a{k} stale", ["a0"], margin=0.05) for k in range(400)])
+    lines = change_lines(s)
+    assert len(lines) == 12
+    assert lines[0].startswith("t = 0.00 s: a0 stale") and lines[7].startswith("t = 0.07 s: a7")
+    assert lines[8] == "... 389 more changes (every one is in the run's summary.json, verdicts)"
+    assert lines[-1].startswith("t = 3.99 s: a399 stale")
+    short = base(verdicts=[verdict(0.01 * k, f"a{k} stale", ["a0"]) for k in range(12)])
+    assert len(change_lines(short)) == 12  # the whole list when it is hardly longer
+
+
+def test_the_record_line_gives_its_size_per_sim_and_per_wall_second():
+    s = base(sim_time=5.0, wall_time=20.0, record_bytes=7_300_000)
+    (line,) = [x for x in summary_lines(s) if x.startswith("  record")]
+    assert (
+        line
+        == "  record          : runs/r/run.mcap (7.30 MB: 1.46 MB per sim s, 0.36 MB per wall s)"
+    )
+    (line,) = [x for x in summary_lines(base()) if x.startswith("  record")]
+    assert line == "  record          : runs/r/run.mcap"  # a summary without the size
