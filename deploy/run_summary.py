@@ -371,36 +371,22 @@ def _drops_one_by_one(entries: list[dict]) -> str:
 def change_lines(s: dict) -> list[str]:
     """One line per change of the acting set with its verdict (the plant's ``verdicts``:
     plant.verdict.summary_line); without verdicts, one line per membership change."""
-    from plant.verdict import summary_line
+    from plant.verdict import first_and_last, summary_line
 
     if s.get("verdicts"):
-        return _first_and_last([summary_line(d) for d in s["verdicts"]], "verdicts")
+        return first_and_last(
+            [summary_line(d) for d in s["verdicts"]],
+            "every one is in the run's summary.json, verdicts",
+        )
     words = {"join": "joined", "leave": "left", "stale": "went stale", "fresh": "came back"}
-    return _first_and_last(
+    return first_and_last(
         [
             f"t = {e['t']:.2f} s: {e['agent_id']} {words[e['kind']]}"
             + (f" ({e['detail']})" if e["detail"] else "")
             for e in membership(s)
         ],
-        "membership",
+        "every one is in the run's summary.json, membership",
     )
-
-
-CHANGES_SHOWN = (8, 3)  # beyond their sum, the first and the last changes of the acting set
-
-
-def _first_and_last(lines: list[str], key: str) -> list[str]:
-    """``lines`` whole, or their first and last few around one line that says how many are
-    left out and where they all are (the run's summary.json, under ``key``)."""
-    head, tail = CHANGES_SHOWN
-    if len(lines) <= head + tail + 1:
-        return lines
-    left_out = len(lines) - head - tail
-    return [
-        *lines[:head],
-        f"... {left_out} more changes (every one is in the run's summary.json, {key})",
-        *lines[-tail:],
-    ]
 
 
 def crowding_note(spec: RunSpec, cpus: int) -> str | None:

@@ -21,7 +21,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 from plant.record import RUNS_DIR, RunRecord, read_record, resolve_record_path
 from plant.run_plot import SETTLING_THRESHOLD, figure
-from plant.verdict import summary_line
+from plant.verdict import IDS_SHOWN, first_and_last, ids_text, summary_line
 
 log = logging.getLogger(__name__)
 
@@ -166,9 +166,8 @@ def show(run: str | Path, as_json: bool = False, runs_dir: str | Path = RUNS_DIR
 
     seen = _agents_seen(record)
     dropped = _agents_dropped(record.events)
-    lines.append(f"agents seen    {len(seen)}: {', '.join(seen) or '-'}")
-    drops = ", ".join(f"{a} ({kind} at {t:.3f} s)" for a, (kind, t) in dropped.items())
-    lines.append(f"agents dropped {len(dropped)}: {drops or '-'}")
+    lines.append(f"agents seen    {len(seen)}: {ids_text(seen) or '-'}")
+    lines.append(f"agents dropped {len(dropped)}: {_dropped_text(dropped) or '-'}")
 
     if record.forces:
         ages = [float(f["age"]) for f in record.forces if "age" in f]
@@ -181,7 +180,9 @@ def show(run: str | Path, as_json: bool = False, runs_dir: str | Path = RUNS_DIR
     verdicts = summary.get("verdicts") or []
     if verdicts:
         lines.append("changes of the acting agents, each with its verdict")
-        lines.extend(f"  {summary_line(d)}" for d in verdicts)
+        changes = [summary_line(d) for d in verdicts]
+        where = "every one is in `eciton show --json`, verdicts"
+        lines.extend(f"  {line}" for line in first_and_last(changes, where))
     shown = {"final_error", "settling_time", "converged", "rejections", "verdicts"}
     for key, value in summary.items():
         if key not in shown:
@@ -222,6 +223,22 @@ def _agents_dropped(events: Iterable[dict]) -> dict[str, tuple[str, float]]:
         if ev.get("kind") in PRESENCE_KINDS and ev.get("agent_id"):
             last[str(ev["agent_id"])] = (str(ev["kind"]), float(ev["t"]))
     return {a: kt for a, kt in sorted(last.items()) if kt[0] != "join"}
+
+
+def _dropped_text(dropped: dict[str, tuple[str, float]]) -> str:
+    """Each dropped agent with its last presence event; beyond IDS_SHOWN of them, the agents
+    of each kind together (ids_text) with the span of those events' times."""
+    if len(dropped) <= IDS_SHOWN:
+        return ", ".join(f"{a} ({kind} at {t:.3f} s)" for a, (kind, t) in dropped.items())
+    kinds: dict[str, list[tuple[str, float]]] = {}
+    for a, (kind, t) in dropped.items():
+        kinds.setdefault(kind, []).append((a, t))
+    parts = []
+    for kind, at in kinds.items():
+        first, last = min(t for _, t in at), max(t for _, t in at)
+        when = f"at {first:.3f} s" if first == last else f"at {first:.3f}-{last:.3f} s"
+        parts.append(f"{ids_text([a for a, _ in at])} ({kind} {when})")
+    return "; ".join(parts)
 
 
 def _num(value: Any) -> str:

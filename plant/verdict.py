@@ -271,6 +271,19 @@ def ids_text(ids: list[str], shown: int = IDS_SHOWN) -> str:
     return f"{', '.join(ordered[:4])}, ..., {', '.join(ordered[-2:])} ({len(ordered)} agents)"
 
 
+CHANGES_SHOWN = (8, 3)  # beyond their sum, the first and the last changes of the acting set
+
+
+def first_and_last(lines: list[str], where: str) -> list[str]:
+    """``lines`` whole, or the first and last few (CHANGES_SHOWN) around one line that says
+    how many are left out and ``where`` every one of them is."""
+    head, tail = CHANGES_SHOWN
+    if len(lines) <= head + tail + 1:
+        return lines
+    left_out = len(lines) - head - tail
+    return [*lines[:head], f"... {left_out} more changes ({where})", *lines[-tail:]]
+
+
 def cause_text(causes: Iterable[tuple[str, str]]) -> str:
     """(a2, killed), (a4, killed), (j0, joined) -> "a2, a4 killed; j0 joined"."""
     grouped: dict[str, list[str]] = {}
