@@ -25,7 +25,8 @@ from plant.verdict import IDS_SHOWN, first_and_last, ids_text, summary_line
 
 log = logging.getLogger(__name__)
 
-PRESENCE_KINDS = ("join", "leave", "stale")
+PRESENCE_KINDS = ("join", "leave", "stale", "recovered", "barrier_rejoin")
+BACK_KINDS = ("join", "recovered", "barrier_rejoin")  # an agent acting (again)
 MAX_EVENT_ROWS = 100
 MAX_VALUE_CHARS = 90
 
@@ -217,12 +218,13 @@ def _agents_seen(record: RunRecord) -> list[str]:
 
 
 def _agents_dropped(events: Iterable[dict]) -> dict[str, tuple[str, float]]:
-    """Agents whose last presence event is a leave or a stale: agent -> (kind, t)."""
+    """Agents whose last presence event is a leave or a stale (not a return after it):
+    agent -> (kind, t)."""
     last: dict[str, tuple[str, float]] = {}
     for ev in events:
         if ev.get("kind") in PRESENCE_KINDS and ev.get("agent_id"):
             last[str(ev["agent_id"])] = (str(ev["kind"]), float(ev["t"]))
-    return {a: kt for a, kt in sorted(last.items()) if kt[0] != "join"}
+    return {a: kt for a, kt in sorted(last.items()) if kt[0] not in BACK_KINDS}
 
 
 def _dropped_text(dropped: dict[str, tuple[str, float]]) -> str:

@@ -2,7 +2,9 @@
 report.
 
 A title with N, the formation (mounting angles) and the gains; x, y, theta, ||e|| and each
-agent's applied force against sim time; the object's x-y path; every fault drawn at the time
+agent's applied force against sim time (beyond AGENTS_DRAWN agents, the median and the
+10-90 % band over the agents, with the agents hit by faults drawn one by one); the object's
+x-y path; every fault drawn at the time
 it was asked for (the plant's `fault` events: data.asked_t, agents, fault_kind) with its kind
 and agents, and its detection (the first leave or stale of one of its agents after it) beside
 it; the other changes of who acts (a join after the start, a leave, a stale, a return) and the
@@ -32,6 +34,8 @@ from plant.verdict import ids_text
 SETTLING_THRESHOLD = 0.01  # ||e|| below which a run counts as settled (the dashed line)
 ANGLES_SHOWN = 12  # mounting angles listed in the title; more are shortened
 AGENTS_IN_LEGEND = 12  # beyond this many agents their forces share one legend entry
+AGENTS_DRAWN = 32  # beyond this many agents, their forces' median and 10-90 % band instead
+FAULTED_DRAWN = 12  # at most this many agents hit by faults drawn one by one over the band
 CHARS_ACROSS = 120  # characters of label text that fit across the time axis
 MAX_ROWS = 14  # label rows in the event strip; beyond, labels share the row freed first
 
@@ -147,6 +151,30 @@ def event_marks(events: Iterable[dict]) -> list[Mark]:
     return sorted(marks, key=lambda m: m.t)
 
 
+MARKS_LABELLED = 60  # beyond this many marks, the churn of who acts is drawn unlabelled
+# What goes unlabelled first, tier by tier, until no more than MARKS_LABELLED are left; faults
+# are always labelled.
+CHURN_TIERS = (("leave", "stale", "recovered", "verdict"), ("unstable",), ("detected", "join"))
+CHURN_TEXT = "changes of who acts and their verdicts, unlabelled (eciton show lists them)"
+
+
+def split_marks(marks: list[Mark]) -> tuple[list[Mark], list[Mark]]:
+    """(the marks labelled one by one, the churn drawn as unlabelled ticks). Up to
+    MARKS_LABELLED marks every one is labelled; beyond (an overloaded swarm's agents going
+    stale and back by the thousand), first the leaves, stales, returns and stable verdicts
+    go unlabelled, then the unstable verdicts, then the detections and joins, until few
+    enough are left: the faults themselves are always labelled."""
+    churn_kinds: set[str] = set()
+    for tier in CHURN_TIERS:
+        if sum(m.kind not in churn_kinds for m in marks) <= MARKS_LABELLED:
+            break
+        churn_kinds.update(tier)
+    return (
+        [m for m in marks if m.kind not in churn_kinds],
+        [m for m in marks if m.kind in churn_kinds],
+    )
+
+
 def label_rows(
     marks: Sequence[Mark], span: float, chars_across: int = CHARS_ACROSS, max_rows: int = MAX_ROWS
 ) -> list[int]:
@@ -230,20 +258,54 @@ class PlotInfo:
     time_axes: list[Axes] = field(default_factory=list)
     path_axes: Axes | None = None
     legend_axes: Axes | None = None
-    force_agents: list[str] = field(default_factory=list)
+    force_agents: list[str] = field(default_factory=list)  # agents whose |f_i| is a line
+    churn: list[Mark] = field(default_factory=list)  # marks drawn unlabelled (split_marks)
 
 
-def _forces_by_agent(record: RunRecord) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """agent -> (t, |f|) of the forces that acted (NaN between the ticks it did not act)."""
-    ticks: dict[str, dict[float, float]] = {}
-    for f in record.forces:
-        ticks.setdefault(str(f["agent_id"]), {})[float(f["t"])] = float(np.hypot(*f["f"][:2]))
+def force_matrix(record: RunRecord) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """(t of each state, the agents that acted, |f| of shape (len(t), len(agents))): each
+    agent's applied |f_i| at each tick, NaN where it did not act."""
     times = record.state_array("t")
-    out = {}
-    for agent in sorted(ticks):
-        seen = ticks[agent]
-        out[agent] = (times, np.array([seen.get(float(t), np.nan) for t in times]))
-    return out
+    row = {float(t): i for i, t in enumerate(times)}
+    agents = sorted({str(f["agent_id"]) for f in record.forces})
+    col = {a: j for j, a in enumerate(agents)}
+    out = np.full((len(times), len(agents)), np.nan)
+    for f in record.forces:
+        i = row.get(float(f["t"]))
+        if i is not None:
+            out[i, col[str(f["agent_id"])]] = float(np.hypot(*f["f"][:2]))
+    return times, agents, out
+
+
+def _force_panel(ax: Axes, record: RunRecord, marks: list[Mark]) -> list[str]:
+    """Each agent's applied |f_i| against sim time, up to AGENTS_DRAWN of them; more are drawn
+    as the median and the 10-90 % band over the agents acting at each tick, with the agents a
+    fault hit drawn one by one over them. Returns the agents drawn one by one."""
+    t, agents, f = force_matrix(record)
+    if len(agents) <= AGENTS_DRAWN:
+        colours = _agent_colours(agents)
+        for j, agent in enumerate(agents):
+            label = agent if len(agents) <= AGENTS_IN_LEGEND else None
+            ax.plot(t, f[:, j], lw=0.9, color=colours[agent], label=label)
+        if len(agents) > AGENTS_IN_LEGEND:
+            ax.plot([], [], color="tab:gray", label=f"|f_i| of {len(agents)} agents")
+        return agents
+    acting = np.isfinite(f).any(axis=1)
+    low, median, high = np.full((3, len(t)), np.nan)
+    if acting.any():
+        low[acting], median[acting], high[acting] = np.nanpercentile(
+            f[acting], (10.0, 50.0, 90.0), axis=1
+        )
+    ax.fill_between(t, low, high, color="tab:gray", alpha=0.35, lw=0,
+                    label=f"|f_i|, 10-90 % of {len(agents)} agents")  # fmt: skip
+    ax.plot(t, median, color="black", lw=1.0, label="|f_i|, median over the agents")
+    hit = [a for a in dict.fromkeys(a for m in marks if m.kind == "fault" for a in m.agents)]
+    hit = [a for a in hit if a in agents][:FAULTED_DRAWN]
+    colours = _agent_colours(hit)
+    for a in hit:
+        ax.plot(t, f[:, agents.index(a)], lw=0.9, color=colours[a],
+                label=f"{a} (hit by a fault)")  # fmt: skip
+    return hit
 
 
 def figure(record: RunRecord, name: str) -> tuple[Figure, PlotInfo]:
@@ -256,7 +318,7 @@ def figure(record: RunRecord, name: str) -> tuple[Figure, PlotInfo]:
     target = record.scenario.get("target")
     has_target = isinstance(target, list | tuple) and len(target) == 3
     span = float(t[-1] - t[0]) if len(t) > 1 else 1.0
-    marks = event_marks(record.events)
+    marks, churn = split_marks(event_marks(record.events))
     rows = label_rows(marks, span)
     n_rows = max(rows, default=0) + 1
     title = plot_title(record.scenario, name, record.complete)
@@ -282,21 +344,17 @@ def figure(record: RunRecord, name: str) -> tuple[Figure, PlotInfo]:
         ax_e.axvline(float(settling), color="black", linestyle=":", lw=1, label="settling time")
     ax_e.set_ylabel("||e||")
 
-    forces = _forces_by_agent(record)
-    colours = _agent_colours(list(forces))
-    for agent, (ft, fn) in forces.items():
-        label = agent if len(forces) <= AGENTS_IN_LEGEND else None
-        ax_f.plot(ft, fn, lw=0.9, color=colours[agent], label=label)
-    if len(forces) > AGENTS_IN_LEGEND:
-        ax_f.plot([], [], color="tab:gray", label=f"|f_i| of {len(forces)} agents")
+    drawn = _force_panel(ax_f, record, marks)
     ax_f.set_ylabel("applied |f_i| [N]")
     ax_f.set_xlabel("sim time [s]")
 
-    for m in marks:
-        colour, style = MARK_STYLE[m.kind]
-        for ax in axes:
-            ax.axvline(m.t, color=colour, linestyle=style, lw=0.9, alpha=0.8)
-    _event_strip(ax_ev, marks, rows, n_rows)
+    for kind in dict.fromkeys(m.kind for m in marks):
+        colour, style = MARK_STYLE[kind]
+        at = [m.t for m in marks if m.kind == kind]
+        for ax in axes:  # one collection per kind: thousands of marks stay cheap to draw
+            ax.vlines(at, 0, 1, transform=ax.get_xaxis_transform(), colors=colour,
+                      linestyles=style, lw=0.9, alpha=0.8)  # fmt: skip
+    _event_strip(ax_ev, marks, rows, n_rows, churn)
     for ax in axes:
         ax.grid(True, alpha=0.3)
     for ax in axes[:-1]:
@@ -308,10 +366,10 @@ def figure(record: RunRecord, name: str) -> tuple[Figure, PlotInfo]:
 
     ax_leg = fig.add_subplot(grid[3:6, 1])
     ax_leg.axis("off")
-    handles, labels = _legend_entries([ax_xy, *axes], marks)
+    handles, labels = _legend_entries([ax_xy, *axes], [*marks, *churn])
     ax_leg.legend(handles, labels, loc="upper left", fontsize="small", frameon=False)
     fig.suptitle(title)
-    info = PlotInfo(title, marks, rows, axes, ax_xy, ax_leg, list(forces))
+    info = PlotInfo(title, marks, rows, axes, ax_xy, ax_leg, drawn, churn)
     return fig, info
 
 
@@ -323,8 +381,20 @@ def _agent_colours(agents: list[str]) -> dict[str, tuple]:
     return {a: cmap(i % 10 if len(agents) <= 10 else i / n) for i, a in enumerate(agents)}
 
 
-def _event_strip(ax: Axes, marks: list[Mark], rows: list[int], n_rows: int) -> None:
-    """Each mark's label on its own row, at its time, in its colour."""
+def _event_strip(
+    ax: Axes, marks: list[Mark], rows: list[int], n_rows: int, churn: Sequence[Mark] = ()
+) -> None:
+    """Each mark's label on its own row, at its time, in its colour; the churn (split_marks)
+    as unlabelled ticks on a row below them, with one line saying how many."""
+    if churn:
+        n_rows += 1
+        for kind in dict.fromkeys(m.kind for m in churn):
+            colour, _ = MARK_STYLE[kind]
+            at = [m.t for m in churn if m.kind == kind]
+            ax.vlines(at, n_rows - 1.4, n_rows - 0.6, colors=colour, lw=0.6, alpha=0.6)
+        ax.text(0.0, n_rows - 1, f" {len(churn)} {CHURN_TEXT}", color="tab:gray",
+                fontsize="small", va="center", ha="left",
+                transform=ax.get_yaxis_transform())  # fmt: skip
     for m, row in zip(marks, rows, strict=True):
         colour, _ = MARK_STYLE[m.kind]
         ax.plot([m.t], [row], marker="v" if m.kind == "fault" else "|", color=colour, ms=6)
@@ -334,7 +404,7 @@ def _event_strip(ax: Axes, marks: list[Mark], rows: list[int], n_rows: int) -> N
     ax.set_yticks([])
     ax.tick_params(labelbottom=False)
     ax.set_ylabel("events", rotation=0, ha="right", va="center")
-    if not marks:
+    if not marks and not churn:
         ax.text(0.5, 0.5, "no faults or membership changes", transform=ax.transAxes,
                 ha="center", va="center", color="tab:gray")  # fmt: skip
 

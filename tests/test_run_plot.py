@@ -203,3 +203,84 @@ def test_plot_writes_the_png_by_run_name(tmp_path: Path):
     assert out.stat().st_size > 20_000
     with pytest.raises(FileNotFoundError, match="did you mean: faulted"):
         plot("faulte", runs_dir=tmp_path / "runs")
+
+
+# --- 512 agents: the force panel and the event strip summarise ------------------------------
+
+N_BIG = 512
+
+
+def write_big_record(path: Path, ticks: int = 60) -> None:
+    """512 agents on the rim; a5 killed at 0.2 s, a300's motor dead at 0.3 s; every agent
+    goes stale and back at 0.4 s (an overloaded plant's churn)."""
+    agents = [f"a{k}" for k in range(N_BIG)]
+    scenario = {**SCENARIO, "run": "big", "joins": [],
+                "agents": [{"agent_id": a, "r": rim(360.0 * k / N_BIG), "index": k}
+                           for k, a in enumerate(agents)]}  # fmt: skip
+    events = [
+        *[ev(0.0, "join", a, "first join") for a in agents],
+        ev(0.0, "start", "", "realtime"),
+        fault(0.2, "kill", "a5"),
+        ev(0.21, "leave", "a5", "liveliness token withdrawn"),
+        fault(0.3, "motor_dead", "a300"),
+        *[ev(0.4, "stale", a, "no force") for a in agents if a != "a5"],
+        *[ev(0.45, "recovered", a, "forces arrive again") for a in agents if a != "a5"],
+    ]
+    with RunRecorder(path, scenario) as rec:
+        pending = sorted(events, key=lambda e: e["t"])
+        for k in range(ticks):
+            t = k * DT
+            while pending and pending[0]["t"] <= t + 1e-9:
+                rec.event(pending.pop(0))
+            rec.state({
+                "seq": k, "t": t, "pose": [0.0, 0.0, 0.0], "velocity": [0.0, 0.0, 0.0],
+                "e": [1.0, 1.0, 1.0], "e_dot": [0.0, 0.0, 0.0], "error_norm": 1.7,
+                "agents_alive": N_BIG,
+            })  # fmt: skip
+            acting = [(i, a) for i, a in enumerate(agents) if not (a == "a5" and t >= 0.21)]
+            rec.forces({"t": t, "seq": k, "forces": {
+                a: {"f": [0.0 if a == "a300" and t >= 0.3 else 1.0 + i / N_BIG, 0.0],
+                    "r": rim(0.0), "state_seq": k, "age": 0.0} for i, a in acting}})  # fmt: skip
+        rec.summary({"settling_time": None, "converged": False, "final_error": 1.7})
+
+
+def test_at_512_agents_the_force_panel_draws_the_median_the_band_and_the_faulted_agents(
+    tmp_path: Path,
+):
+    from matplotlib.collections import PolyCollection
+
+    from plant.run_plot import AGENTS_DRAWN, force_matrix
+
+    write_big_record(tmp_path / "run.mcap")
+    record = read_record(tmp_path / "run.mcap")
+    t, agents, f = force_matrix(record)
+    assert f.shape == (60, N_BIG) and len(agents) > AGENTS_DRAWN
+    fig, info = figure(record, "big")
+    ax_f = info.time_axes[-1]
+    lines = {ln.get_label(): ln for ln in ax_f.get_lines()}
+    # one median, the two agents a fault hit; not 512 lines
+    assert set(lines) == {"|f_i|, median over the agents", "a5 (hit by a fault)",
+                          "a300 (hit by a fault)"}  # fmt: skip
+    assert info.force_agents == ["a5", "a300"]
+    np.testing.assert_allclose(lines["|f_i|, median over the agents"].get_ydata(),
+                               np.nanmedian(f, axis=1))  # fmt: skip
+    assert np.isnan(lines["a5 (hit by a fault)"].get_ydata()[22:]).all()
+    (band,) = [c for c in ax_f.collections if isinstance(c, PolyCollection)]
+    assert band.get_label() == f"|f_i|, 10-90 % of {N_BIG} agents"
+    # the event strip labels the faults and their detection; the churn goes unlabelled
+    labels = [t.get_text().strip() for t in fig.axes[0].texts]
+    assert "kill a5" in labels and "motor_dead a300" in labels
+    assert "a300 stale +100 ms (motor_dead)" in labels  # the fault's detection
+    churn = 2 * (N_BIG - 1) - 1  # every stale and return but a300's stale
+    assert len(info.churn) == churn and len(labels) < 10
+    assert any(text.startswith(f"{churn} changes of who acts") for text in labels)
+
+
+def test_show_of_a_512_agent_record_stays_readable(tmp_path: Path):
+    from plant.record_cli import show
+
+    write_big_record(tmp_path / "run.mcap")
+    text = show(tmp_path / "run.mcap")
+    assert max(len(line) for line in text.splitlines()) < 250
+    assert f"agents seen    {N_BIG}: a0..a511 ({N_BIG} agents)" in text
+    assert "agents dropped 1: a5 (leave at 0.210 s)" in text
