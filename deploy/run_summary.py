@@ -16,13 +16,10 @@ from agent_fw.control_law import (
 )
 from agent_fw.executor import TELEMETRY_PERIOD
 from deploy.host_cpu import STEAL_NOTE_PCT
+from deploy.layout import auto_agents_per_process, process_budget
 from deploy.run_spec import RunSpec
 from plant.actuators import fault_event_agents
 from plant.stability import delay_margin, sampled_stability, stability
-
-# Real time, one process per agent: beyond this many per CPU the machine is mostly waking
-# processes (see `eciton bench runtime`), so `eciton run` suggests --agents-per-process.
-PROCESSES_PER_CPU = 16
 
 
 def _fmt(v: object, unit: str = "", spec: str = ".3f") -> str:
@@ -88,10 +85,28 @@ def summary_lines(s: dict) -> list[str]:
         lines += [f"    {line}" for line in changes]
     rej = s.get("rejections") or {}
     lines.append(f"  rejected msgs   : {sum(rej.values())} {rej if rej else ''}")
-    lines.append(f"  record          : {s['record']}")
+    lines.append(f"  record          : {s['record']}{record_size_text(s)}")
     if s.get("plot"):
         lines.append(f"  plot            : {s['plot']}")
     return lines
+
+
+def _megabytes(n: float) -> str:
+    return f"{n / 1e6:.2f} MB" if n < 1e9 else f"{n / 1e9:.2f} GB"
+
+
+def record_size_text(s: dict) -> str:
+    """ " (7.31 MB: 1.46 MB per sim s, 0.18 MB per wall s)" from ``record_bytes`` and the
+    run's sim and wall time ("" without ``record_bytes``): what an hour of this swarm takes."""
+    size = s.get("record_bytes")
+    if size is None:
+        return ""
+    rates = [
+        f"{_megabytes(size / float(s[key]))} per {word} s"
+        for key, word in (("sim_time", "sim"), ("wall_time", "wall"))
+        if isinstance(s.get(key), int | float) and s[key] > 0
+    ]
+    return f" ({_megabytes(size)}" + (f": {', '.join(rates)}" if rates else "") + ")"
 
 
 # --- the formation, the faults and the membership, in words ---------------------------------
@@ -294,10 +309,47 @@ def dropped(s: dict) -> list[dict]:
     return sorted(out, key=lambda d: (d["t"], d["agent_id"]))
 
 
+DROPS_LISTED = 8  # drops listed one by one; beyond, those of one kind and cause are summed up
+DROPS_OF_A_KIND_LISTED = 3  # ... except a kind with no more than this many drops
+DROP_WORDS = {
+    "crashed": "crashed",
+    "left": "left",
+    "stale_back": "went stale and came back",
+    "stale": "went stale and never came back",
+}
+
+
 def dropped_text(entries: list[dict]) -> str:
-    """The ``dropped`` entries in words, "none" for none."""
+    """The ``dropped`` entries in words, "none" for none. Up to DROPS_LISTED one by one; more
+    (an overloaded swarm's agents going stale and back by the hundred) as one part per kind
+    and cause: its agents (plant.verdict.ids_text), how often, and from when to when; a kind
+    with only a few drops (a fault's) is still listed one by one."""
     if not entries:
         return "none"
+    if len(entries) <= DROPS_LISTED:
+        return _drops_one_by_one(entries)
+    from plant.verdict import ids_text
+
+    kinds: dict[tuple[str, str], list[dict]] = {}
+    for d in entries:
+        kinds.setdefault((d["how"], d.get("why") or ""), []).append(d)
+    parts = []
+    for (how, why), ds in kinds.items():
+        if len(ds) <= DROPS_OF_A_KIND_LISTED:
+            parts.append(_drops_one_by_one(ds))
+            continue
+        agents = ids_text([d["agent_id"] for d in ds])
+        first, last = min(d["t"] for d in ds), max(d["t"] for d in ds)
+        because = f" ({why})" if why else ""
+        parts.append(
+            f"{agents} {DROP_WORDS[how]}{because}: {len(ds)} times from t = {first:.2f} s to "
+            f"{last:.2f} s"
+        )
+    agents = len({d["agent_id"] for d in entries})
+    return f"{len(entries)} times, {agents} agents: " + "; ".join(parts)
+
+
+def _drops_one_by_one(entries: list[dict]) -> str:
     parts = []
     for d in entries:
         why = f" ({d['why']})" if d.get("why") else ""
@@ -319,23 +371,35 @@ def dropped_text(entries: list[dict]) -> str:
 def change_lines(s: dict) -> list[str]:
     """One line per change of the acting set with its verdict (the plant's ``verdicts``:
     plant.verdict.summary_line); without verdicts, one line per membership change."""
-    from plant.verdict import summary_line
+    from plant.verdict import first_and_last, summary_line
 
     if s.get("verdicts"):
-        return [summary_line(d) for d in s["verdicts"]]
+        return first_and_last(
+            [summary_line(d) for d in s["verdicts"]],
+            "every one is in the run's summary.json, verdicts",
+        )
     words = {"join": "joined", "leave": "left", "stale": "went stale", "fresh": "came back"}
-    return [
-        f"t = {e['t']:.2f} s: {e['agent_id']} {words[e['kind']]}"
-        + (f" ({e['detail']})" if e["detail"] else "")
-        for e in membership(s)
-    ]
+    return first_and_last(
+        [
+            f"t = {e['t']:.2f} s: {e['agent_id']} {words[e['kind']]}"
+            + (f" ({e['detail']})" if e["detail"] else "")
+            for e in membership(s)
+        ],
+        "every one is in the run's summary.json, membership",
+    )
 
 
 def crowding_note(spec: RunSpec, cpus: int) -> str | None:
-    """A hint when a real-time run has more agent processes than the machine can wake in time."""
+    """A hint when a real-time run has more agent processes than the machine can wake in time
+    (deploy/layout.py; `eciton run` groups such a swarm itself unless told one per process)."""
     n = len(spec.agents)
-    if spec.clock != "realtime" or spec.agents_per_process != 1 or n <= PROCESSES_PER_CPU * cpus:
+    if (
+        spec.clock != "realtime"
+        or spec.agents_per_process != 1
+        or n <= process_budget(cpus, spec.rate)
+    ):
         return None
+    k = auto_agents_per_process(n, spec.rate, cpus)
     rt = (
         ""
         if spec.rt_priority
@@ -344,8 +408,8 @@ def crowding_note(spec: RunSpec, cpus: int) -> str | None:
     )
     return (
         f"note: {n} agent processes on {cpus} CPUs: in real time expect late ticks (waking "
-        f"each process costs CPU time at every tick); --agents-per-process 8 runs them 8 "
-        f"to a process{rt}"
+        f"each process costs CPU time at every tick); --agents-per-process {k} (what the run "
+        f"chooses without the flag) runs them {k} to a process{rt}"
     )
 
 
