@@ -21,6 +21,7 @@ _SUB_BENCHES = (
     ("deploy.bench.tick", False),
     ("deploy.bench.callbacks", False),
     ("deploy.bench.view_cost", False),
+    ("deploy.bench.faults", False),
 )
 
 
