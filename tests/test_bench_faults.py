@@ -32,8 +32,10 @@ from deploy.faults_cmd import SCENARIOS_DIR, STUDY
 pytestmark = pytest.mark.timeout(120)
 
 
-def sample(n: int, ticks: int, loop: float, wall: float, timeouts: int = 0, clock="lockstep"):
-    return RunSample(n, clock, ticks, loop, wall, timeouts)
+def sample(
+    n: int, ticks: int, loop: float, wall: float, timeouts=0, clock="lockstep", dropped=0
+) -> RunSample:
+    return RunSample(n, clock, ticks, loop, wall, timeouts, dropped)
 
 
 def test_runs_per_minute_and_speed_up():
@@ -57,18 +59,22 @@ def test_rows_per_n_beside_the_bare_barrier_with_timed_out_runs_apart():
         sample(4, 1000, 1.0, 4.0), sample(4, 1000, 1.0, 4.0),
         sample(8, 1000, 2.0, 5.0), sample(8, 1000, 8.0, 12.0, timeouts=6),
         sample(8, 1000, 99.0, 100.0, clock="realtime"),  # not lockstep: not in the rows
+        sample(16, 1000, 4.0, 8.0), sample(16, 500, 0.5, 2.0, dropped=4),  # a kill: N - 4 left
     ))  # fmt: skip
     side = Pass(2, 60.0, 5, 0, 0.2, (
         sample(4, 1000, 2.0, 5.0), sample(4, 1000, 2.0, 5.0),
         sample(8, 1000, 4.0, 8.0), sample(8, 1000, 16.0, 20.0, timeouts=6),
+        sample(16, 1000, 4.0, 8.0), sample(16, 500, 0.5, 2.0, dropped=4),
     ))  # fmt: skip
-    rows = lockstep_rows([serial, side], {4: 4000.0, 8: 2000.0})
+    rows = lockstep_rows([serial, side], {4: 4000.0, 8: 2000.0, 16: 500.0})
     assert [(r.agents, r.subset, r.runs) for r in rows] == [
         (4, "all", 2),
         (8, "all", 2),
-        (8, "no barrier timeout", 1),  # N = 4 had no timeout: no second row
+        (8, "all N to the end", 1),  # every N = 4 run kept its agents: no second row
+        (16, "all", 2),
+        (16, "all N to the end", 1),
     ]
-    four, eight, eight_paced = rows
+    four, eight, eight_paced, sixteen, sixteen_full = rows
     assert four.ticks_per_s == pytest.approx((1000.0, 500.0))
     assert four.share == pytest.approx((0.25, 0.125))
     assert four.loop_share == pytest.approx((0.25, 0.4))
@@ -76,6 +82,8 @@ def test_rows_per_n_beside_the_bare_barrier_with_timed_out_runs_apart():
     assert eight.share == pytest.approx((0.1, 0.05))
     assert eight_paced.ticks_per_s == pytest.approx((500.0, 250.0))
     assert eight_paced.share == pytest.approx((0.25, 0.125))
+    assert sixteen.ticks_per_s == pytest.approx((1500 / 4.5,) * 2)
+    assert sixteen_full.share == pytest.approx((0.5, 0.5))  # 250 ticks/s of the bare 500
     assert lockstep_rows([serial], {})[0].share == (None,)  # no bare figure: no share
 
 
@@ -93,14 +101,15 @@ def test_samples_come_from_the_ok_runs_summaries(tmp_path):
     for k, p in enumerate(planned):
         assert p.spec is not None
         p.spec.run_dir.mkdir(parents=True)
-        summary = {"ticks": 100 * (k + 1), "wall_time": 0.5, "barrier_timeouts": k}
+        summary = {"ticks": 100 * (k + 1), "wall_time": 0.5, "barrier_timeouts": k,
+                   "agents_dropped": ["a1"] * k}  # fmt: skip
         (p.spec.run_dir / "summary.json").write_text(json.dumps(summary))
         results.append({"run": p.run, "status": "failed" if k == 3 else "ok", "wall_s": 2.0})
     got = samples_of(planned, results)
-    assert [(s.n_agents, s.clock, s.ticks, s.barrier_timeouts) for s in got] == [
-        (6, "lockstep", 100, 0),
-        (6, "lockstep", 200, 1),
-        (6, "lockstep", 300, 2),  # the failed fourth run is left out
+    assert [(s.n_agents, s.clock, s.ticks, s.barrier_timeouts, s.dropped) for s in got] == [
+        (6, "lockstep", 100, 0, 0),
+        (6, "lockstep", 200, 1, 1),
+        (6, "lockstep", 300, 2, 2),  # the failed fourth run is left out
     ]
     assert all(s.loop_wall == 0.5 and s.run_wall == 2.0 for s in got)
 
@@ -120,7 +129,7 @@ def test_report_keeps_its_columns_when_a_figure_is_missing():
     assert [len(line) for line in table] == [len(header)] * 2, "\n".join([header, *table])
     assert "37.5 %" in table[0] and "n/a" not in table[0]
     assert table[1].count("n/a") == 5
-    assert "no barrier timeout:" not in text  # no such rows: no such footnote
+    assert "all N to the end:" not in text  # no such rows: no such footnote
 
 
 def test_a_bad_campaign_file_is_refused_before_any_run(tmp_path, capsys):
@@ -144,7 +153,10 @@ def test_tiny_campaign_through_the_cli(tmp_path: Path, capsys):
     assert [(p["jobs"], p["runs"], p["failed"]) for p in doc["passes"]] == [(1, 2, 0), (2, 2, 0)]
     assert len(doc["speed_up"]) == 1 and doc["speed_up"][0] > 0
     assert list(doc["bare_ticks_per_s"]) == ["2"] and doc["bare_ticks_per_s"]["2"] > 0
-    (row,) = doc["lockstep"]
-    assert (row["agents"], row["subset"], row["runs"]) == (2, "all", 2)
-    assert all(s is not None and s > 0 for s in row["share"]), row
+    rows = doc["lockstep"]  # the kill drops a1: its baseline alone kept both agents
+    assert [(r["agents"], r["subset"], r["runs"]) for r in rows] == [
+        (2, "all", 2),
+        (2, "all N to the end", 1),
+    ]
+    assert all(s is not None and s > 0 for r in rows for s in r["share"]), rows
     assert (out / "bench.json").exists() and (out / "j1" / "results.json").exists()

@@ -19,11 +19,13 @@ their tick-loop wall time (the summary's `wall_time`, from the first tick on, as
 barrier counts). Its share of the bound is that over the bare barrier's ticks per second; the
 J = 1 share is the like-for-like one (the bare barrier runs alone too), the J > 1 share says
 what a run keeps while others run beside it. Ticks per second do not depend on the control
-rate in lockstep, so runs at another rate compare the same way. Runs whose barrier timed out
-(a frozen agent holds each tick for the plant's barrier timeout) are shown again apart: the
-"no barrier timeout" rows are the runs the transport alone paced. `loop` is the share of the
-runs' own wall time (launch to close) spent in the tick loop; the rest is start-up, the checks
-and the stop.
+rate in lockstep, so runs at another rate compare the same way. A faulted run's barrier is
+not the bare barrier's: a killed agent leaves it (fewer answers per tick), a frozen one holds
+ticks until the plant drops it. So the runs in which all N agents answered every tick to the
+end (no agent dropped, no barrier timeout: the no-fault runs and the motor faults) are shown
+again apart, as "all N to the end"; those are like for like with the bare barrier. `loop`
+is the share of the runs' own wall time (launch to close) spent in the tick loop; the rest is
+start-up, the checks and the stop.
 
 Measures and reports; it asserts nothing. Exit code 1 if a run failed (its figures would be
 missing from the table), 130 on Ctrl-C.
@@ -52,6 +54,7 @@ from deploy.scenario_args import positive_int
 
 FLOOR_REPEATS = 3  # bare-barrier measurements per N; the median is the bound
 MIN_FLOOR_TICKS = 100
+FULL = "all N to the end"  # the rows of the runs that kept every agent in their barrier
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -130,6 +133,7 @@ class RunSample:
     loop_wall: float  # [s] the plant's tick loop (summary wall_time)
     run_wall: float  # [s] the run from launch to close (the campaign's wall_s)
     barrier_timeouts: int
+    dropped: int = 0  # agents the plant dropped from the barrier (left, killed, stale)
 
 
 @dataclass(frozen=True)
@@ -149,7 +153,7 @@ class LockstepRow:
     """One N (and subset of its runs) beside the bare barrier, per pass."""
 
     agents: int
-    subset: str  # "all" or "no barrier timeout"
+    subset: str  # "all" or "all N to the end"
     runs: int  # of the first pass
     bare_ticks_per_s: float | None
     ticks_per_s: tuple[float | None, ...]  # per pass
@@ -195,9 +199,10 @@ def lockstep_sizes(planned: Sequence[PlannedRun]) -> dict[int, int]:
 
 
 def lockstep_rows(passes: Sequence[Pass], bare: dict[int, float | None]) -> list[LockstepRow]:
-    """Per N of the first pass's lockstep runs: every run, then (where some barrier timed out)
-    the runs with no barrier timeout; each beside the bare barrier's ticks/s at that N."""
-    subsets = (("all", lambda s: True), ("no barrier timeout", lambda s: s.barrier_timeouts == 0))
+    """Per N of the lockstep runs: every run, then (where some run lost an agent from its
+    barrier) the runs in which all N answered every tick to the end (no agent dropped, no
+    barrier timeout); each beside the bare barrier's ticks/s at that N."""
+    subsets = (("all", lambda s: True), (FULL, lambda s: s.barrier_timeouts == 0 == s.dropped))
     rows: list[LockstepRow] = []
     sizes = sorted({s.n_agents for p in passes for s in p.samples if s.clock == "lockstep"})
     for n in sizes:
@@ -208,7 +213,7 @@ def lockstep_rows(passes: Sequence[Pass], bare: dict[int, float | None]) -> list
             if subset != "all" and all(
                 len(c) == len(a) for c, a in zip(chosen, per_pass_all, strict=True)
             ):
-                continue  # no barrier timed out: the same runs as "all"
+                continue  # every run kept its N: the same runs as "all"
             tps = tuple(pooled_ticks_per_s(c) for c in chosen)
             rows.append(
                 LockstepRow(
@@ -284,8 +289,9 @@ def format_report(
     lines.append("loop: the share of the runs' wall time (launch to close) spent in the tick loop")
     if any(r.subset != "all" for r in rows):
         lines.append(
-            "no barrier timeout: the same N without the runs whose barrier timed out "
-            "(a frozen agent holds each tick for the plant's barrier timeout)"
+            f"{FULL}: the runs in which all N agents answered every tick (no agent dropped, "
+            "no barrier timeout), like for like with the bare barrier; a killed agent leaves "
+            "the barrier, a frozen one holds ticks until it is dropped"
         )
     return "\n".join(lines)
 
@@ -317,6 +323,7 @@ def samples_of(planned: Sequence[PlannedRun], results: Sequence[dict[str, Any]])
                 loop_wall=float(summary["wall_time"]),
                 run_wall=float(r.get("wall_s") or 0.0),
                 barrier_timeouts=int(summary.get("barrier_timeouts") or 0),
+                dropped=len(summary.get("agents_dropped") or ()),
             )
         )
     return out
