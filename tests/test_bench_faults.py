@@ -20,6 +20,7 @@ from deploy.bench.faults import (
     lockstep_rows,
     lockstep_sizes,
     loop_share,
+    others_share,
     pooled_ticks_per_s,
     runs_per_minute,
     samples_of,
@@ -43,6 +44,13 @@ def test_runs_per_minute_and_speed_up():
     assert runs_per_minute(5, 0.0) is None
     assert speed_up(200.0, 110.0) == pytest.approx(200 / 110)  # wall J=1 over wall J
     assert speed_up(200.0, 0.0) is None and speed_up(0.0, 10.0) is None
+
+
+def test_others_share_is_busy_time_less_steal_and_our_own_cpu():
+    # 10 s on 2 CPUs: 20 CPU-s, of which 5 idle, 1 stolen, 8 ours: 6 CPU-s by others
+    assert others_share(10.0, 2, idle=5.0, steal=1.0, ours=8.0) == pytest.approx(30.0)
+    assert others_share(10.0, 2, idle=5.0, steal=1.0, ours=16.0) == 0.0  # never below 0
+    assert others_share(0.0, 2, idle=0.0, steal=0.0, ours=0.0) is None
 
 
 def test_tick_rate_is_pooled_over_the_runs_not_a_mean_of_rates():
@@ -152,6 +160,7 @@ def test_tiny_campaign_through_the_cli(tmp_path: Path, capsys):
     assert rc == 0
     assert [(p["jobs"], p["runs"], p["failed"]) for p in doc["passes"]] == [(1, 2, 0), (2, 2, 0)]
     assert len(doc["speed_up"]) == 1 and doc["speed_up"][0] > 0
+    assert all(0.0 <= p["others_pct"] <= 100.0 for p in doc["passes"]), doc["passes"]
     assert list(doc["bare_ticks_per_s"]) == ["2"] and doc["bare_ticks_per_s"]["2"] > 0
     rows = doc["lockstep"]  # the kill drops a1: its baseline alone kept both agents
     assert [(r["agents"], r["subset"], r["runs"]) for r in rows] == [

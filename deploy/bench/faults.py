@@ -5,9 +5,11 @@ One invocation runs the same campaign (default: the shipped study, deploy/scenar
 or the SCENARIO / --campaign files given, as `eciton faults` reads them) twice through
 `eciton faults`' own runner (deploy/faults_cmd.py `execute`): once with J = 1, one run at a
 time, and once with J = --jobs (default: the number of CPUs) runs side by side. For each pass
-it reports the wall time of the runs (plan and report excluded), runs per minute and the
-steal; the speed-up is wall(J = 1) / wall(J). `--seeds K` or `--quick` (one seed) shrinks the
-campaign for a quick look.
+it reports the wall time of the runs (plan and report excluded), runs per minute, the steal
+and the CPU other processes used meanwhile (busy time less the steal, this process's and its
+reaped children's: on a shared machine, other users' load); the speed-up is
+wall(J = 1) / wall(J). `--seeds K` or `--quick` (one seed) shrinks the campaign for a quick
+look.
 
 The campaign's lockstep runs are set beside the barrier floor (deploy/bench/floor.py
 `barrier_ticks_per_s`, the floor of `eciton bench lockstep --floor`): a bare barrier over the
@@ -36,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -49,7 +52,7 @@ from deploy import campaign
 from deploy.bench.floor import barrier_ticks_per_s
 from deploy.bench.tick import machine_speed_us, speed_line
 from deploy.campaign import PlannedRun
-from deploy.host_cpu import StealWindow
+from deploy.host_cpu import StealWindow, system_cpu
 from deploy.scenario_args import positive_int
 
 FLOOR_REPEATS = 3  # bare-barrier measurements per N; the median is the bound
@@ -146,6 +149,7 @@ class Pass:
     failed: int  # runs not ok (failed or interrupted)
     steal_pct: float | None
     samples: tuple[RunSample, ...]
+    others_pct: float | None = None  # [% of all CPUs] used outside this bench and its runs
 
 
 @dataclass(frozen=True)
@@ -159,6 +163,26 @@ class LockstepRow:
     ticks_per_s: tuple[float | None, ...]  # per pass
     share: tuple[float | None, ...]  # per pass, of the bare barrier's
     loop_share: tuple[float | None, ...]  # per pass: tick loop / run wall
+
+
+def others_share(wall: float, cpus: int, idle: float, steal: float, ours: float) -> float | None:
+    """[% of all CPUs] busy outside this process and its children over ``wall`` seconds: the
+    machine's busy time (capacity less idle) less the steal (the kernel counts it as busy but
+    in no task) and less ``ours`` (this process's and its reaped children's CPU seconds)."""
+    capacity = wall * cpus
+    if capacity <= 0:
+        return None
+    return 100.0 * max(0.0, capacity - idle - steal - ours) / capacity
+
+
+def _our_cpu_s() -> float:
+    """CPU seconds of this process and of every child it has reaped (the runs' plants, agent
+    hosts and agents, each reaped up its own chain)."""
+    me, kids = (
+        resource.getrusage(resource.RUSAGE_SELF),
+        resource.getrusage(resource.RUSAGE_CHILDREN),
+    )
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def runs_per_minute(runs: int, wall: float) -> float | None:
@@ -254,6 +278,9 @@ def format_report(
     lines.append(
         f"{'  steal [% all]':<20}" + "".join(f"{_fmt(p.steal_pct, '10.1f')}" for p in passes)
     )
+    lines.append(
+        f"{'  others [% all]':<20}" + "".join(f"{_fmt(p.others_pct, '10.1f')}" for p in passes)
+    )
     lines.append(f"{'  runs not ok':<20}" + "".join(f"{p.failed:>10d}" for p in passes))
     for p in passes[1:]:
         s = speed_up(passes[0].wall, p.wall)
@@ -262,6 +289,10 @@ def format_report(
             f"(wall J={passes[0].jobs} / wall J={p.jobs}; at most {p.jobs / passes[0].jobs:g}x "
             f"with {p.jobs} runs side by side)"
         )
+    lines.append(
+        "others: CPU used outside this bench and its runs during the pass (other users of a "
+        "shared machine); above a few % the pass's figures are pessimistic"
+    )
     lines.append("")
     if not rows:
         lines.append("no lockstep runs: nothing to set beside the bare barrier")
@@ -344,19 +375,21 @@ def run_pass(
     planned = campaign.plan(scenarios, seeds, out_dir / "runs")
     todo = [p for p in planned if p.spec is not None]
     steal = StealWindow.begin()
+    (idle0, steal0, _), cpu0 = system_cpu(), _our_cpu_s()
     t0 = time.monotonic()
     results, stopped = execute(planned, jobs, out_dir, progress=progress)
     wall = time.monotonic() - t0
     steal_pct = steal.share()
+    (idle1, steal1, _), cpu1 = system_cpu(), _our_cpu_s()
+    others = others_share(wall, os.cpu_count() or 1, idle1 - idle0, steal1 - steal0, cpu1 - cpu0)
     meta = {"jobs": jobs, "seeds": seeds or "per scenario", "wall_s": wall}
     (out_dir / "results.json").write_text(
         json.dumps(results_document(results, meta), indent=1, default=str)
     )
     made = {p.run for p in todo}
     failed = sum(1 for r in results if r["run"] in made and r.get("status") != "ok")
-    return Pass(jobs, wall, len(todo), failed, steal_pct, tuple(samples_of(planned, results))), (
-        stopped
-    )
+    samples = tuple(samples_of(planned, results))
+    return Pass(jobs, wall, len(todo), failed, steal_pct, samples, others), stopped
 
 
 def measure_bare(
