@@ -16,6 +16,7 @@ from deploy.bench.faults import (
     LockstepRow,
     Pass,
     RunSample,
+    bare_bound,
     format_report,
     lockstep_rows,
     lockstep_sizes,
@@ -95,6 +96,14 @@ def test_rows_per_n_beside_the_bare_barrier_with_timed_out_runs_apart():
     assert lockstep_rows([serial], {})[0].share == (None,)  # no bare figure: no share
 
 
+def test_the_bound_is_the_best_bare_barrier_at_each_n():
+    assert bare_bound({4: [2100.0, 2700.0, 2400.0], 16: [640.0], 8: []}) == {
+        4: 2700.0,
+        16: 640.0,
+        8: None,
+    }
+
+
 def test_bare_barrier_sizes_are_the_study_runs_length_at_each_n(tmp_path):
     source = campaign.load_source(SCENARIOS_DIR / STUDY)
     planned = campaign.plan(source.scenarios, 1, tmp_path)
@@ -128,7 +137,7 @@ def test_report_keeps_its_columns_when_a_figure_is_missing():
         LockstepRow(4, "all", 21, 2400.0, (900.0, 700.0), (0.375, 0.29), (0.2, 0.15)),
         LockstepRow(16, "all", 21, None, (None, 100.0), (None, None), (None, 0.1)),
     ]
-    text = format_report("title", passes, rows, floor_repeats=3)
+    text = format_report("title", passes, rows, bare_count=3)
     assert "speed-up J=2 over J=1: 1.71x" in text
     assert "31.5" in text and "54.0" in text  # runs per minute: 63 in 120 s, in 70 s
     lines = text.splitlines()
@@ -162,6 +171,8 @@ def test_tiny_campaign_through_the_cli(tmp_path: Path, capsys):
     assert len(doc["speed_up"]) == 1 and doc["speed_up"][0] > 0
     assert all(0.0 <= p["others_pct"] <= 100.0 for p in doc["passes"]), doc["passes"]
     assert list(doc["bare_ticks_per_s"]) == ["2"] and doc["bare_ticks_per_s"]["2"] > 0
+    samples = doc["bare_samples_ticks_per_s"]["2"]  # before, between and after the passes
+    assert len(samples) == 3 and doc["bare_ticks_per_s"]["2"] == max(samples)
     rows = doc["lockstep"]  # the kill drops a1: its baseline alone kept both agents
     assert [(r["agents"], r["subset"], r["runs"]) for r in rows] == [
         (2, "all", 2),

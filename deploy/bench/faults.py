@@ -14,8 +14,10 @@ look.
 The campaign's lockstep runs are set beside the barrier floor (deploy/bench/floor.py
 `barrier_ticks_per_s`, the floor of `eciton bench lockstep --floor`): a bare barrier over the
 same bus with N echo agents and no physics, firmware, record or launcher monitor. It is
-measured first, at every N of the campaign's lockstep runs, --floor-repeats times (the median
-is the bound), over the ticks of a full run of that N (duration x rate). Per N and pass the
+measured at every N of the campaign's lockstep runs, over the ticks of a full run of that N
+(duration x rate), --floor-repeats times before the first pass, between the passes and after
+the last; the bound is the best of these (load from elsewhere only slows a barrier down, and
+spreading the measurements keeps one burst of it from setting the bound). Per N and pass the
 campaign's figure is the plant's tick rate pooled over its runs: all their ticks over all
 their tick-loop wall time (the summary's `wall_time`, from the first tick on, as the bare
 barrier counts). Its share of the bound is that over the bare barrier's ticks per second; the
@@ -55,7 +57,7 @@ from deploy.campaign import PlannedRun
 from deploy.host_cpu import StealWindow, system_cpu
 from deploy.scenario_args import positive_int
 
-FLOOR_REPEATS = 3  # bare-barrier measurements per N; the median is the bound
+FLOOR_REPEATS = 1  # bare-barrier measurements per N before, between and after the passes
 MIN_FLOOR_TICKS = 100
 FULL = "all N to the end"  # the rows of the runs that kept every agent in their barrier
 
@@ -110,7 +112,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=FLOOR_REPEATS,
         metavar="R",
-        help=f"bare-barrier measurements per N, the median taken ({FLOOR_REPEATS})",
+        help="bare-barrier measurements per N before the first pass, between the passes and "
+        f"after the last; the best is the bound ({FLOOR_REPEATS})",
     )
     p.add_argument(
         "--out",
@@ -206,6 +209,11 @@ def loop_share(samples: Sequence[RunSample]) -> float | None:
     return sum(s.loop_wall for s in samples) / wall if wall > 0 else None
 
 
+def bare_bound(samples: dict[int, list[float]]) -> dict[int, float | None]:
+    """N -> the best (highest) bare-barrier ticks/s measured at N (None: none measured)."""
+    return {n: max(v) if v else None for n, v in samples.items()}
+
+
 def share_of_bound(ticks_per_s: float | None, bare_ticks_per_s: float | None) -> float | None:
     if ticks_per_s is None or not bare_ticks_per_s:
         return None
@@ -264,7 +272,7 @@ def _fmt(v: float | None, spec: str, scale: float = 1.0) -> str:
 
 
 def format_report(
-    title: str, passes: Sequence[Pass], rows: Sequence[LockstepRow], floor_repeats: int
+    title: str, passes: Sequence[Pass], rows: Sequence[LockstepRow], bare_count: int
 ) -> str:
     lines = [title, ""]
     heads = [f"J={p.jobs}" for p in passes]
@@ -299,7 +307,7 @@ def format_report(
         return "\n".join(lines)
     lines.append(
         "lockstep runs beside the bare barrier (ticks per wall second of the tick loop, "
-        f"pooled over the runs; bare: median of {floor_repeats})"
+        f"pooled over the runs; bare: the best of {bare_count})"
     )
     head = f"{'N':>4}  {'runs':<18} {'n':>3} {'bare ticks/s':>12}"
     for h in heads:
@@ -393,18 +401,15 @@ def run_pass(
 
 
 def measure_bare(
-    sizes: dict[int, int], repeats: int, say=lambda text: None
-) -> dict[int, float | None]:
-    """N -> the median ticks/s of `repeats` bare barriers of N echo agents over sizes[N] ticks."""
-    out: dict[int, float | None] = {}
+    sizes: dict[int, int], repeats: int, into: dict[int, list[float]], say=lambda text: None
+) -> None:
+    """Append to into[N] the ticks/s of `repeats` bare barriers of N echo agents over sizes[N]
+    ticks, for every N of sizes."""
     for n, ticks in sizes.items():
         say(f"bare barrier: N = {n}, {repeats} x {ticks} ticks ...")
-        runs = [
-            barrier_ticks_per_s(n, ticks, f"bench-faults-floor-{n}-{os.getpid()}-{k}")
-            for k in range(repeats)
-        ]
-        out[n] = statistics.median(runs)
-    return out
+        for _ in range(repeats):
+            run = f"bench-faults-floor-{n}-{os.getpid()}-{len(into.setdefault(n, []))}"
+            into[n].append(barrier_ticks_per_s(n, ticks, run))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -430,8 +435,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"eciton bench faults: error: run {bad[0].run}: {bad[0].error}", file=sys.stderr)
         return 2
     speed_before = machine_speed_us()
+    sizes = lockstep_sizes(planned)
+    bare_samples: dict[int, list[float]] = {}
     try:  # first: a bare barrier that cannot run fails the bench before the long passes
-        bare = measure_bare(lockstep_sizes(planned), args.floor_repeats, say)
+        measure_bare(sizes, args.floor_repeats, bare_samples, say)
     except (RuntimeError, TimeoutError) as exc:
         print(f"eciton bench faults: the bare barrier failed: {exc}", file=sys.stderr)
         return 1
@@ -446,7 +453,12 @@ def run(args: argparse.Namespace) -> int:
                 signum = getattr(stopped, "signum", None)
                 return 128 + signum if signum else 130
             passes.append(p)
+            try:  # between the passes and after the last
+                measure_bare(sizes, args.floor_repeats, bare_samples, say)
+            except (RuntimeError, TimeoutError) as exc:  # the earlier ones still stand
+                print(f"eciton bench faults: a bare barrier failed: {exc}", file=sys.stderr)
         speed = (speed_before, machine_speed_us())
+        bare = bare_bound(bare_samples)
         rows = lockstep_rows(passes, bare)
         doc = {
             "campaign": paths,
@@ -456,6 +468,7 @@ def run(args: argparse.Namespace) -> int:
             ],  # fmt: skip
             "speed_up": [speed_up(passes[0].wall, p.wall) for p in passes[1:]],
             "bare_ticks_per_s": bare,
+            "bare_samples_ticks_per_s": bare_samples,
             "lockstep": [asdict(r) for r in rows],
             "hot_agent_tick_us": speed,
         }
@@ -470,7 +483,8 @@ def run(args: argparse.Namespace) -> int:
             f"eciton bench faults: {names} ({len(scenarios)} scenarios, {seeds_text}), "
             f"{os.cpu_count()} CPUs"
         )
-        print(format_report(title, passes, rows, args.floor_repeats))
+        count = max((len(v) for v in bare_samples.values()), default=0)
+        print(format_report(title, passes, rows, count))
         print(speed_line(*speed))
     failed = sum(p.failed for p in passes)
     if failed:
