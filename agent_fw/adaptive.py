@@ -37,6 +37,18 @@ resultant is W = T T^-1 phi = phi: the centralized response (12), for any N and 
 Agents with identical data (the same published states, the same starting estimate, neither
 saturated) compute the same G_hat, hence the same v_k, so (A2) holds exactly.
 
+Lag candidates and probing (A3). Each lag candidate's cost J_d is RLS's own least-squares
+cost (J = lambda J + lambda |r|^2 / (lambda + v^T P v), r the a priori residual), counted from
+the first sample after it is learned (trace(P_d) <= p_trust). A candidate competes with its
+Theta once learned from more than 3 samples; the first time, also only if J_d <= fit_tol s_ww,d
+(at the start a candidate paired with the wrong v fits its first 3 samples exactly). Until one
+has, every command carries a probe: v += probe |v| q, with q = P_0 e_j / |P_0 e_j| for the axis
+j of lag 0's largest variance (the direction its samples have spanned least), so that three
+successive v span R^3. Without it v = G_hat^-1 phi points where phi does, and phi turns only as
+the object moves: on an 18-degree arc the scalar phase lasted about 20 ticks and its resultant,
+|T v - phi| ~ 1.2 |phi|, cost an RMS of 0.11-0.13 against the centralized response (each tick
+without the right resultant costs about 0.005 of it at Table 1 gains).
+
 Safety and bounds.
 - Start: Theta_0 = g_0 I with g_0 large (default 50, i.e. N up to 100 is no stiffer than the
   centralized loop): the first commands are small at any N. With P_0 = p_0 I large the first
@@ -92,13 +104,18 @@ class AdaptiveParams:
     s0: float = 1e-4  # weight of the prior g0 in the scalar estimate
     max_lag: int = 2  # lag candidates 0..max_lag [ticks], each with its own estimate
     sat_hold: float = 0.2  # [s] after its own saturation an agent uses the scalar gain
+    probe: float = 0.5  # probing term |q| / |v| until a candidate is learned (0: no probing)
+    fit_tol: float = 1e-3  # first use of Theta: its cost <= fit_tol of the wrench's energy
 
     def __post_init__(self) -> None:
         names = ("g0", "p0", "memory", "g_min", "g_max", "phi_min", "p_max", "p_trust", "s0")
+        names = (*names, "fit_tol")
         for name in (*names, "sat_hold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"adaptive {name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.probe, int | float) and 0.0 <= self.probe <= 1.0):
+            raise ValueError(f"adaptive probe must be a number in [0, 1], got {self.probe!r}")
         if not self.g_min <= self.g0 <= self.g_max:
             raise ValueError(
                 f"adaptive g0 must lie in [g_min, g_max] = [{self.g_min}, {self.g_max}], "
@@ -154,7 +171,7 @@ class Estimate:
     P: np.ndarray  # (..., 3, 3) its covariance
     s_vv: np.ndarray  # (...) forgetting sum of v.v (with the prior's weight s0)
     s_ww: np.ndarray  # (...) forgetting sum of W.W (with the prior's g0^2 s0)
-    s_rr: np.ndarray  # (...) forgetting sum of the a priori residual |W - Theta v|^2
+    s_rr: np.ndarray  # (...) the least-squares cost of the fit, forgetting (rls_update)
 
     @property
     def g_scalar(self) -> np.ndarray:
@@ -195,6 +212,11 @@ def rls_update(
     """One RLS step on (v, W) where ``use`` holds; elsewhere the estimate is kept as it is.
 
     Shapes: v, W (..., 3); use (...) bool, broadcast to the estimate's batch.
+    s_rr is the fit's least-squares cost, by the exact recursion of RLS's cost
+    J_k = lambda J_k-1 + lambda |r|^2 / (lambda + v^T P v) (r the a priori residual), counted
+    from the first sample after Theta is learned (trace(P) <= p_trust): a lag candidate paired
+    with the wrong v pays once its samples outnumber Theta's 3 columns, the right one only the
+    measurement's error.
     """
     use = np.broadcast_to(np.asarray(use, dtype=bool), est.s_vv.shape)
     if not np.any(use):
@@ -214,7 +236,10 @@ def rls_update(
     theta_new = clip_singular_values(theta_new, params.g_min, params.g_max)
     s_vv = lam * est.s_vv + np.sum(v * v, axis=-1)
     s_ww = lam * est.s_ww + np.sum(W * W, axis=-1)
-    s_rr = lam * est.s_rr + np.sum(resid * resid, axis=-1)
+    # The cost counts from the sample after Theta is learned: before, the prior's shrinkage
+    # (the residual of g0 I on the first samples) would dominate it.
+    counted = np.trace(P, axis1=-2, axis2=-1) <= params.p_trust
+    s_rr = lam * est.s_rr + np.where(counted, lam * np.sum(resid * resid, axis=-1) / denom, 0.0)
     ok = (
         use
         & np.all(np.isfinite(theta_new), axis=(-2, -1))
@@ -271,6 +296,15 @@ def select_lag(est: Estimate, ready: np.ndarray | None = None) -> Estimate:
     )
 
 
+def probe_direction(P: np.ndarray) -> np.ndarray:
+    """The unit direction least excited so far: P e_j / |P e_j| for the axis j of the largest
+    variance P_jj (ties to the smaller j). A deterministic function of P with no sign to choose;
+    P e_j lies in the subspace the samples have not spanned (scaled there by p0)."""
+    j = np.argmax(np.diagonal(P, axis1=-2, axis2=-1), axis=-1)
+    col = np.take_along_axis(P, j[..., None, None], axis=-1)[..., 0]  # P e_j (P symmetric)
+    return col / np.linalg.norm(col, axis=-1, keepdims=True)
+
+
 def signal(G: np.ndarray, phi_value: np.ndarray) -> np.ndarray:
     """v = G_hat^-1 phi (G_hat is kept invertible by its singular-value bounds)."""
     return np.linalg.solve(G, phi_value[..., None])[..., 0]
@@ -314,6 +348,7 @@ class AdaptiveBank:
         self._hold_until = np.full(batch, -1, dtype=np.int64)  # scalar gain while seq < this
         self._seq = 0  # step()'s tick counter
         self.updates = np.zeros((*batch, self.lags), dtype=int)
+        self._locked = np.zeros(batch, dtype=bool)  # a candidate has passed fit_tol
 
     def reset_link(self) -> None:
         """Forget the last state and commands (after a failsafe): the next pair spans a gap."""
@@ -347,12 +382,36 @@ class AdaptiveBank:
     def command(self, seq: int, phi_value: np.ndarray) -> np.ndarray:
         """v = G_hat^-1 phi for state seq, remembered for the updates it will be paired with."""
         phi_b = np.broadcast_to(np.asarray(phi_value, dtype=float), (*self.batch, 3))
+        params = self.params
         ready = self.updates > 0
-        G = gain_matrix(select_lag(self.estimate, ready), self.params, seq < self._hold_until)
+        # A candidate competes with Theta once it is learned (trace(P) <= p_trust) from more
+        # samples than Theta has columns, so that its cost says how well it fits; before any
+        # is, the candidates with a sample compete with their scalar gains.
+        est = self.estimate
+        learned = np.trace(est.P, axis1=-2, axis2=-1) <= params.p_trust
+        eligible = learned & (self.updates > 3)
+        # The first time, also consistent (cost <= fit_tol of the wrench's energy): at the
+        # start a candidate paired with the wrong v fits its first samples exactly.
+        first = eligible & (est.s_rr <= params.fit_tol * est.s_ww)
+        self._locked |= np.any(first, axis=-1)
+        eligible &= self._locked[..., None] | first
+        any_eligible = np.any(eligible, axis=-1)
+        competing = np.where(any_eligible[..., None], eligible, ready)
+        held = seq < self._hold_until
+        G = gain_matrix(select_lag(self.estimate, competing), params, held | ~any_eligible)
         # The prior g0 I until every candidate has a sample: a delayed plant first shows W = 0,
         # which the lag-0 candidate would read as T = 0 (the largest commands).
-        G = np.where(np.all(ready, axis=-1)[..., None, None], G, self.params.g0 * np.eye(3))
+        G = np.where(np.all(ready, axis=-1)[..., None, None], G, params.g0 * np.eye(3))
         v = signal(G, phi_b)
+        if params.probe > 0:
+            # Probing (A3): until a candidate is eligible, add |v| probe along the direction
+            # lag 0's samples have spanned least, so that three successive v span R^3 and every
+            # candidate (the same v, shifted) learns Theta within three samples of its own. Not
+            # while held: a saturated sample teaches nothing.
+            q = probe_direction(self.estimate.P[..., 0, :, :])
+            size = params.probe * np.linalg.norm(v, axis=-1, keepdims=True)
+            probing = ~any_eligible & ~held
+            v = v + np.where(probing[..., None], size * q, 0.0)
         old = self._history.get(seq)
         saturated = old[2] if old is not None else np.zeros(self.batch, dtype=bool)
         self._history[seq] = [phi_b, v, saturated]

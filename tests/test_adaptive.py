@@ -163,7 +163,7 @@ def test_after_its_own_saturation_an_agent_uses_the_scalar_gain_for_sat_hold():
     bank = AdaptiveBank(params, 0.01, 1.0, 1.0)
     rng = np.random.default_rng(4)
     bank.estimate = _excite(bank.estimate, T_KNOWN[None], rng, 200)
-    bank.updates[:] = 1
+    bank.updates[:] = 200
     phi_value = np.array([0.3, -0.2, 0.5])
     np.testing.assert_allclose(T_KNOWN @ bank.command(0, phi_value), phi_value, atol=1e-4)
     bank.mark_saturated(0)
@@ -171,3 +171,19 @@ def test_after_its_own_saturation_an_agent_uses_the_scalar_gain_for_sat_hold():
     for seq in range(1, 6):
         np.testing.assert_allclose(bank.command(seq, phi_value), phi_value / g_s, rtol=1e-12)
     np.testing.assert_allclose(T_KNOWN @ bank.command(6, phi_value), phi_value, atol=1e-4)
+
+
+def test_probing_learns_a_lopsided_arc_within_ticks():
+    """On the 18-degree arc at N = 6 (T far from symmetric, sigma = 13.6, 3.0, 0.17) phi points
+    one way for tenths of a second: without probing Theta waits for the motion to turn v;
+    with it three samples span R^3 and the response is within 0.02 of the centralized one."""
+    kw = dict(r=rim_points(18.0 * np.arange(6), 0.2), rate=100.0)
+    central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
+    probed = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    plain = simulate(
+        Scenario(controller="adaptive", adaptive=AdaptiveParams(probe=0.0), **kw),
+        t_end=10.0,
+        method="rk4",
+    )
+    assert _rms_pose(probed.y, central.y) < 0.02
+    assert _rms_pose(plain.y, central.y) > 0.1
