@@ -25,6 +25,10 @@ What is the same as plant.reference.simulate (continuous control only):
 Formations of different N share a batch: per-agent arrays are padded with zero-gain dummy
 agents, which apply no force.
 
+Sampled control (the firmware's rate, and the adaptive law, which exists only sampled) is
+plant.batched_sampled.simulate_sampled_batch: the same batch layout with the plant's RK4 and
+forces held over each control period.
+
 One module over 400 lines for a reason: it is one vectorised integrator (the batch's closed
 loop, its RK45 steps, horizon and settling-time search share the same batch arrays).
 """

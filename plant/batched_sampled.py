@@ -90,7 +90,8 @@ def simulate_sampled_batch(
         groups.setdefault(key, []).append(i)
     out: list[SampledResult | None] = [None] * len(scenarios)
     for members in groups.values():
-        for i, res in zip(members, _run_group([scenarios[i] for i in members], t_end, physics_dt)):
+        results = _run_group([scenarios[i] for i in members], t_end, physics_dt)
+        for i, res in zip(members, results, strict=True):
             out[i] = res
     return [r for r in out if r is not None]
 
