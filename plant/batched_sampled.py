@@ -12,7 +12,7 @@ are padded to the batch's largest N with zero-gain dummies, which apply no force
 saturated. The adaptive law's estimators are one agent_fw.adaptive.AdaptiveBank of shape
 (B, n_max), so an agent whose force saturates freezes its own estimate, as in the reference;
 without a force limit every agent of a member sees the same data and holds the same estimate,
-and the bank is (B, 1).
+and the bank is (B, 1). It holds the adaptive members only.
 
 Equal to the reference up to rounding (a batch's numpy paths against the reference's
 plain-float physics step; tests/test_batched_sampled.py). The horizon is fixed (t_end); a member
@@ -122,7 +122,8 @@ def _run_group(members: list[Scenario], t_end: float, physics_dt: float) -> list
         if any(s.adaptive != a for s in members if s.controller == "adaptive"):
             raise ValueError("the adaptive members of a batch must share AdaptiveParams")
         width = n_max if np.any(limited & adaptive) else 1
-        bank = AdaptiveBank(a, period, params.m, params.I, (B, width))
+        rows = np.flatnonzero(adaptive)  # the bank holds the adaptive members only
+        bank = AdaptiveBank(a, period, params.m, params.I, (rows.size, width))
     delay = first.delay
 
     Y = np.zeros((B, ticks * n_sub + 1, 6))
@@ -137,16 +138,16 @@ def _run_group(members: list[Scenario], t_end: float, physics_dt: float) -> list
         signal = np.broadcast_to(p[:, None, :], (B, n_max, 3))
         if bank is not None:
             w = bank.batch[1]
-            v = bank.step(
-                e[:, None, :], e_dot[:, None, :], np.broadcast_to(p[:, None, :], (B, w, 3))
-            )
-            signal = np.where(adaptive[:, None, None], np.broadcast_to(v, (B, n_max, 3)), signal)
+            pa = np.broadcast_to(p[rows, None, :], (rows.size, w, 3))
+            v = bank.step(e[rows, None, :], e_dot[rows, None, :], pa)
+            signal = signal.copy()
+            signal[rows] = np.broadcast_to(v, (rows.size, n_max, 3))
         f = np.einsum("bnij,bnj->bni", G, signal)
         norm = np.linalg.norm(f, axis=-1, keepdims=True)
         clipped = norm > f_max
         f = f * np.where(clipped, f_max / np.where(norm > 0, norm, 1.0), 1.0)
         if bank is not None and np.any(limited & adaptive):
-            bank.mark_step_saturated(clipped[..., 0])
+            bank.mark_step_saturated(clipped[rows, :, 0])
         if delay:
             pending.append(f)
             f = pending.pop(0) if len(pending) > delay else np.zeros_like(f)
