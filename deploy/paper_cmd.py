@@ -19,8 +19,13 @@ Writes PNGs, per-figure CSVs and report.md to --out (default ./paper_out):
   largest distance of the decentralized x-y path from the centralized path (the straight
   start-target line).
 
-Every closed loop runs in one call of the batched engine (plant.batched), with solve_ivp's
-tolerances of plant.reference (rtol 1e-8, atol 1e-10) and its adaptive horizon.
+- The adaptive law as a third column (adaptive_runs.csv, adaptive.png, its section of
+  report.md): the arcs and the random formations with the fixed, centralized and adaptive laws
+  sampled at 100 Hz (the adaptive law exists only sampled), RMS to the centralized run.
+
+Every continuous closed loop runs in one call of the batched engine (plant.batched), with
+solve_ivp's tolerances of plant.reference (rtol 1e-8, atol 1e-10) and its adaptive horizon; the
+sampled ones in the batched sampled engine (plant.batched_sampled), one call per N.
 
 The sweeps and measurements are deploy/paper_sweeps.py, the figures deploy/paper_figures.py, the
 CSV and report writers deploy/paper_files.py; this module is the command.
@@ -68,7 +73,8 @@ def make_paper(
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     n_runs = 1 + 3 * len(FIG56_NS) + 2 * per_n * len(FIG7_NS)
-    n_files = 5 + 6 + 1
+    n_runs += 3 * len(FIG56_NS) + 3 * per_n * len(FIG7_NS)  # the adaptive column, sampled
+    n_files = 6 + 7 + 1
     with tqdm(
         total=n_runs + n_files,
         desc="eciton paper",

@@ -215,6 +215,40 @@ def _draw_convergence(plt: ModuleType, runs: PaperRuns, m: Measurements, path: P
     plt.close(fig)
 
 
+def _draw_adaptive(plt: ModuleType, m: Measurements, path: Path) -> None:
+    """RMS to the centralized response against N, fixed and adaptive laws, sampled."""
+    a = m.adaptive
+    assert a is not None
+    fig, ax = plt.subplots(figsize=(8, 5))
+    floor = 1e-4
+    Ns = sorted(a.fig56)
+    for attr, colour, label in (("rms_fixed", "C0", "fixed"), ("rms_adaptive", "C3", "adaptive")):
+        vals = [min(max(getattr(a.fig56[N], attr), floor), 10.0) for N in Ns]
+        ax.semilogy(Ns, vals, "o-", color=colour, label=f"18° arcs: {label}")
+        by_n: dict[int, list[float]] = {}
+        for r in a.fig7:
+            by_n.setdefault(r.N, []).append(min(max(getattr(r, attr), floor), 10.0))
+        ns = sorted(by_n)
+        if ns:
+            ax.plot(
+                ns,
+                [np.median(by_n[n]) for n in ns],
+                "--",
+                color=colour,
+                label=f"random: {label} (median, min-max)",
+            )
+            ax.fill_between(
+                ns, [min(by_n[n]) for n in ns], [max(by_n[n]) for n in ns], color=colour, alpha=0.15
+            )
+    ax.axhline(0.02, color="k", lw=0.8, ls=":", label="goal 0.02")
+    ax.set(xlabel="N", ylabel="RMS pose distance to the centralized run [m, rad]")
+    ax.set_title(f"Fixed and adaptive decentralized laws, sampled at {a.rate:g} Hz")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def write_figures(
     out: Path, runs: PaperRuns, m: Measurements, per_n: int, seed: int, tick: Callable[[], None]
 ) -> list[Path]:
@@ -230,4 +264,8 @@ def write_figures(
     tick()
     _draw_convergence(plt, runs, m, paths[4])
     tick()
+    if m.adaptive is not None:
+        paths.append(out / "adaptive.png")
+        _draw_adaptive(plt, m, paths[-1])
+        tick()
     return paths

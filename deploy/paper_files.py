@@ -21,6 +21,8 @@ from deploy.paper_sweeps import (
     RTOL,
     SCALED,
     WINDOW,
+    AdaptiveMeasurements,
+    AdaptiveRow,
     Measurements,
     PaperRuns,
     fig56_angles,
@@ -137,7 +139,102 @@ def write_csvs(out: Path, runs: PaperRuns, m: Measurements) -> list[Path]:
         ),
     )
     paths.append(p)
+    if m.adaptive is not None:
+        p = out / "adaptive_runs.csv"
+        _write_lines(
+            p,
+            "family,N,k,rms_fixed,rms_adaptive,settling_time_centralized,settling_time_fixed,"
+            "settling_time_adaptive",
+            (
+                f"{fam},{a.N},{a.k},{a.rms_fixed:.9g},{a.rms_adaptive:.9g},"
+                f"{_fmt(a.ts_centralized, '.9g')},{_fmt(a.ts_fixed, '.9g')},"
+                f"{_fmt(a.ts_adaptive, '.9g')}"
+                for fam, rows in (("arc18", m.adaptive.fig56.values()), ("random", m.adaptive.fig7))
+                for a in rows
+            ),
+        )
+        paths.append(p)
     return paths
+
+
+ADAPTIVE_GOAL = 0.02  # RMS pose distance to the centralized response for every N >= 4
+
+
+def _worst(rows: Iterable[AdaptiveRow]) -> tuple[float, float]:
+    rows = [a for a in rows if a.N >= 4]
+    return max(a.rms_fixed for a in rows), max(a.rms_adaptive for a in rows)
+
+
+def adaptive_section(a: AdaptiveMeasurements) -> list[str]:
+    """report.md's third column: the fixed and adaptive laws, sampled, against the centralized."""
+    lines = [
+        "",
+        f"## The adaptive law, a third column (sampled at {a.rate:g} Hz)",
+        "",
+        "The adaptive law (docs/adaptive.md) learns from successive samples, so it runs only as "
+        f"firmware does: here the fixed decentralized law, the centralized law and the adaptive "
+        f"law all at {a.rate:g} Hz, forces held over each period, RK4 at 1 ms (plant.batched_"
+        "sampled), Table 1 gains. RMS: pose distance to the centralized run sampled the same way, "
+        f"on the {GRID_DT:g} s grid over 0-{WINDOW:g} s (inf: diverged). Goal: ≤ "
+        f"{ADAPTIVE_GOAL:g} for every N ≥ 4.",
+        "",
+        "18° arcs:",
+        "",
+    ]
+    lines += _table(
+        ["N", "RMS fixed", "RMS adaptive", "settling cen. [s]", "fixed [s]", "adaptive [s]"],
+        (
+            [
+                str(r.N),
+                f"{r.rms_fixed:.4f}",
+                f"{r.rms_adaptive:.4f}",
+                _ts(r.ts_centralized),
+                _ts(r.ts_fixed),
+                _ts(r.ts_adaptive),
+            ]
+            for r in a.fig56.values()
+        ),
+    )
+    by_n: dict[int, list[AdaptiveRow]] = {}
+    for r in a.fig7:
+        by_n.setdefault(r.N, []).append(r)
+    lines += ["", "Random formations (median [max] over the formations of each N):", ""]
+    lines += _table(
+        [
+            "N",
+            "runs",
+            "RMS fixed",
+            "RMS adaptive",
+            f"adaptive ≤ {ADAPTIVE_GOAL:g}",
+            "adaptive < fixed",
+        ],
+        (
+            [
+                str(n),
+                str(len(rs)),
+                f"{np.median([r.rms_fixed for r in rs]):.4f} [{max(r.rms_fixed for r in rs):.4f}]",
+                f"{np.median([r.rms_adaptive for r in rs]):.4f} "
+                f"[{max(r.rms_adaptive for r in rs):.4f}]",
+                str(sum(r.rms_adaptive <= ADAPTIVE_GOAL for r in rs)),
+                str(sum(r.rms_adaptive < r.rms_fixed for r in rs)),
+            ]
+            for n, rs in sorted(by_n.items())
+        ),
+    )
+    lines += [""]
+    for name, rows in (("18° arcs", list(a.fig56.values())), ("random formations", a.fig7)):
+        if not any(r.N >= 4 for r in rows):
+            continue
+        fixed, adaptive = _worst(rows)
+        missed = sorted({r.N for r in rows if r.N >= 4 and r.rms_adaptive > ADAPTIVE_GOAL})
+        lines.append(
+            f"- {name}, worst over N ≥ 4: fixed {fixed:.4f}, adaptive {adaptive:.4f}; adaptive "
+            f"above {ADAPTIVE_GOAL:g} at N = {', '.join(map(str, missed)) or 'none'}."
+        )
+    two = a.fig56.get(2)
+    if two is not None:
+        lines.append(f"- N = 2 arc: fixed {two.rms_fixed:.4f}, adaptive {two.rms_adaptive:.4f}.")
+    return lines
 
 
 def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
@@ -370,7 +467,10 @@ def write_report(
             for n in sorted(med_c)
         ),
     )
-    lines += ["", "### Findings", "", *findings(runs, m), ""]
+    lines += ["", "### Findings", "", *findings(runs, m)]
+    if m.adaptive is not None:
+        lines += adaptive_section(m.adaptive)
+    lines += [""]
     p = out / "report.md"
     p.write_text("\n".join(lines), encoding="utf-8")
     return p

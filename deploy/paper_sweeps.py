@@ -1,6 +1,13 @@
 """`eciton paper`'s sweeps and measurements: every closed loop of Figs. 3, 5-7 integrated in one
 batched call (``run_sweeps``), and what is measured on them (``measure``): distances between the
 decentralized and centralized responses, Fig. 4's eigenvalues of T, Fig. 7's box statistics.
+
+The adaptive law's column (``run_sampled_sweeps``, ``adaptive_measure``): the adaptive law
+(agent_fw.adaptive) learns from successive samples, so it exists only as firmware runs it, at
+a control rate. The same formations (18-degree arcs, Fig. 7's random ones) are run sampled at
+SAMPLED_RATE with the batched sampled engine (plant.batched_sampled), the fixed law, the
+centralized law and the adaptive law side by side, and each decentralized law is compared with
+the centralized one sampled the same way.
 """
 
 from __future__ import annotations
@@ -8,7 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,6 +23,7 @@ import numpy as np
 from agent_fw.control_law import Gains, T_eigenvalues, delta, resultant_map
 from deploy import scenario_args
 from plant.batched import BatchResult, simulate_batch
+from plant.batched_sampled import SampledResult, simulate_sampled_batch
 from plant.model import ObjectParams, rim_points
 from plant.reference import Scenario
 from plant.stability import stability
@@ -34,6 +42,9 @@ GRID_DT = 0.01  # [s] common output grid
 RTOL, ATOL = 1e-8, 1e-10  # plant.reference's solve_ivp tolerances (see bench_paper)
 BOX_WHIS = 1.5  # whiskers: most extreme point within 1.5 IQR of the box (MATLAB boxplot)
 DEC, CEN, SCALED = "decentralized", "centralized", "centralized_gains_N/2"
+ADA = "adaptive"
+SAMPLED_RATE = 100.0  # [Hz] the adaptive column's control rate (the firmware's default)
+PHYSICS_DT = 1e-3  # [s] the plant's RK4 step
 
 
 @dataclass(frozen=True)
@@ -83,6 +94,64 @@ class PaperRuns:
     fig56: dict[str, dict[int, BatchResult]]  # controller -> N -> run (18-degree formations)
     fig7: list[tuple[Formation, BatchResult, BatchResult]]  # (formation, decentralized, central)
     wall_s: float = 0.0
+    sampled: SampledRuns | None = None  # the adaptive column's runs
+
+
+@dataclass
+class SampledRuns:
+    """The formations of Figs. 5-7 sampled at ``rate``: fixed, centralized and adaptive laws,
+    each run's states thinned to the common grid."""
+
+    rate: float
+    fig56: dict[str, dict[int, SampledResult]]  # DEC, CEN, ADA -> N -> run (18-degree arcs)
+    fig7: list[tuple[Formation, dict[str, SampledResult]]]  # formation, controller -> run
+    wall_s: float = 0.0
+
+
+def _thin(res: SampledResult, step: int) -> SampledResult:
+    """The run on every step-th point of its physics grid (the paper's common grid)."""
+    return replace(res, t=res.t[::step], y=res.y[::step], error_norm=res.error_norm[::step])
+
+
+def run_sampled_sweeps(
+    seed: int,
+    per_n: int,
+    params: ObjectParams | None = None,
+    gains: Gains | None = None,
+    rate: float = SAMPLED_RATE,
+    progress: Callable[[int], None] | None = None,
+) -> SampledRuns:
+    """Figs. 5-6's arcs and Fig. 7's formations under the three laws, sampled at ``rate``
+    (plant.batched_sampled, one call per N for Fig. 7 to bound memory), over 0-WINDOW s."""
+    params = params or ObjectParams()
+    gains = gains or Gains()
+    step = max(1, round(GRID_DT / PHYSICS_DT))
+    laws = (DEC, CEN, ADA)
+    t0 = time.perf_counter()
+
+    def run(rs: list[np.ndarray]) -> list[dict[str, SampledResult]]:
+        scenarios = [
+            Scenario(r=r, controller=c, params=params, gains=gains, rate=rate)
+            for r in rs
+            for c in laws
+        ]
+        res = simulate_sampled_batch(scenarios, t_end=WINDOW, physics_dt=PHYSICS_DT)
+        if progress is not None:
+            progress(len(scenarios))
+        return [
+            {c: _thin(res[3 * i + j], step) for j, c in enumerate(laws)} for i in range(len(rs))
+        ]
+
+    arcs = run([rim_points(fig56_angles(N), params.R) for N in FIG56_NS])
+    fig56 = {c: {N: a[c] for N, a in zip(FIG56_NS, arcs, strict=True)} for c in laws}
+    fig7: list[tuple[Formation, dict[str, SampledResult]]] = []
+    formations = fig7_formations(seed, per_n)
+    for N in sorted({f.N for f in formations}):
+        these = [f for f in formations if f.N == N]
+        fig7 += list(
+            zip(these, run([rim_points(f.angles_deg, params.R) for f in these]), strict=True)
+        )
+    return SampledRuns(rate, fig56, fig7, time.perf_counter() - t0)
 
 
 def run_sweeps(
@@ -91,8 +160,10 @@ def run_sweeps(
     params: ObjectParams | None = None,
     gains: Gains | None = None,
     progress: Callable[[int], None] | None = None,
+    sampled: bool = True,
 ) -> PaperRuns:
-    """Build every scenario of Figs. 3, 5-7 and integrate them in one batched call."""
+    """Build every scenario of Figs. 3, 5-7 and integrate them in one batched call; with
+    ``sampled`` also the adaptive column's runs (run_sampled_sweeps)."""
     params = params or ObjectParams()
     gains = gains or Gains()
     grid = time_grid()
@@ -124,7 +195,8 @@ def run_sweeps(
         fig56[name][N] = res
     rest = results[len(tags) :]
     fig7 = [(f, rest[2 * i], rest[2 * i + 1]) for i, f in enumerate(formations)]
-    return PaperRuns(grid, params, gains, results[0], fig56, fig7, wall)
+    extra = run_sampled_sweeps(seed, per_n, params, gains, progress=progress) if sampled else None
+    return PaperRuns(grid, params, gains, results[0], fig56, fig7, wall, extra)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,6 +328,55 @@ def box_rows(runs: PaperRuns) -> list[BoxRow]:
 
 
 @dataclass
+class AdaptiveRow:
+    """One formation, sampled: the fixed and adaptive laws against the centralized one."""
+
+    N: int
+    k: int  # index among the random formations of this N (0 for an arc)
+    rms_fixed: float  # RMS pose distance to the centralized run, 0-WINDOW s (inf: diverged)
+    rms_adaptive: float
+    ts_centralized: float | None
+    ts_fixed: float | None
+    ts_adaptive: float | None
+
+
+@dataclass
+class AdaptiveMeasurements:
+    rate: float
+    fig56: dict[int, AdaptiveRow]  # 18-degree arcs
+    fig7: list[AdaptiveRow]  # random formations
+
+
+def _sampled_rms(a: SampledResult, b: SampledResult) -> float:
+    if a.diverged or b.diverged:
+        return float("inf")
+    d = a.y[:, :3] - b.y[:, :3]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def _adaptive_row(N: int, k: int, runs: dict[str, SampledResult]) -> AdaptiveRow:
+    cen = runs[CEN]
+    return AdaptiveRow(
+        N,
+        k,
+        _sampled_rms(runs[DEC], cen),
+        _sampled_rms(runs[ADA], cen),
+        cen.settling_time,
+        runs[DEC].settling_time,
+        runs[ADA].settling_time,
+    )
+
+
+def adaptive_measure(sampled: SampledRuns) -> AdaptiveMeasurements:
+    arcs = {
+        N: _adaptive_row(N, 0, {c: sampled.fig56[c][N] for c in (DEC, CEN, ADA)}) for N in FIG56_NS
+    }
+    return AdaptiveMeasurements(
+        sampled.rate, arcs, [_adaptive_row(f.N, f.k, r) for f, r in sampled.fig7]
+    )
+
+
+@dataclass
 class Measurements:
     eigen: list[EigenRow]
     fig56: dict[int, Comparison]
@@ -263,6 +384,7 @@ class Measurements:
     boxes: list[BoxRow]
     central_spread: float  # max pose difference between any two centralized runs
     central_lateral: float  # max distance of a centralized path from the start-target line
+    adaptive: AdaptiveMeasurements | None = None  # the adaptive column (sampled runs)
 
 
 def measure(runs: PaperRuns) -> Measurements:
@@ -282,6 +404,7 @@ def measure(runs: PaperRuns) -> Measurements:
             lateral_deviation(c, c.y[0], c.scenario.params.target)
             for c in [*cen.values(), *(c for _, _, c in runs.fig7)]
         ),
+        adaptive=None if runs.sampled is None else adaptive_measure(runs.sampled),
     )
 
 

@@ -40,6 +40,8 @@ FILES = (
     "fig7_runs.csv",
     "fig7_stats.csv",
     "convergence.png",
+    "adaptive_runs.csv",
+    "adaptive.png",
     "report.md",
 )
 
@@ -140,7 +142,8 @@ def test_report_has_the_tables(paper_out: Path):
     assert "| N | δ | δ/N | λ₁ | λ₂ | λ₃ |" in text
     assert "RMS dec−cen" in text
     table_rows = [ln for ln in text.splitlines() if ln.startswith("| 20 |")]
-    assert len(table_rows) == 4  # N = 20 in the eigenvalue, Figs. 5-6, Fig. 7, distance tables
+    # N = 20 in the eigenvalue, Figs. 5-6, Fig. 7, distance tables and the adaptive column's two
+    assert len(table_rows) == 6
     # the Fig. 7 median for N = 4 in the report is the CSV's
     stats = {s["N"]: s for s in read_csv(paper_out / "fig7_stats.csv")}
     fig7_rows = [ln for ln in text.split("## Fig. 7")[1].splitlines() if ln.startswith("| 4 |")]
@@ -202,3 +205,31 @@ def test_bench_dispatcher(monkeypatch: pytest.MonkeyPatch, capsys: pytest.Captur
     monkeypatch.setattr(bench_cmd, "_SUB_BENCHES", (("deploy.bench_not_written_yet", True),))
     with pytest.raises(ModuleNotFoundError):
         build_parser()
+
+
+def test_adaptive_column_matches_the_reference_simulator(paper_out: Path):
+    """The third column: an arc's and a random formation's RMS to the centralized run, fixed
+    and adaptive, recomputed one at a time with plant.reference (sampled, rk4) on the 0.01 s
+    grid; the report's section carries the arc's figures."""
+    rows = {
+        (r["family"], int(r["N"]), int(r["k"])): r
+        for r in read_csv(paper_out / "adaptive_runs.csv")
+    }
+    assert len(rows) == len(FIG56_NS) + PER_N * len(FIG7_NS)
+    f = [f for f in fig7_formations(0, PER_N) if f.N == 5][1]
+    for key, angles in ((("arc18", 6, 0), 18.0 * np.arange(6)), (("random", 5, 1), f.angles_deg)):
+        r = rim_points(angles, ObjectParams().R)
+        ref = {
+            c: simulate(Scenario(r=r, controller=c, rate=100.0), t_end=10.0, method="rk4")
+            for c in ("decentralized", "centralized", "adaptive")
+        }
+        for c, col in (("decentralized", "rms_fixed"), ("adaptive", "rms_adaptive")):
+            d = ref[c].y[::10, :3] - ref["centralized"].y[::10, :3]
+            expected = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+            assert float(rows[key][col]) == pytest.approx(expected, rel=1e-7), (key, c)
+        ts = float(rows[key]["settling_time_adaptive"])
+        assert ts == pytest.approx(ref["adaptive"].settling_time, abs=1e-6)
+    text = (paper_out / "report.md").read_text(encoding="utf-8")
+    section = text.split("## The adaptive law, a third column")[1]
+    assert f"| 6 | {float(rows[('arc18', 6, 0)]['rms_fixed']):.4f} |" in section
+    assert "worst over N ≥ 4" in section
