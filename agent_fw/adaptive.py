@@ -404,13 +404,13 @@ class AdaptiveBank:
         G = np.where(np.all(ready, axis=-1)[..., None, None], G, params.g0 * np.eye(3))
         v = signal(G, phi_b)
         if params.probe > 0:
-            # Probing (A3): until a candidate is eligible, add |v| probe along the direction
+            # Probing (A3): until a candidate is learned, add |v| probe along the direction
             # lag 0's samples have spanned least, so that three successive v span R^3 and every
             # candidate (the same v, shifted) learns Theta within three samples of its own. Not
             # while held: a saturated sample teaches nothing.
             q = probe_direction(self.estimate.P[..., 0, :, :])
             size = params.probe * np.linalg.norm(v, axis=-1, keepdims=True)
-            probing = ~any_eligible & ~held
+            probing = ~np.any(learned & (self.updates > 3), axis=-1) & ~held
             v = v + np.where(probing[..., None], size * q, 0.0)
         old = self._history.get(seq)
         saturated = old[2] if old is not None else np.zeros(self.batch, dtype=bool)
