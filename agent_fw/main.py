@@ -371,7 +371,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"eciton agent: error: {exc}", file=sys.stderr)
         return 2
-    set_process_title([c.agent_id for c in configs])  # `ps -o pid,comm`: eciton-a3
+    set_process_title([c.agent_id for c in configs], args.run)  # ps: eciton-a3, its run
     agent = AgentProcess(configs, args.run, bus_config, args.clock)
     agent.exit_with_parent = args.exit_with_parent
     if args.config is not None:  # a run's agent: `eciton fault` may inject into it live

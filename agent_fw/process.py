@@ -22,6 +22,8 @@ import threading
 import time
 from collections.abc import Sequence
 
+import setproctitle
+
 from agent_fw.control_law import DegenerateFormationError
 from agent_fw.executor import TELEMETRY_PERIOD, Executor, LockstepExecutor, RealtimeExecutor
 from agent_fw.firmware import AgentConfig
@@ -40,11 +42,14 @@ EXIT_DEGENERATE = 3
 PR_SET_NAME = 15  # linux/prctl.h: the calling thread's name, /proc/PID/comm (15 bytes)
 
 
-def set_process_title(agent_ids: Sequence[str]) -> str:
-    """Name this process ``eciton-<id>`` (``eciton-<first>+<n>`` for a group) in the kernel's
-    15-byte ``comm``, so that ``ps -o pid,comm`` and ``top`` tell the robots apart; call it on
-    the main thread before any other starts (threads inherit it). Returns the name set ("" if
-    prctl is unavailable)."""
+def set_process_title(agent_ids: Sequence[str], run: str | None = None) -> str:
+    """Name this process after the robots it runs and their run: its title (what ``ps -o
+    args`` and ``/proc/PID/cmdline`` show) becomes ``eciton-agent <ids> run <run>``, and the
+    kernel's 15-byte ``comm`` (``ps -o comm``, ``top``) ``eciton-<id>`` (``eciton-<first>+<n>``
+    for a group). Call it on the main thread before any other starts (threads inherit it).
+    Returns the comm set ("" if prctl is unavailable)."""
+    ids = ",".join(agent_ids) if len(agent_ids) <= 4 else f"{agent_ids[0]}..{agent_ids[-1]}"
+    setproctitle.setproctitle(f"eciton-agent {ids or '-'}" + (f" run {run}" if run else ""))
     first = agent_ids[0] if agent_ids else "agent"
     name = f"eciton-{first}" + (f"+{len(agent_ids) - 1}" if len(agent_ids) > 1 else "")
     name = name[:15]

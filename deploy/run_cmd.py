@@ -66,8 +66,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "meeting only through the object. Shows live progress, prints a summary, writes "
             "an MCAP record and a plot to OUT/RUN/, and leaves no process behind. With no "
             "formation option it runs the paper's Fig. 3 formation (0, 90, 100, 220 deg). "
-            "OUT/RUN/pids.json maps each agent id to its process id, and `ps -o pid,comm` "
-            "shows each agent process as eciton-<id>."
+            "OUT/RUN/pids.json maps each agent id to its process id, and `ps -o pid,comm,args` "
+            "shows each agent process as eciton-<id>, titled `eciton-agent <id> run <run>`."
         ),
     )
     p.add_argument(

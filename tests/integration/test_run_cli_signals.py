@@ -169,6 +169,8 @@ def test_a_killed_launcher_leaves_no_orphan_and_the_pid_map_names_every_robot(tm
         for agent_id, pid in pids["agents"].items():
             assert pid in seen
             assert Path(f"/proc/{pid}/comm").read_text().strip() == f"eciton-{agent_id}"
+            title = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode()
+            assert title == f"eciton-agent {agent_id} run {run}"  # `ps -o args` finds the robot
         assert {pids["plant"], pids["agent_host"]} <= seen
         cli.kill()
         cli.communicate(timeout=WAIT)
