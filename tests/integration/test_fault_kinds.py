@@ -77,6 +77,7 @@ def run_hearing(spec: RunSpec, agent_id: str) -> tuple[dict[str, Any], RunRecord
     """run(), with agent_id's forces on the wire heard from before the first tick."""
     wires: list[WireForces] = []
     try:
+
         def listen(ln: Launcher) -> None:
             wires.append(WireForces(ln, agent_id))
 
