@@ -329,6 +329,24 @@ def forces_after_death(
     return out
 
 
+STALE_SLACK_TICKS = 2  # an answer may take up to two ticks from its state to the plant
+
+
+def stale_answers_applied(
+    forces: list[dict[str, Any]], timeout: float, rate: float
+) -> dict[str, int]:
+    """Per agent, how many of its forces acted although computed from a state older than the
+    staleness timeout when they arrived (``age - held``: the state's age when the force came
+    in; a frozen agent's answer from before its freeze, say). There should be none."""
+    bound = timeout + STALE_SLACK_TICKS / rate + 1e-9
+    out: dict[str, int] = {}
+    for entry in forces:
+        age, held = entry.get("age"), entry.get("held")
+        if age is not None and held is not None and age - held > bound:
+            out[entry["agent_id"]] = out.get(entry["agent_id"], 0) + 1
+    return out
+
+
 def reference_applies(scenario: Mapping[str, Any]) -> bool:
     """Whether the lockstep reference simulator models this run: lockstep, and every fault
     kind one it models (joins it models too)."""
@@ -415,12 +433,19 @@ def check_run(
     t0 = first_fault_time(faults)
     latencies = detection_latencies(faults)
     flags: list[str] = []
-    dead = {}
+    dead: dict[str, int] = {}
+    stale: dict[str, int] = {}
     if record is not None:
-        dead = forces_after_death(record.forces, faults, stale_timeout(scenario))
+        timeout = stale_timeout(scenario)
+        dead = forces_after_death(record.forces, faults, timeout)
+        stale = stale_answers_applied(record.forces, timeout, float(scenario.get("rate", 100.0)))
     if dead:
         flags.append(
             "forces after death: " + ", ".join(f"{a} x{n}" for a, n in sorted(dead.items()))
+        )
+    if stale:
+        flags.append(
+            "stale answers applied: " + ", ".join(f"{a} x{n}" for a, n in sorted(stale.items()))
         )
     prediction, detail, agrees = "none", None, None
     if record is not None and scenario and reference_applies(scenario):
@@ -463,6 +488,7 @@ def check_run(
         "recovery_time": recovery_time(states, t0),
         "detection_latency": max(latencies) if latencies else None,
         "forces_after_death": sum(dead.values()),
+        "stale_answers_applied": sum(stale.values()),
         "rejections": dict(summary.get("rejections") or {}),
         "prediction": prediction,
         "prediction_detail": detail,

@@ -24,8 +24,8 @@ CSV_FIELDS = (
     "run", "scenario", "seed", "baseline", "baseline_run", "status", "error", "n_agents",
     "kinds", "share_lost", "converged", "settling_time", "final_error", "fault_t",
     "max_error_after_fault", "recovery_time", "detection_latency", "forces_after_death",
-    "rejections", "prediction", "prediction_detail", "prediction_agrees", "leftovers",
-    "record_complete", "flags", "wall_s", "record",
+    "stale_answers_applied", "rejections", "prediction", "prediction_detail", "prediction_agrees",
+    "leftovers", "record_complete", "flags", "wall_s", "record",
 )  # fmt: skip
 
 
@@ -82,6 +82,7 @@ def aggregate(results: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "recovered": sum(x is not None for x in recovered),
             "detection_median": _median(r.get("detection_latency") for r in done),
             "forces_after_death": sum(int(r.get("forces_after_death") or 0) for r in done),
+            "stale_answers_applied": sum(int(r.get("stale_answers_applied") or 0) for r in done),
             "rejections": rejections,
             "predicted": len(predicted),
             "agree": sum(bool(r["prediction_agrees"]) for r in predicted),
@@ -112,7 +113,7 @@ def _rejections_text(d: Mapping[str, int]) -> str:
 TABLE_HEAD = (
     "scenario", "runs", "converged", "settling med/p90 [s]", "baseline med/p90 [s]",
     "worst |e| after fault", "recovery med [s]", "detect med [s]", "forces after death",
-    "rejections", "prediction", "leftovers", "record complete",
+    "stale answers applied", "rejections", "prediction", "leftovers", "record complete",
 )  # fmt: skip
 
 
@@ -130,6 +131,7 @@ def table_rows(rows: list[Mapping[str, Any]]) -> list[list[str]]:
             f"{_f(r['recovery_median'])} ({r['recovered']}/{n})",
             _f(r["detection_median"]),
             str(r["forces_after_death"]),
+            str(r["stale_answers_applied"]),
             _rejections_text(r["rejections"]),
             f"{r['agree']}/{r['predicted']} {r['prediction']}" if r["predicted"] else "-",
             str(r["leftovers"]),
@@ -310,7 +312,9 @@ def report_markdown(
         "time, beside the baselines' (the same specs with no faults and no joins). Recovery: "
         "from the first fault until ||e|| stays within 1 cm. Detect: noticed_t - applied_t. "
         "Forces after death: a killed or left agent's forces that acted later than the "
-        "staleness timeout after its fault. Prediction: agreeing runs / runs with a "
+        "staleness timeout after its fault. Stale answers applied: forces that acted though "
+        "computed from a state older than the staleness timeout (plus two ticks) when they "
+        "arrived. Prediction: agreeing runs / runs with a "
         "prediction (reference: the lockstep reference simulator to 1e-6; verdict: the "
         "plant's last stability verdict against converged).",
         "",

@@ -185,6 +185,17 @@ def test_forces_of_a_killed_agent_count_only_past_the_staleness_timeout():
     assert campaign.stale_timeout({"rate": 100.0, "stale_timeout": 0.2}) == 0.2
 
 
+def test_an_answer_computed_from_a_state_too_old_when_it_arrived_is_a_stale_answer_applied():
+    forces = [  # timeout 0.05 s at 100 Hz: a state may be 0.05 + 2 ticks old on arrival
+        {"t": 1.00, "agent_id": "a0", "age": 0.02, "held": 0.01},
+        {"t": 1.10, "agent_id": "a0", "age": 0.09, "held": 0.04},  # 0.05 old on arrival: fine
+        {"t": 1.00, "agent_id": "a2", "age": 0.08, "held": 0.0},  # 0.08 on arrival: stale
+        {"t": 3.00, "agent_id": "a2", "age": 2.10, "held": 0.01},  # woke with a 2 s old answer
+        {"t": 3.00, "agent_id": "a3"},  # a record without ages: not judged
+    ]
+    assert campaign.stale_answers_applied(forces, 0.05, 100.0) == {"a2": 2}
+
+
 def realtime_summary(converged: bool, stable: bool | None, **kw) -> dict:
     verdicts = [] if stable is None else [
         {"t": 0.0, "stable": True, "sampled_stable": True},
