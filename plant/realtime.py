@@ -248,8 +248,15 @@ class RealtimeStepper:
         return True
 
     def _apply(self, received: float, msg: AgentForce) -> None:
-        hw = self.presence.hardware[msg.agent_id]  # admitted: declared (never removed)
         core = self.core  # the motor acts at the sim time of the tick the force arrived in
+        if msg.seq < core.seq - core.config.stale_ticks:
+            # Admitted within the timeout, but its arrival time came only after the plant
+            # stepped on: a plant catching up after a stall (or a freeze) runs many ticks in a
+            # moment of wall time, and an answer to an old state must not act as fresh.
+            with self.presence.cond:
+                self.presence.refuse(msg.agent_id, SEQ_STALE, "AgentForce")
+            return
+        hw = self.presence.hardware[msg.agent_id]  # admitted: declared (never removed)
         f, clamped = self.actuators.apply(
             msg.agent_id, msg.f, hw.f_max, core.seq * core.config.tick_period
         )

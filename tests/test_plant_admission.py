@@ -312,6 +312,21 @@ def test_realtime_applies_a_force_at_the_declared_point_clipped_to_the_rating():
     assert s.metrics.forces_clamped == 1
 
 
+def test_an_answer_admitted_in_time_but_due_only_after_the_plant_stepped_on_does_not_act():
+    """A plant catching up after a stall (a plant freeze) steps many ticks in a moment of wall
+    time: an answer admitted at tick 100 whose arrival comes due at tick 190 is an answer to
+    a state 90 ticks old, not a fresh force."""
+    s = Stepper({"a0": None, "a1": None})
+    s.core.seq = 100
+    s.inbox.items += [("k", AgentForce(a, 99, (1.0, 0.0), 0.0), 1.0, "") for a in ("a0", "a1")]
+    (r0, m0), (r1, m1) = s.stepper.take_arrivals()  # both within the bound when drained
+    s.stepper._apply(r0, m0)  # due at once: acts
+    s.core.seq = 190
+    s.stepper._apply(r1, m1)  # due 90 ticks on: refused as stale
+    assert set(s.core.forces) == {"a0"}
+    assert s.presence.rejected == {"seq_stale": 1}
+
+
 def test_realtime_refuses_a_force_for_a_member_from_another_session():
     s = Stepper({"a0": None})  # declared by an unnamed session ("")
     s.core.seq = 3
