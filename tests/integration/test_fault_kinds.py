@@ -411,10 +411,12 @@ def test_a_cut_link_makes_its_agent_stale_and_it_returns_when_the_cut_ends(make_
 
 
 def test_a_frozen_plant_sends_every_agent_to_failsafe_and_they_resume(make_spec):
-    """plant_freeze (SIGSTOP of the plant, which is also the run's router, for 1 s): no state
-    reaches any agent, so each one's watchdog (0.2 s) puts it in failsafe for the rest of the
-    freeze; when states come again every agent runs and pushes, and the run converges."""
-    at, lasting, watchdog = 1.0, 1.0, 0.2
+    """plant_freeze (SIGSTOP of the plant, which is also the run's router, for 0.6 s): no
+    state reaches any agent, so each one's watchdog (0.2 s) puts it in failsafe for the rest of
+    the freeze; when states come again every agent runs and pushes, and the run converges. The
+    plant, woken behind wall time, catches up in a burst of ticks: no answer to a state from
+    before it may act then as if fresh."""
+    at, lasting, watchdog = 1.0, 0.6, 0.2
     spec = realtime(
         make_spec, "k-pfreeze", FaultWindow("plant_freeze", at, duration=lasting),
         watchdog=watchdog, stale_timeout=0.2,
@@ -433,6 +435,8 @@ def test_a_frozen_plant_sends_every_agent_to_failsafe_and_they_resume(make_spec)
         # Running again after its failsafe: pushing (a failsafe agent commands zero force).
         after = [f["f"] for f in forces_of(record, agent_id) if f["t"] > fault["applied_t"] + 0.5]
         assert any(np.hypot(*f) > 0 for f in after), agent_id
+    stale = [f for f in record.forces if f["age"] - f["held"] > 0.2 + 2 * TICK + 1e-9]
+    assert not stale, f"{len(stale)} answers to old states acted, e.g. {stale[0]}"
     assert summary["converged"], summary
     assert_nothing_failed(summary)
 
