@@ -759,6 +759,32 @@ def _decode_fast(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any | 
     return spec.cls(*msgspec.structs.astuple(wire)[:-2])  # all but "v" and "type"
 
 
+_FORCE_SPEC = _SPECS[AgentForce]
+_FORCE_DECODER = _FORCE_SPEC.wire_decoder
+_FORCE_REMOVED_MARKS = _FORCE_SPEC.removed_marks
+
+ForceFields = tuple[str, int, float, float, float, float]
+"""An AgentForce's fields as plain values: (agent_id, seq, f_x, f_y, t_agent, dwell)."""
+
+
+def decode_force_fields(payload: bytes) -> ForceFields | None:
+    """An AgentForce payload's fields by the msgspec fast path, with no message object built
+    (a receiver of hundreds of forces a tick keeps them as plain values); None where the fast
+    path does not accept it: ``decode(payload, AgentForce)`` then decides, and names the
+    reason. Whatever this accepts, ``decode`` accepts with the same values."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    for mark in _FORCE_REMOVED_MARKS:
+        if mark in payload:
+            return None  # perhaps a removed field's entry: the Python checks decide
+    try:
+        wire = _FORCE_DECODER.decode(payload)  # type: ignore[union-attr]
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        return None
+    fx, fy = wire.f
+    return wire.agent_id, wire.seq, fx, fy, wire.t_agent, wire.dwell
+
+
 def _decode_checked(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any:
     """decode() by the Python checks alone: the reference for what is valid, and why not."""
     obj = _unpack_map(payload)

@@ -50,6 +50,7 @@ from bus.messages import (
     PlantEvent,
     PlantState,
     decode,
+    decode_force_fields,
     encode,
 )
 
@@ -67,6 +68,7 @@ __all__ = [
     "BusClosedError",
     "BusConfig",
     "BusError",
+    "ForceRow",
     "Inbox",
     "Latest",
     "LivelinessInbox",
@@ -98,6 +100,13 @@ INVALID_SENDER = "?"
 
 MAX_SENDER_CHARS = 64  # a Zenoh id is at most 32 hex digits
 
+MEMO_ENTRIES = 65536  # Inbox.drain_forces: keys and senders whose reading is kept, at most
+_UNSEEN = object()
+
+ForceRow = tuple[str, int, float, float, float, float | None, str]
+"""One force as ``Inbox.drain_forces`` gives it: (agent_id, seq, f_x, f_y, dwell, arrival,
+sender), each as ``drain_stamped``'s message, arrival and sender would give it."""
+
 
 def sender_of(sample: zenoh.Sample) -> str:
     """The session id a sample's sender put in its attachment (``UNNAMED_SENDER`` if none).
@@ -109,7 +118,11 @@ def sender_of(sample: zenoh.Sample) -> str:
     attachment = sample.attachment
     if attachment is None:
         return UNNAMED_SENDER
-    raw = attachment.to_bytes()
+    return _sender_in(attachment.to_bytes())
+
+
+def _sender_in(raw: bytes) -> str:
+    """The session id an attachment's bytes name (``INVALID_SENDER`` if they name none)."""
     if not raw or len(raw) > MAX_SENDER_CHARS or not raw.isascii() or not raw.isalnum():
         return INVALID_SENDER
     return raw.decode("ascii")
@@ -265,6 +278,8 @@ class Inbox(Generic[M]):
         self._msg_type = msg_type
         self._zsub: zenoh.Subscriber[Any] | None = None
         self.foreign_stamps = 0  # drain_stamped: samples stamped by another node (no arrival)
+        self._key_ids: dict[str, str | None] = {}  # drain_forces: key -> agent_id_in_key(key)
+        self._senders: dict[bytes, str] = {}  # drain_forces: attachment -> its sender
 
     def drain(self) -> list[tuple[str, M]]:
         """(key, message) for every valid sample that arrived since the last drain."""
@@ -302,6 +317,69 @@ class Inbox(Generic[M]):
                 else:
                     self.foreign_stamps += 1
             out.append((accepted[0], accepted[1], arrival, sender_of(sample)))
+        return out
+
+    def drain_forces(self) -> list[ForceRow]:
+        """``drain_stamped`` for an AgentForce inbox, as plain values: one ForceRow
+        (agent_id, seq, f_x, f_y, dwell, arrival, sender) per valid sample, the same samples in
+        the same order, with the same arrivals and senders and the same rejections counted.
+
+        No message object is built per force: a sample the msgspec fast path accepts
+        (bus.messages.decode_force_fields) whose agent id is its key's is taken as it is; any
+        other goes through the Bus's one strict check, which rejects it by reason or accepts
+        it. The key -> agent id and attachment -> sender readings are kept (at most
+        MEMO_ENTRIES each: a sender that invents keys or ids finds the memo full, not the
+        plant's memory).
+        """
+        assert self._zsub is not None
+        if self._msg_type is not AgentForce:
+            raise TypeError(f"drain_forces drains AgentForce, this inbox {self._msg_type!r}")
+        bus = self._bus
+        samples = _pending_samples(self._zsub, bus)
+        if not samples:
+            return []
+        own_id = bus.zid
+        wall_minus_monotonic = time.time() - time.monotonic()
+        key_ids, senders = self._key_ids, self._senders
+        put, fast, accept = zenoh.SampleKind.PUT, decode_force_fields, bus._accept
+        out: list[ForceRow] = []
+        append = out.append
+        for sample in samples:
+            if sample.kind != put:
+                continue
+            fields = fast(sample.payload.to_bytes())
+            key = str(sample.key_expr)
+            key_id = key_ids.get(key, _UNSEEN)
+            if key_id is _UNSEEN:
+                key_id = agent_id_in_key(key)
+                if len(key_ids) < MEMO_ENTRIES:
+                    key_ids[key] = key_id
+            if fields is None or (key_id is not None and key_id != fields[0]):
+                accepted = accept(sample, AgentForce)  # decides, and counts a rejection
+                if accepted is None:
+                    continue
+                m = accepted[1]
+                agent_id, seq, (fx, fy), dwell = m.agent_id, m.seq, m.f, m.dwell
+            else:
+                agent_id, seq, fx, fy, _t_agent, dwell = fields
+            stamp = sample.timestamp  # a hybrid logical clock time: UNIX epoch, 32.32 bits
+            arrival = None
+            if stamp is not None:
+                if str(stamp.get_id()) == own_id:
+                    arrival = stamp.get_time_as_ntp64().as_secs_f64() - wall_minus_monotonic
+                else:
+                    self.foreign_stamps += 1
+            attachment = sample.attachment
+            if attachment is None:
+                sender = UNNAMED_SENDER
+            else:
+                raw = attachment.to_bytes()
+                sender = senders.get(raw)
+                if sender is None:
+                    sender = _sender_in(raw)
+                    if len(senders) < MEMO_ENTRIES:
+                        senders[raw] = sender
+            append((agent_id, seq, fx, fy, dwell, arrival, sender))
         return out
 
 

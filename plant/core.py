@@ -110,6 +110,12 @@ class ForceSlot(NamedTuple):
 
 
 ROW_FX, ROW_FY, ROW_RX, ROW_RY, ROW_RECEIVED = range(5)  # columns of PlantCore's force rows
+ROW_WIDTH = 5
+
+
+def _cells(rows: np.ndarray) -> memoryview:
+    """A C-contiguous float array's memory as a flat, writable sequence of floats."""
+    return memoryview(rows).cast("B").cast("d")
 
 
 def resultant_rows(rows: np.ndarray) -> np.ndarray:
@@ -162,7 +168,8 @@ class PlantCore:
         self.forces: dict[str, ForceSlot] = {}
         # The held forces as rows indexed by agent slot (see the module docstring):
         self._slot_of: dict[str, int] = {}  # agent -> its row, for the run
-        self._rows = np.zeros((16, 5))  # grown by doubling
+        self._rows = np.zeros((16, ROW_WIDTH))  # grown by doubling
+        self._cells = _cells(self._rows)  # the same memory as a flat sequence of floats
         self._rows_valid = True  # False after set_forces: rebuilt from forces when asked
         self._order: np.ndarray | None = None  # rows of the held forces in agent-id order
         self.settle = SettleTracker()
@@ -180,8 +187,13 @@ class PlantCore:
         if slot is None:
             self._order = None  # one more force held
         if self._rows_valid:
-            row = self._slot(agent_id)  # first: it may grow the array
-            self._rows[row] = (fx, fy, rx, ry, now)
+            at = self._slot(agent_id) * ROW_WIDTH  # first: it may grow the array
+            cells = self._cells  # one float's write each: a third of a numpy row write
+            cells[at] = fx
+            cells[at + 1] = fy
+            cells[at + 2] = rx
+            cells[at + 3] = ry
+            cells[at + 4] = now
         self._resultant = None
         return True
 
@@ -192,6 +204,7 @@ class PlantCore:
             row = self._slot_of[agent_id] = len(self._slot_of)
             if row >= len(self._rows):
                 self._rows = np.concatenate([self._rows, np.zeros_like(self._rows)])
+                self._cells = _cells(self._rows)
         return row
 
     def _held_rows(self) -> np.ndarray:

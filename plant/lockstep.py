@@ -211,21 +211,22 @@ class LockstepBarrier:
         self.open_tick = -1
         self.answers = {}
         self.waiting = set()
-        if self.presence.pending:
-            self._apply_presence()
-        self._release(k, missing)
-        self._report_late(late)
-        # Only answers tagged k act on tick k (answers holds nothing else), in agent-id order.
-        hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
-        for agent_id, (msg, received) in sorted(answers.items()):
-            hw = hardware[agent_id]  # answers come from members only: declared
-            f, clamped = apply(agent_id, msg.f, hw.f_max, t)  # at tick k's sim time
-            self.metrics.forces_clamped += clamped
-            slots[agent_id] = ForceSlot(f, hw.r, k, received)
-        core.set_forces(slots)
-        for agent_id in sorted(self.released.intersection(answers)):
-            self.released.discard(agent_id)
-            self.events.emit("barrier_rejoin", agent_id, f"answered tick {k} in time")
+        with self.events.together():  # the tick's releases and rejoins: one verdict
+            if self.presence.pending:
+                self._apply_presence()
+            self._release(k, missing)
+            self._report_late(late)
+            # Only answers tagged k act on tick k (answers holds nothing else), in id order.
+            hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
+            for agent_id, (msg, received) in sorted(answers.items()):
+                hw = hardware[agent_id]  # answers come from members only: declared
+                f, clamped = apply(agent_id, msg.f, hw.f_max, t)  # at tick k's sim time
+                self.metrics.forces_clamped += clamped
+                slots[agent_id] = ForceSlot(f, hw.r, k, received)
+            core.set_forces(slots)
+            for agent_id in sorted(self.released.intersection(answers)):
+                self.released.discard(agent_id)
+                self.events.emit("barrier_rejoin", agent_id, f"answered tick {k} in time")
         tick = snapshot(core, live, time.monotonic())
         self.metrics.on_tick(tick)
         self.record.on_tick(tick)

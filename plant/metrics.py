@@ -57,10 +57,14 @@ class RunMetrics:
 
     def answer_received(self, msg: AgentForce, received: float) -> None:
         """Control delay and plant -> agent -> plant latency of one answer."""
-        sent = self.sent_at.get(msg.seq)
-        if sent is not None and msg.dwell > 0:
+        self.answer(msg.seq, msg.dwell, received)
+
+    def answer(self, seq: int, dwell: float, received: float) -> None:
+        """answer_received of an answer to state ``seq`` held ``dwell`` s by its agent."""
+        sent = self.sent_at.get(seq)
+        if sent is not None and dwell > 0:
             self.control_delay.append(received - sent)
-            self.latency.append(max(0.0, received - sent - msg.dwell))
+            self.latency.append(max(0.0, received - sent - dwell))
 
     def on_telemetry(self, msg: AgentTelemetry) -> None:
         self.telemetry[msg.agent_id] = msg

@@ -11,7 +11,8 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 from bus.messages import (
@@ -43,6 +44,13 @@ class EventSink(Protocol):
     def event(self, msg: dict) -> None: ...
 
 
+class Holder(Protocol):
+    """A listener that can merge the events of one stretch (VerdictObserver)."""
+
+    def hold(self) -> None: ...
+    def release(self) -> None: ...
+
+
 class EventLog:
     """The plant's events (join, leave, stale, barrier_timeout, ...): recorded, then published.
 
@@ -52,6 +60,8 @@ class EventLog:
     and dropped: the record is the authority. Each of
     ``listeners`` (e.g. plant.verdict.VerdictObserver.on_event) is then shown the event, on the
     emitting thread; it must return at once, and one that fails is logged, never raised.
+    Inside ``together()`` (a driver's tick) each of ``holders`` holds what it concludes from
+    the events until the block ends.
     """
 
     def __init__(self, core: PlantCore, sink: EventSink, outlet: Outlet) -> None:
@@ -59,6 +69,21 @@ class EventLog:
         self.sink = sink
         self.outlet = outlet
         self.listeners: list[Callable[[dict], None]] = []
+        self.holders: list[Holder] = []
+
+    @contextmanager
+    def together(self) -> Iterator[None]:
+        """The events emitted inside are one stretch for the holders (one tick's changes)."""
+        for h in self.holders:
+            h.hold()
+        try:
+            yield
+        finally:
+            for h in self.holders:
+                try:
+                    h.release()
+                except Exception:
+                    logger.warning("an event holder failed on its release", exc_info=True)
 
     def emit(self, kind: str, agent_id: str = "", detail: str = "", **data: Any) -> None:
         t = self.core.t

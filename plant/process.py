@@ -155,6 +155,7 @@ class PlantProcess:
             )
             self.verdict = VerdictObserver(settings, self.events.emit, lambda: core.y.copy())
             self.events.listeners.append(self.verdict.on_event)
+            self.events.holders.append(self.verdict)
         publisher = StatePublisher(core, self.metrics, state, progress, cfg.lockstep)
         period = cfg.plant.tick_period
         self.driver: LockstepBarrier | RealtimeStepper

@@ -17,6 +17,10 @@ at each tick's nominal wall time, so a late wake-up of the plant itself does not
 agent look stale. A plant that falls more than MAX_CATCH_UP behind
 wall time re-anchors its clock (a `stall` event) instead of racing to catch up.
 
+The forces come off the bus as plain values (bus.session.Inbox.drain_forces: no message object
+per force) and are admitted, queued and applied as such: at hundreds of agents the plant's cost
+is its work per force, and each step of it is a few dictionary lookups and one row write.
+
 The forces waiting for their physics step are kept in arrival order (ArrivalQueue): Zenoh's
 stamps on one session come in order, so a tick's arrivals are appended, not sorted in, and the
 work per force does not grow with what is waiting. What waits is bounded by the forces of
@@ -32,19 +36,21 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from agent_fw.faults import FaultWindow
 from agent_fw.live_faults import LiveFaults
-from bus.messages import AgentForce
 from plant.actuators import ActuatorModel, FaultTimeline, emit_due
 from plant.core import PlantCore
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
 from plant.tick_record import TickRecord, TickRecorder, snapshot
+
+if TYPE_CHECKING:
+    from bus.session import ForceRow
 
 logger = logging.getLogger(__name__)
 
@@ -56,24 +62,30 @@ SEQ_BACKWARDS = "seq_backwards"  # tagged below the agent's last admitted force
 
 
 class ForceInbox(Protocol):
-    """The forces since the last drain, with their arrival times (bus.session.Inbox)."""
+    """The forces since the last drain, with their arrival times and senders, as plain values
+    (bus.session.Inbox.drain_forces: agent_id, seq, f_x, f_y, dwell, arrival, sender)."""
 
     foreign_stamps: int
 
-    def drain_stamped(self) -> list[tuple[str, AgentForce, float | None, str]]: ...
+    def drain_forces(self) -> list[ForceRow]: ...
 
 
-def _arrived(arrival: tuple[float, AgentForce]) -> float:
+Arrival = tuple[float, str, int, float, float]
+"""An admitted force: (arrival on the plant's clock, agent_id, seq, f_x, f_y)."""
+
+
+def _arrived(arrival: Arrival) -> float:
     return arrival[0]
 
 
 class ArrivalQueue:
     """Admitted forces waiting for the first physics step that starts after their arrival,
     oldest first; a force out of order (rare: Zenoh stamps one session's samples in order) is
-    inserted at its place."""
+    inserted at its place. Each entry is a tuple whose first item is its arrival time and
+    second its agent's id (an Arrival)."""
 
     def __init__(self) -> None:
-        self._items: list[tuple[float, AgentForce]] = []
+        self._items: list[Arrival] = []
         self._head = 0  # items before it have been taken
 
     def __len__(self) -> int:
@@ -84,7 +96,7 @@ class ArrivalQueue:
         """Entries held in memory, the taken ones not yet compacted away included."""
         return len(self._items)
 
-    def add(self, arrivals: Iterable[tuple[float, AgentForce]]) -> None:
+    def add(self, arrivals: Iterable[Arrival]) -> None:
         items = self._items
         for arrival in arrivals:
             if len(items) > self._head and arrival[0] < items[-1][0]:
@@ -92,7 +104,7 @@ class ArrivalQueue:
             else:
                 items.append(arrival)
 
-    def take_until(self, t: float) -> list[tuple[float, AgentForce]]:
+    def take_until(self, t: float) -> list[Arrival]:
         """The forces that arrived at or before t, in order, taken off the queue."""
         items, head = self._items, self._head
         end = bisect.bisect_right(items, t, lo=head, key=_arrived)
@@ -109,7 +121,7 @@ class ArrivalQueue:
 
     def drop_agents(self, gone: set[str]) -> None:
         """Forget the waiting forces of agents that are no longer members."""
-        self._items = [a for a in self._items[self._head :] if a[1].agent_id not in gone]
+        self._items = [a for a in self._items[self._head :] if a[1] not in gone]
         self._head = 0
 
 
@@ -145,53 +157,33 @@ class RealtimeStepper:
         self.tick_observers = tuple(tick_observers)
         self.warned_foreign_stamps = False
         self.last_seq: dict[str, int] = {}  # agent -> seq of its last admitted force
+        self.t0 = 0.0  # monotonic time of sim time 0 (re-anchored on a stall)
+        self.pending = ArrivalQueue()
+        self.live: set[str] = set()  # the members at the last tick's end
+        self.judged_at = 0.0  # the plant-clock time the last tick's staleness was judged at
 
     def run(self) -> str | None:
         """Step until the run ends; returns why ("settled", "duration", "diverged"), or None
         when it was stopped."""
         core, cfg = self.core, self.core.config
-        dt, substeps, period = cfg.physics_dt, cfg.substeps, cfg.tick_period
+        period = cfg.tick_period
         self.state.publish()
-        t0 = time.monotonic()
-        pending = ArrivalQueue()
-        live = self.presence.live_now()
+        self.t0 = time.monotonic()
+        self.pending = ArrivalQueue()
+        self.live = self.presence.live_now()
         while not self.stop.is_set():
-            tick_start = t0 + core.seq * period  # wall time of the current tick's start
+            tick_start = self.t0 + core.seq * period  # wall time of the current tick's start
             wait = tick_start + period - time.monotonic()
             if wait > 0:
                 if self.stop.wait(wait):
                     break
                 continue
-            if -wait > MAX_CATCH_UP:
-                self.metrics.stalls += 1
-                self.events.emit("stall", detail=f"plant {-wait:.2f} s behind wall time")
-                t0 = time.monotonic() - (core.seq + 1) * period
-                tick_start = t0 + core.seq * period
-            self.presence.apply()
-            emit_due(self.events, self.faults, core.t, self.live, self.actuators)
-            arrivals = self.take_arrivals()
-            was_live, live = live, self.presence.live_now()
-            pending.add(a for a in arrivals if a[1].agent_id in live)
-            # Also drop what is still pending from an agent that has just left: a force that
-            # arrived in the last physics step of the previous tick waits here, and applied
-            # after the leave it would bring the departed agent back until it went stale.
-            gone = was_live - live
-            if gone and pending:
-                pending.drop_agents(gone)
-            apply = self._apply
-            for j in range(substeps):
-                for arrival in pending.take_until(tick_start + j * dt):
-                    apply(*arrival)
-                core.physics_step(core.resultant())
-            core.seq += 1
-            core.t = core.seq * period
-            if not np.all(np.isfinite(core.y)) or core.error_norm() > DIVERGED:
-                return "diverged"
-            core.observe()
-            judged_at = tick_start + period
-            for agent_id in core.expire(judged_at):
-                self.presence.went_stale(agent_id, cfg.stale_timeout)
-            tick = snapshot(core, self.presence.live_now(), time.monotonic(), judged_at)
+            # The tick's membership changes (a stall's hundreds of stale agents and their
+            # recoveries) are one change for the verdict (plant.verdict).
+            with self.events.together():
+                if not self._tick(-wait):
+                    return "diverged"
+            tick = snapshot(core, self.presence.live_now(), time.monotonic(), self.judged_at)
             self.metrics.on_tick(tick)
             self.record.on_tick(tick)
             for observe in self.tick_observers:
@@ -203,9 +195,48 @@ class RealtimeStepper:
                 return reason
         return None
 
-    def take_arrivals(self) -> list[tuple[float, AgentForce]]:
-        """Every force that arrived since the last call, with its arrival time."""
-        drained = self.inbox.drain_stamped()
+    def _tick(self, behind: float) -> bool:
+        """Integrate the tick just past with the forces that arrived in it and judge their
+        staleness; False if the object diverged."""
+        core, cfg = self.core, self.core.config
+        dt, substeps, period = cfg.physics_dt, cfg.substeps, cfg.tick_period
+        if behind > MAX_CATCH_UP:
+            self.metrics.stalls += 1
+            self.events.emit("stall", detail=f"plant {behind:.2f} s behind wall time")
+            self.t0 = time.monotonic() - (core.seq + 1) * period
+        tick_start = self.t0 + core.seq * period
+        pending = self.pending
+        self.presence.apply()
+        emit_due(self.events, self.faults, core.t, self.live, self.actuators)
+        arrivals = self.take_arrivals()
+        was_live, live = self.live, self.presence.live_now()
+        self.live = live
+        pending.add(a for a in arrivals if a[1] in live)
+        # Also drop what is still pending from an agent that has just left: a force that
+        # arrived in the last physics step of the previous tick waits here, and applied
+        # after the leave it would bring the departed agent back until it went stale.
+        gone = was_live - live
+        if gone and pending:
+            pending.drop_agents(gone)
+        apply = self._apply
+        for j in range(substeps):
+            for arrival in pending.take_until(tick_start + j * dt):
+                apply(*arrival)
+            core.physics_step(core.resultant())
+        core.seq += 1
+        core.t = core.seq * period
+        if not np.all(np.isfinite(core.y)) or core.error_norm() > DIVERGED:
+            return False
+        core.observe()
+        self.judged_at = judged_at = tick_start + period
+        for agent_id in core.expire(judged_at):
+            self.presence.went_stale(agent_id, cfg.stale_timeout)
+        return True
+
+    def take_arrivals(self) -> list[Arrival]:
+        """Every force that arrived since the last call and is admitted, with its arrival
+        time, in order; each refused one is counted by its reason (``_admit``)."""
+        drained = self.inbox.drain_forces()
         now = time.monotonic()
         if self.inbox.foreign_stamps and not self.warned_foreign_stamps:
             self.warned_foreign_stamps = True
@@ -214,24 +245,37 @@ class RealtimeStepper:
                 "that timestamps, Zenoh's default for routers): their arrival is taken when the "
                 "plant reads them, up to one tick late; turn timestamping off on that router"
             )
-        arrivals = []
-        presence = self.presence
+        arrivals: list[Arrival] = []
+        append = arrivals.append
+        presence, last_seq, answer = self.presence, self.last_seq, self.metrics.answer
+        live, claimant = presence.live, presence.claimant
         newest = self.core.seq  # the newest state published
         oldest = newest - self.core.config.stale_ticks
         with presence.cond:
-            for _key, msg, arrived, sender in drained:
-                if not self._admit(msg, newest, oldest, sender):
+            for agent_id, seq, fx, fy, dwell, arrived, sender in drained:
+                # The common case inline: a member's force from its claimant, tagged with a
+                # state between the staleness bound and the newest, not below its last one.
+                claimed = claimant.get(agent_id)
+                if (
+                    agent_id not in live
+                    or (claimed is not None and claimed != sender)
+                    or not oldest <= seq <= newest
+                    or seq < last_seq.get(agent_id, -1)
+                ) and not self._admit(agent_id, seq, newest, oldest, sender):
                     continue
+                last_seq[agent_id] = seq
                 # our session's stamp on arrival (None: stamped elsewhere, see the warning)
-                received = now if arrived is None else min(arrived, now)
-                self.metrics.answer_received(msg, received)
-                arrivals.append((received, msg))
+                received = now if arrived is None or arrived > now else arrived
+                answer(seq, dwell, received)
+                append((received, agent_id, seq, fx, fy))
         return arrivals
 
-    def _admit(self, msg: AgentForce, newest: int, oldest: int, sender: str | None = None) -> bool:
+    def _admit(
+        self, agent_id: str, seq: int, newest: int, oldest: int, sender: str | None = None
+    ) -> bool:
         """May this force (from session ``sender``) act? The first rule it breaks is its
         reason (the caller holds cond)."""
-        presence, agent_id, seq = self.presence, msg.agent_id, msg.seq
+        presence = self.presence
         if not presence.admit(agent_id, "AgentForce", sender):
             return False
         reason = None
@@ -244,15 +288,15 @@ class RealtimeStepper:
         if reason is not None:
             presence.refuse(agent_id, reason, "AgentForce")
             return False
-        self.last_seq[agent_id] = seq
         return True
 
-    def _apply(self, received: float, msg: AgentForce) -> None:
-        hw = self.presence.hardware[msg.agent_id]  # admitted: declared (never removed)
+    def _apply(self, received: float, agent_id: str, seq: int, fx: float, fy: float) -> None:
+        hw = self.presence.hardware[agent_id]  # admitted: declared (never removed)
         core = self.core  # the motor acts at the sim time of the tick the force arrived in
         f, clamped = self.actuators.apply(
-            msg.agent_id, msg.f, hw.f_max, core.seq * core.config.tick_period
+            agent_id, (fx, fy), hw.f_max, core.seq * core.config.tick_period
         )
-        self.metrics.forces_clamped += clamped
-        if self.core.receive_force(msg.agent_id, f, hw.r, msg.seq, received):
-            self.presence.force_arrived(msg.agent_id)
+        if clamped:
+            self.metrics.forces_clamped += 1
+        if core.receive_force(agent_id, f, hw.r, seq, received):
+            self.presence.force_arrived(agent_id)

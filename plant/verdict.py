@@ -274,6 +274,12 @@ class VerdictObserver:
     ended: bool = False
     verdicts: list[Verdict] = field(default_factory=list)
     history: list[dict[str, Any]] = field(default_factory=list)  # the membership events seen
+    # Between hold() and release(): the changes wait, merged into one verdict at the release.
+    held: int = 0
+    held_before: dict[str, tuple[float, float]] | None = None  # the acting set at the hold
+    held_causes: list[tuple[str, str]] = field(default_factory=list)
+    held_t: float | None = None  # sim time of the last change held
+    held_start: bool = False  # the start came while held
 
     def acting(self) -> dict[str, tuple[float, float]]:
         ids = self.joined - self.out - self.dead
@@ -284,13 +290,41 @@ class VerdictObserver:
         if kind not in MEMBERSHIP_KINDS or self.ended:
             return
         self.history.append({k: ev.get(k) for k in ("t", "kind", "agent_id", "detail", "data")})
+        agent, data = str(ev.get("agent_id") or ""), ev.get("data") or {}
+        if self.held:
+            if self.held_before is None:
+                self.held_before = self.acting()
+            self.held_causes += self._apply(kind, agent, data)
+            self.held_t = ev["t"]
+            self.held_start = self.held_start or kind == "start"
+            return
         before = self.acting()
-        causes = self._apply(kind, str(ev.get("agent_id") or ""), ev.get("data") or {})
+        causes = self._apply(kind, agent, data)
         if kind == "start":
             self.started = True
             self._verdict(ev["t"], [(a, "present at the start") for a in self.acting()])
         elif self.started and self.acting() != before:
             self._verdict(ev["t"], causes)
+
+    def hold(self) -> None:
+        """Hold the verdicts until release(): the changes of one tick (a stall's hundreds of
+        stale agents and their recoveries) are one verdict, not one eigenvalue problem of the
+        whole swarm per agent. Nested holds are released by the outermost."""
+        self.held += 1
+
+    def release(self) -> None:
+        """End a hold: one verdict for what changed during it, at the last change's time."""
+        self.held -= 1
+        if self.held or self.held_before is None:
+            return
+        before, causes, t = self.held_before, self.held_causes, self.held_t
+        start, self.held_start = self.held_start, False
+        self.held_before, self.held_causes, self.held_t = None, [], None
+        if start:
+            self.started = True
+            self._verdict(t, [(a, "present at the start") for a in self.acting()])
+        elif self.started and self.acting() != before:
+            self._verdict(t, causes)
 
     def _apply(self, kind: str, agent: str, data: dict[str, Any]) -> list[tuple[str, str]]:
         """Update the sets; returns the causes, (agent, what happened)."""

@@ -221,9 +221,11 @@ class ListInbox:
     def __init__(self) -> None:
         self.items: list[tuple[str, AgentForce, float | None, str]] = []
 
-    def drain_stamped(self) -> list[tuple[str, AgentForce, float | None, str]]:
+    def drain_forces(self) -> list[tuple[str, int, float, float, float, float | None, str]]:
         items, self.items = self.items, []
-        return items
+        return [
+            (m.agent_id, m.seq, *m.f, m.dwell, arrival, sender) for _, m, arrival, sender in items
+        ]
 
 
 class Stepper:
@@ -252,7 +254,7 @@ class Stepper:
         admitted."""
         force = AgentForce(agent_id, seq, f, 0.0)
         self.inbox.items.append(("k", force, time.monotonic(), sender))
-        return [msg.seq for _, msg in self.stepper.take_arrivals()]
+        return [seq for _, _, seq, _, _ in self.stepper.take_arrivals()]
 
 
 def test_realtime_refuses_a_seq_the_plant_never_published():
@@ -304,8 +306,8 @@ def test_realtime_applies_a_force_at_the_declared_point_clipped_to_the_rating():
     s = Stepper({"a0": 1.5})
     s.core.seq = 0
     s.inbox.items.append(("k", AgentForce("a0", 0, (0.0, -1e9), 0.0), time.monotonic(), ""))
-    ((received, msg),) = s.stepper.take_arrivals()
-    s.stepper._apply(received, msg)
+    (arrival,) = s.stepper.take_arrivals()
+    s.stepper._apply(*arrival)
     slot = s.core.forces["a0"]
     assert slot.r == R_I
     assert slot.f == pytest.approx((0.0, -1.5), rel=1e-12)

@@ -40,12 +40,17 @@ def test_the_force_ring_keeps_at_most_a_few_ticks_of_forces_per_agent():
     assert force_inbox_capacity(256) * RECEIVE_BUFFER <= 64 * 1024 * 1024
 
 
+def arrival(t: float, agent_id: str, seq: int = 0) -> tuple[float, str, int, float, float]:
+    """An admitted force as the real-time stepper queues it (plant.realtime.Arrival)."""
+    return (t, agent_id, seq, 0.0, 0.0)
+
+
 def test_the_arrival_queue_holds_only_what_has_not_acted_over_a_long_stream():
     q = ArrivalQueue()
     dt = 0.001
     for k in range(2000):  # ticks of 10 physics steps, 64 forces arriving spread over each
         t0 = k * 0.01
-        q.add((t0 + i * 0.01 / 64, force(f"a{i}", k)) for i in range(64))
+        q.add(arrival(t0 + i * 0.01 / 64, f"a{i}", k) for i in range(64))
         for j in range(10):
             q.take_until(t0 + j * dt)
         assert len(q) <= 64  # only what arrived after the tick's last step start waits
@@ -54,11 +59,11 @@ def test_the_arrival_queue_holds_only_what_has_not_acted_over_a_long_stream():
 
 def test_the_arrival_queue_gives_forces_in_arrival_order_even_when_added_out_of_order():
     q = ArrivalQueue()
-    q.add([(1.0, force("a0")), (3.0, force("a1")), (2.0, force("a2")), (0.5, force("a3"))])
+    q.add([arrival(1.0, "a0"), arrival(3.0, "a1"), arrival(2.0, "a2"), arrival(0.5, "a3")])
     assert [a[0] for a in q.take_until(2.0)] == [0.5, 1.0, 2.0]
-    q.add([(2.5, force("a4"))])
+    q.add([arrival(2.5, "a4")])
     q.drop_agents({"a1"})
-    assert [(t, m.agent_id) for t, m in q.take_until(10.0)] == [(2.5, "a4")]
+    assert [(a[0], a[1]) for a in q.take_until(10.0)] == [(2.5, "a4")]
     assert len(q) == 0 and q.kept == 0
 
 
