@@ -159,7 +159,7 @@ class RealtimeStepper:
         self.last_seq: dict[str, int] = {}  # agent -> seq of its last admitted force
         self.t0 = 0.0  # monotonic time of sim time 0 (re-anchored on a stall)
         self.pending = ArrivalQueue()
-        self.live: set[str] = set()  # the members at the last tick's end
+        self.members: set[str] = set()  # the members when the last tick's forces were taken
         self.judged_at = 0.0  # the plant-clock time the last tick's staleness was judged at
 
     def run(self) -> str | None:
@@ -170,7 +170,7 @@ class RealtimeStepper:
         self.state.publish()
         self.t0 = time.monotonic()
         self.pending = ArrivalQueue()
-        self.live = self.presence.live_now()
+        self.members = self.presence.live_now()
         while not self.stop.is_set():
             tick_start = self.t0 + core.seq * period  # wall time of the current tick's start
             wait = tick_start + period - time.monotonic()
@@ -209,8 +209,8 @@ class RealtimeStepper:
         self.presence.apply()
         emit_due(self.events, self.faults, core.t, self.live, self.actuators)
         arrivals = self.take_arrivals()
-        was_live, live = self.live, self.presence.live_now()
-        self.live = live
+        was_live, live = self.members, self.presence.live_now()
+        self.members = live
         pending.add(a for a in arrivals if a[1] in live)
         # Also drop what is still pending from an agent that has just left: a force that
         # arrived in the last physics step of the previous tick waits here, and applied

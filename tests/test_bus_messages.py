@@ -36,6 +36,7 @@ from bus.messages import (
     _decode_fast,
     decode,
     decode_any,
+    decode_force_fields,
     encode,
 )
 
@@ -771,3 +772,63 @@ def test_when_several_reasons_apply_the_first_in_the_documented_order_wins() -> 
     assert reason_of(pack(d), AgentForce) == "bad_value"  # seq comes before f
     d["seq"] = 1
     assert reason_of(pack(d), AgentForce) == "bad_shape"  # the length before the elements
+
+
+# --------------------------------------------------------------------------------------------
+# decode_force_fields: AgentForce as plain values, for a receiver of many forces
+# --------------------------------------------------------------------------------------------
+
+
+def _fields_of(msg: AgentForce) -> tuple[str, int, float, float, float, float]:
+    return (msg.agent_id, msg.seq, msg.f[0], msg.f[1], msg.t_agent, msg.dwell)
+
+
+def test_force_fields_are_decode_s_message_on_every_field_set_to_every_odd_value() -> None:
+    """What decode_force_fields accepts, decode accepts with the same values (and types);
+    whatever decode rejects, it rejects too, so the caller's fall-back to decode names the
+    reason; every valid sample is taken by it."""
+    base = as_map(FORCE)
+    assert decode_force_fields(pack(base)) == _fields_of(FORCE)
+    rejected = 0
+    for key in [*base, "extra", "r"]:
+        cases = [{**base, key: value} for value in ODD_CONSTANTS]
+        cases.append({k: v for k, v in base.items() if k != key})
+        for d in cases:
+            payload = pack(d)
+            fields = decode_force_fields(payload)
+            try:
+                expected = _fields_of(decode(payload, AgentForce))
+            except DecodeError:
+                rejected += 1
+                assert fields is None, d
+                continue
+            if fields is not None:
+                assert fields == expected, d
+                assert [type(v) for v in fields] == [type(v) for v in expected], d
+    assert rejected > len(base)
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_force_fields_agree_with_decode_on_tampered_forces(data: st.DataObject) -> None:
+    d = as_map(FORCE)
+    for _ in range(data.draw(st.integers(0, 3), label="edits")):
+        key = data.draw(st.sampled_from([*d, "extra", "r"]), label="key")
+        if data.draw(st.booleans(), label="delete") and key in d:
+            del d[key]
+        else:
+            d[key] = data.draw(ODD_VALUES, label="value")
+    payload = pack(d)
+    fields = decode_force_fields(payload)
+    try:
+        expected = _fields_of(decode(payload, AgentForce))
+    except DecodeError:
+        assert fields is None, d
+        return
+    assert fields is None or fields == expected, d
+
+
+def test_force_fields_refuse_oversized_and_non_msgpack_payloads() -> None:
+    assert decode_force_fields(b"\xc1") is None
+    assert decode_force_fields(pack({**as_map(FORCE), "pad": "x" * MAX_PAYLOAD_BYTES})) is None
+    assert decode_force_fields(encode(STATE)) is None  # another type

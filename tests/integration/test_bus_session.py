@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import socket
 import statistics
@@ -709,6 +710,77 @@ def test_a_stamped_inbox_gives_each_message_its_arrival_time(
         assert put - 1e-3 <= arrival <= drained_at, (put, arrival, drained_at)
     assert arrivals == sorted(arrivals)
     assert arrivals[-1] <= done.items[0]  # stamped before the state that came after it
+
+
+def test_drain_forces_gives_what_drain_stamped_gives_and_rejects_by_the_same_reasons(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    """Two inboxes on one session's forces, one drained with drain_stamped and one with
+    drain_forces: the same forces as plain values, the same arrivals and senders, and each bad
+    sample rejected once by each, under the same reason."""
+    plant = open_buses(BusConfig(listen=(endpoint,), stamp_arrivals=True))
+    agent = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    stamped, plain = plant.inbox(K.all_forces, AgentForce), plant.inbox(K.all_forces, AgentForce)
+    done: Inbox[int] = Inbox()
+    plant.subscribe(K.state, PlantState, lambda _k, s: done.put(s.seq))
+    state_pub = agent.publisher(K.state)
+    assert agent.publisher(K.force("a1")).wait_for_subscribers(WAIT)
+    assert state_pub.wait_for_subscribers(WAIT)
+    good = msgpack.packb(
+        {"v": 2, "type": "AgentForce", "agent_id": "a1", "seq": 1, "f": [1.0, 2.0], "t_agent": 0.5}
+    )
+    lenient = msgpack.packb(  # an int for a float, an unknown entry: the checked path takes it
+        {"v": 2, "type": "AgentForce", "agent_id": "a1", "seq": 2, "f": [1, 2.0], "t_agent": 0,
+         "dwell": 0.25, "later": "x"}
+    )  # fmt: skip
+    bad = [
+        b"\xc1 not msgpack",
+        encode(state(3)),  # wrong_type
+        msgpack.packb({"v": 2, "type": "AgentForce", "agent_id": "a1", "seq": 4}),  # missing
+        msgpack.packb(
+            {"v": 2, "type": "AgentForce", "agent_id": "a1", "seq": 5, "f": [math.nan, 0.0],
+             "t_agent": 0.0}
+        ),  # non_finite
+        msgpack.packb(
+            {"v": 2, "type": "AgentForce", "agent_id": "a1", "seq": 6, "f": [1.0, 0.0],
+             "t_agent": 0.0, "r": [0.1, 0.2]}
+        ),  # removed_field
+        msgpack.packb({"v": 1, "type": "AgentForce"}),  # old_version
+    ]  # fmt: skip
+    agent.put_raw(K.force("a1"), good)
+    agent.put_raw(K.force("a1"), lenient)
+    for payload in bad:
+        agent.put_raw(K.force("a1"), payload)
+    agent.put(K.force("a1"), force(7, "a2"))  # key_mismatch
+    agent.put(K.force("b-2"), force(8, "b-2"))  # another agent, its own key
+    agent.put_raw(K.force("a1"), encode(force(9)), attachment=None)  # no sender
+    agent.put_raw(K.force("a1"), encode(force(10)), attachment=b"not/an id")  # invalid sender
+    agent.put_raw(K.force("a1"), encode(force(11)), attachment=b"0123abcd")  # another sender
+    agent._session.delete(K.force("a1"))  # a deletion is no force
+    agent.put(K.force("a1"), AgentForce("a1", 12, (3.0, 4.0), 1.0, 0.5))
+    state_pub.put(state(0))  # after the forces on the same link: they are in when it is
+    assert done.wait_for(lambda items: len(items) == 1)
+    old = stamped.drain_stamped()
+    after_old = plant.rejections.snapshot()
+    new = plain.drain_forces()
+    after_new = plant.rejections.snapshot()
+    # (each drain reads the wall-to-monotonic offset once: the arrivals agree to its drift)
+    assert [row[:5] + row[6:] for row in new] == [
+        (m.agent_id, m.seq, m.f[0], m.f[1], m.dwell, sender) for _, m, _, sender in old
+    ]
+    for row, (*_, arrival, _) in zip(new, old, strict=True):
+        assert row[5] == pytest.approx(arrival, abs=1e-3)
+    assert [row[1] for row in new] == [1, 2, 8, 9, 10, 11, 12]
+    assert [row[6] for row in new][3:6] == ["", "?", "0123abcd"]
+    assert all(row[5] is not None for row in new)
+    assert after_old == {
+        "not_msgpack": 1, "wrong_type": 1, "missing_field": 1, "non_finite": 1,
+        "removed_field": 1, "old_version": 1, "key_mismatch": 1,
+    }  # fmt: skip
+    assert after_new == {reason: 2 * n for reason, n in after_old.items()}
+    assert plain.foreign_stamps == stamped.foreign_stamps == 0
+    with pytest.raises(TypeError):
+        plant.inbox(K.state, PlantState).drain_forces()
 
 
 @pytest.mark.parametrize("router_stamps", [False, True])
