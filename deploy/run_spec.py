@@ -43,6 +43,9 @@ def _positive(name: str, v: float) -> None:
         raise RunSpecError(f"{name} must be > 0, got {v!r}")
 
 
+# Agent programs that run several agents in one process (--members, agents_per_process > 1).
+GROUPED_PROGRAMS = ("agent_fw", "deploy.bench.echo_agent")
+
 @dataclass(frozen=True)
 class AgentSpec:
     agent_id: str
@@ -108,7 +111,8 @@ class RunSpec:
     agent_host: bool = True  # fork agents from one agent host; False: a subprocess per agent
     agents_per_process: int = 1  # >1: the starting agents share processes (agent_fw/group.py)
     # The module an agent process runs (python -m) with agent_fw.main's command line; one other
-    # than agent_fw is spawned one agent per process (the agent host forks agent_fw only).
+    # than agent_fw is spawned (the agent host forks agent_fw only), one agent per process
+    # unless it runs groups (GROUPED_PROGRAMS).
     agent_program: str = "agent_fw"
     # > 0: every agent process (and the coordinator) runs SCHED_FIFO at this priority and the
     # plant at one above it (bus/scheduling.py); 0: Linux's time-sharing, the default.
@@ -149,7 +153,7 @@ class RunSpec:
         k = self.agents_per_process
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"agents_per_process must be an int >= 1, got {k!r}")
-        if k > 1 and self.agent_program != "agent_fw":
+        if k > 1 and self.agent_program not in GROUPED_PROGRAMS:
             raise ValueError(f"{self.agent_program} runs one agent per process")
 
     def _check_limits(self) -> None:

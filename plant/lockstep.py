@@ -83,6 +83,7 @@ class LockstepBarrier:
         self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
         self.result: str | None = None  # why the run ended (set by whoever ended it)
         self.done = False  # the loop is over: no callback may advance the plant
+        self.forces_received = 0  # valid AgentForce messages handed to on_force
         self.released: set[str] = set()  # timed out: not waited for until answering in time
         self.late_reported: set[str] = set()
 
@@ -92,6 +93,7 @@ class LockstepBarrier:
         tick runs it."""
         agent_id = msg.agent_id
         with self.cond:
+            self.forces_received += 1
             presence = self.presence
             if sender is not None and not presence.from_claimant(agent_id, sender, "AgentForce"):
                 return  # a second session claiming a member's id: counted, never acts

@@ -11,6 +11,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, Protocol
@@ -107,6 +108,76 @@ def wire_data(data: dict[str, Any]) -> dict[str, Any]:
         k: v if v is None or isinstance(v, bool | int | float | str) else json.dumps(v)
         for k, v in data.items()
     }
+
+
+EVENT_QUEUE = 4096  # events waiting for QueuedOutlet's thread, at most
+
+
+class QueuedOutlet:
+    """An outlet whose puts go out in order on a thread of its own, off the plant's tick.
+
+    For the events: a put to a swarm's sessions costs Zenoh about 0.1 ms (eight agent
+    processes subscribed, measured here), and a stall's hundreds of stale agents and their
+    recoveries held the tick up for tens of milliseconds, long enough for the next stall. The
+    record has every event at once (EventLog writes it first); the wire gets them a moment
+    later, in the same order. Bounded: beyond ``capacity`` waiting messages a put is dropped
+    and counted (``dropped``). ``close()`` sends what waits, at most ``timeout`` s, and ends the
+    thread; a put after it goes out at once, on the caller's thread.
+    """
+
+    def __init__(self, outlet: Outlet, capacity: int = EVENT_QUEUE) -> None:
+        self.outlet = outlet
+        self.capacity = capacity
+        self._cond = threading.Condition()
+        self._queue: deque[Message] = deque()
+        self._closed = False
+        self.dropped = 0
+        self.failed = 0
+        self._thread = threading.Thread(target=self._run, name="plant-events", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def put(self, msg: Message) -> None:
+        with self._cond:
+            if not self._closed:
+                if len(self._queue) >= self.capacity:
+                    self.dropped += 1
+                    return
+                self._queue.append(msg)
+                self._cond.notify()
+                return
+        self.outlet.put(msg)  # closed: at once
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._closed:
+                    self._cond.wait()
+                if not self._queue:
+                    return
+                batch = list(self._queue)
+                self._queue.clear()
+            for msg in batch:
+                try:
+                    self.outlet.put(msg)
+                except Exception:
+                    self.failed += 1
+                    if self.failed == 1:
+                        logger.warning("could not publish an event", exc_info=True)
+
+    def close(self, timeout: float = 2.0) -> bool:
+        """Send what waits and end the thread; False if that took longer than ``timeout``."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        if not self._thread.is_alive() and self._thread.ident is None:
+            for msg in self._queue:  # never started: send here
+                self.outlet.put(msg)
+            self._queue.clear()
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
 
 
 class StatePublisher:

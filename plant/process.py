@@ -40,7 +40,7 @@ from plant.core import PlantConfig, PlantCore
 from plant.lockstep import JOIN_WAIT, LockstepBarrier
 from plant.metrics import RunMetrics
 from plant.model import ObjectParams
-from plant.outlets import EventLog, Outlet, StatePublisher, ViewPublisher
+from plant.outlets import EventLog, Outlet, QueuedOutlet, StatePublisher, ViewPublisher
 from plant.presence import Presence
 from plant.realtime import ForceInbox, RealtimeStepper
 from plant.record import RunRecorder
@@ -60,6 +60,7 @@ REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
 # link receive buffer it arrived in (up to 64 kB: about 48 kB per waiting sample measured with
 # zenoh 1.10), so a ring of 32 ticks at 256 agents held some 400 MB.
 FORCE_INBOX_TICKS = 4
+PLANT_COST_FILE = "plant-cost.json"  # beside the record: PlantProcess.cost of the run
 FORCE_INBOX_MIN = 256
 
 
@@ -242,11 +243,14 @@ class PlantProcess:
             # The live view's frames: built and published on a thread of their own, and only
             # while someone subscribes to plant/view.
             view = ViewPublisher(bus.publisher(keys.view), skip_unmatched=True)
+            # The events go out on a thread of their own (a burst does not hold up the tick).
+            events = QueuedOutlet(bus.publisher(keys.events))
+            events.start()
             self.wire(
                 recorder,
                 bus.publisher(keys.state),
                 bus.publisher(keys.progress),
-                bus.publisher(keys.events),
+                events,
                 inbox,
                 view,
             )
@@ -260,18 +264,22 @@ class PlantProcess:
             self.presence.apply()
             self.events.emit("start", detail=cfg.clock, agents=len(self.presence.seen))
             sim_wall_start = time.monotonic()
+            cpu_start = time.process_time()
             view.start()
             try:
                 reason = self.driver.run() or self.stop_reason or "stopped"
             finally:
                 view.close()
             sim_wall = time.monotonic() - sim_wall_start
+            self.write_cost(time.process_time() - cpu_start, sim_wall)
             self.presence.apply(final=True)
             summary = self.summary(reason, sim_wall, wall_start, bus.rejections.snapshot())
             if self.verdict is not None:  # the margins and predictions: after the run
                 summary["verdicts"] = self.verdict.finish(0.5 if self.stop_reason else 3.0)
                 summary["membership_events"] = list(self.verdict.history)
             self.events.emit("end", detail=reason)
+            if not events.close(timeout=2.0):
+                logger.warning("the run's last events did not go out within 2 s")
             with self.cond:
                 telemetry = list(self.metrics.telemetry.values())
             for t in telemetry:
@@ -279,6 +287,32 @@ class PlantProcess:
             recorder.summary(summary)
             bus.close(timeout=2.0)
         return summary
+
+    def cost(self, cpu_s: float, wall_s: float) -> dict[str, Any]:
+        """What the driver's run cost this process: its CPU time (every thread, Zenoh's
+        included) over the wall time, the valid forces it received and the physics steps and
+        ticks it ran, and the CPU per force and per step that makes."""
+        core, forces = self.core, self.driver.forces_received
+        steps = core.seq * core.config.substeps
+        return {
+            "clock": self.config.clock,
+            "cpu_s": cpu_s,
+            "wall_s": wall_s,
+            "forces_received": forces,
+            "physics_steps": steps,
+            "ticks": core.seq,
+            "cpu_us_per_force": 1e6 * cpu_s / forces if forces else None,
+            "cpu_us_per_step": 1e6 * cpu_s / steps if steps else None,
+        }
+
+    def write_cost(self, cpu_s: float, wall_s: float) -> None:
+        """The run's cost (``cost``) into PLANT_COST_FILE beside the record, for benchmarks:
+        a measurement of this process, not part of the run's record."""
+        path = self.config.record_path.parent / PLANT_COST_FILE
+        try:
+            path.write_text(json.dumps(self.cost(cpu_s, wall_s)))
+        except OSError:
+            logger.warning("could not write %s", path, exc_info=True)
 
     def summary(
         self, reason: str, sim_wall: float, wall_start: float, rejections: dict[str, int]

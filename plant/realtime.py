@@ -161,6 +161,7 @@ class RealtimeStepper:
         self.pending = ArrivalQueue()
         self.members: set[str] = set()  # the members when the last tick's forces were taken
         self.judged_at = 0.0  # the plant-clock time the last tick's staleness was judged at
+        self.forces_received = 0  # valid AgentForce messages drained from the bus
 
     def run(self) -> str | None:
         """Step until the run ends; returns why ("settled", "duration", "diverged"), or None
@@ -237,6 +238,7 @@ class RealtimeStepper:
         """Every force that arrived since the last call and is admitted, with its arrival
         time, in order; each refused one is counted by its reason (``_admit``)."""
         drained = self.inbox.drain_forces()
+        self.forces_received += len(drained)
         now = time.monotonic()
         if self.inbox.foreign_stamps and not self.warned_foreign_stamps:
             self.warned_foreign_stamps = True

@@ -139,22 +139,29 @@ def test_targets_say_whether_the_echo_floor_met_them_too():
 
 
 @pytest.mark.parametrize(
-    ("awake", "rt", "echo"), [(False, None, False), (True, None, False), (False, "auto", False),
-                              (False, None, True)],
-    ids=["plain", "keep-cpus-awake", "rt-priority-auto", "echo-floor"],
+    ("awake", "rt", "echo", "k"), [(False, None, False, 1), (True, None, False, 1),
+                                   (False, "auto", False, 1), (False, None, True, 1),
+                                   (False, None, True, 2)],
+    ids=["plain", "keep-cpus-awake", "rt-priority-auto", "echo-floor", "echo-floor-grouped"],
 )  # fmt: skip
-def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt, echo):
+def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt, echo, k):
+    n = 2 * k
     rc = main(
-        ["bench", "runtime", "--agents", "2", "--seconds", "2", "--no-idle-floor",
+        ["bench", "runtime", "--agents", str(n), "--seconds", "2", "--no-idle-floor",
          "--no-progress", "--json", "--out", str(tmp_path / "runs")]
         + (["--keep-cpus-awake"] if awake else [])
         + (["--rt-priority", rt] if rt else [])
         + (["--echo-floor"] if echo else [])
+        + (["--agents-per-process", str(k)] if k > 1 else [])
     )  # fmt: skip
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
     (r,) = out["results"]
-    assert r["error"] is None and r["n"] == 2 and r["agents_seen"] == 2
+    assert r["error"] is None and r["n"] == n and r["agents_seen"] == n
+    # The plant's own cost of its run: CPU per valid force received and per physics step.
+    cost = r["plant_cost"]
+    assert cost["forces_received"] > 0 and cost["physics_steps"] == 10 * cost["ticks"] > 0
+    assert r["plant_cpu_us_per_force"] > 0 and r["plant_cpu_us_per_step"] > 0
     assert r["keep_cpus_awake"] is awake
     # Time-shared by default; auto: SCHED_FIFO where this process may set it.
     auto = AUTO_RT_PRIORITY if realtime_permitted(AUTO_RT_PRIORITY + 1) else 0
@@ -162,19 +169,23 @@ def test_tiny_run_through_the_cli(tmp_path, capsys, awake, rt, echo):
     before, after = out["hot_agent_tick_us"]  # the machine's speed, read around the runs
     assert 0 < before < 10_000 and 0 < after < 10_000
     judged = [t["target"] for t in out["targets"] if t["status"] != "n/a"]
-    assert bool(judged) is not awake, out["targets"]  # e.g. RSS is judged on any run, not awake
-    assert r["floor"]["ticks"] > 0 and r["rss_agents_sampled"] == 2
+    # e.g. RSS is judged on any run of one process per agent, not awake
+    assert bool(judged) is not (awake or k > 1), out["targets"]
+    assert r["floor"]["ticks"] > 0 and r["rss_agents_sampled"] == n // k  # one per process
     for key in ("fresh_tick_share", "latency_p50_ms", "jitter_p99_ms_max", "cold_start_s"):
         assert r[key] is not None, key
     assert (tmp_path / "runs" / r["run"] / "floor-probe.json").exists()
     table = format_table(out["results"], out["targets"])
-    assert "N=2" in table and "fresh-tick share" in table
+    assert f"N={n}" in table and "fresh-tick share" in table
+    assert "plant CPU per force / per step [us]" in table
     assert not _live_pids_mentioning(r["run"]), "the run left processes behind"
     assert ("echo_floor" in r) is echo
     if echo:  # the same N again, right after, with echo agents in place of the firmware
         e = r["echo_floor"]
-        assert e["error"] is None and e["echo_agents"] is True and e["n"] == 2
+        assert e["error"] is None and e["echo_agents"] is True and e["n"] == n
+        assert e["agents_per_process"] == k and e["agents_seen"] == n  # laid out the same
         assert e["fresh_tick_share"] is not None and e["run"] == r["run"] + "-echo"
+        assert e["plant_cpu_us_per_force"] > 0
         assert "echo agents instead" in table
 
 
@@ -289,8 +300,6 @@ def test_bench_tick_times_the_plant_and_an_agent(capsys: pytest.CaptureFixture[s
 @pytest.mark.parametrize(
     ("extra", "says"),
     [
-        (["--echo-floor", "--agents-per-process", "2"], "--echo-floor runs one agent per process"),
-        (["--echo-agents", "--agents-per-process", "2"], "--echo-agents runs one agent per"),
         (["--echo-floor", "--echo-agents"], "there is no firmware to set them beside"),
     ],
 )

@@ -52,8 +52,9 @@ def test_run_spec_checks_agents_per_process() -> None:
         with pytest.raises(ValueError, match="agents_per_process"):
             replace(spec, agents_per_process=bad)
     with pytest.raises(ValueError, match="one agent per process"):
-        replace(spec, agents_per_process=2, agent_program="deploy.bench.echo_agent")
-    assert replace(spec, agent_program="deploy.bench.echo_agent").agents_per_process == 1
+        replace(spec, agents_per_process=2, agent_program="tests.integration.foreign_agent")
+    echo = replace(spec, agents_per_process=2, agent_program="deploy.bench.echo_agent")
+    assert echo.agents_per_process == 2  # the echo agent runs groups as the firmware does
 
 
 def test_controller_reaches_the_run_spec(capsys: pytest.CaptureFixture[str]) -> None:

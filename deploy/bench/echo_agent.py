@@ -1,10 +1,13 @@
 """An echo agent for benchmarks: the least an agent process can do on the same bus.
 
 `python -m deploy.bench.echo_agent` takes the agent's command line (agent_fw.main's options; it
-uses --run, --id, --r / --angle, --rate, --clock, --connect, --lease-ms, --rt-priority,
---exit-with-parent and ignores the rest) and answers plant states with a zero force tagged
-with the state's seq, as the firmware's clocks do: in real time on its own fixed-rate loop,
-with the newest state; in lockstep on each state's arrival. No calibration, firmware,
+uses --run, --id, --members, --r / --angle, --rate, --clock, --connect, --lease-ms,
+--rt-priority, --exit-with-parent and ignores the rest) and answers plant states with a zero
+force tagged with the state's seq, as the firmware's clocks do: in real time on its own
+fixed-rate loop, with the newest state; in lockstep on each state's arrival. With several
+agents (--members, `--agents-per-process K`) it runs them as a group does (agent_fw/group.py):
+one session, one state subscription, one loop, each member answering in turn on its own key
+with its own token. No calibration, firmware,
 watchdog, arrival stamp or telemetry. What it measures is the floor that one process per agent,
 the bus and this machine's scheduler leave to any agent: `eciton bench runtime --echo-agents`
 (and --echo-floor) run it through the launcher in real time, and `eciton bench lockstep
@@ -21,7 +24,7 @@ import threading
 import time
 
 from agent_fw.clock import FixedRateLoop
-from agent_fw.main import add_arguments, apply_config, bus_config_from_args, config_from_args
+from agent_fw.main import add_arguments, apply_config, bus_config_from_args, configs_from_args
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, PlantEvent, PlantState
 from bus.scheduling import check_priority, set_realtime_priority
@@ -37,14 +40,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"python -m deploy.bench.echo_agent: error: {exc}", file=sys.stderr)
         return 2
-    if args.members is not None:
-        print("python -m deploy.bench.echo_agent: error: one agent per process (no --members)",
-              file=sys.stderr)  # fmt: skip
-        return 2
     keys = RunKeys(args.run)
-    agent = config_from_args(args)  # the firmware's reading of --id, --r / --angle, --rate
+    agents = configs_from_args(args)  # the firmware's reading of --id / --members, --r, --rate
     set_realtime_priority(check_priority(args.rt_priority))  # as the firmware does
-    agent_id, r_i = agent.agent_id, agent.r_i
     stop = threading.Event()
     config = bus_config_from_args(args)  # as the firmware joins: endpoints and credentials
     parent = os.getppid()
@@ -57,24 +55,28 @@ def run(args: argparse.Namespace) -> int:
             stop.set()
 
     with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
-        force_pub = bus.publisher(keys.force(agent_id))
-        hardware_pub = bus.publisher(keys.hardware(agent_id))  # declared before the token
-        hardware_pub.wait_for_subscribers(5.0)
-        hardware_pub.put(AgentHardware(agent_id, r_i, agent.f_max))
+        members = [(a.agent_id, bus.publisher(keys.force(a.agent_id))) for a in agents]
+        for a in agents:  # declared before the token
+            hardware_pub = bus.publisher(keys.hardware(a.agent_id))
+            hardware_pub.wait_for_subscribers(5.0)
+            hardware_pub.put(AgentHardware(a.agent_id, a.r_i, a.f_max))
         bus.subscribe(keys.events, PlantEvent, on_event)
+
+        def answer(seq: int) -> None:
+            for agent_id, force_pub in members:  # in the order given, as a group steps
+                force_pub.put(AgentForce(agent_id, seq, (0.0, 0.0), time.monotonic()))
+
         if args.clock == "lockstep":
-
-            def on_state(_key: str, msg: PlantState) -> None:
-                force_pub.put(AgentForce(agent_id, msg.seq, (0.0, 0.0), time.monotonic()))
-
-            bus.subscribe(keys.state, PlantState, on_state)
-            bus.declare_token(keys.alive(agent_id))
+            bus.subscribe(keys.state, PlantState, lambda _key, msg: answer(msg.seq))
+            for agent_id, _ in members:
+                bus.declare_token(keys.alive(agent_id))
             while not stop.wait(PARENT_POLL):
                 if parent_gone():
                     break
         else:
             state_in = bus.latest(keys.state, PlantState)
-            bus.declare_token(keys.alive(agent_id))
+            for agent_id, _ in members:
+                bus.declare_token(keys.alive(agent_id))
             newest: list[PlantState] = []
 
             def tick(_now: float) -> None:
@@ -84,9 +86,9 @@ def run(args: argparse.Namespace) -> int:
                 if msg is not None:
                     newest[:] = [msg]
                 if newest:
-                    force_pub.put(AgentForce(agent_id, newest[0].seq, (0.0, 0.0), time.monotonic()))
+                    answer(newest[0].seq)
 
-            FixedRateLoop(agent.rate).run(tick, stop)
+            FixedRateLoop(agents[0].rate).run(tick, stop)
         bus.close(timeout=2.0)
     return 0
 

@@ -35,11 +35,18 @@ K_p, K_d times 4 / N, the N = 4 closed loop at every N; --gains paper keeps 10 a
 
 The echo floor. The bare loop shows what the machine takes from a process that only sleeps.
 With --echo-floor each N is run a second time, right after, with echo agents in place of the
-firmware (deploy/bench/echo_agent.py: one process per agent on its own 100 Hz loop, answering the
-newest state with a zero force, and nothing else): what one process per agent costs here
-before any firmware runs. Its fresh-tick share and gap are reported beside the firmware's, and
-each gap target says whether the echo agents met it too: where they miss it, no firmware can be
-expected to meet it on this machine.
+firmware (deploy/bench/echo_agent.py: on a 100 Hz loop, answering the newest state with a zero
+force, and nothing else), laid out as the firmware ran (--agents-per-process K: K echo agents to
+a process, one session and one loop, as a group of firmware agents): what the processes, the
+bus and the plant cost here before any firmware runs. Its fresh-tick share and gap, the plant's
+rate and stalls and the plant's CPU per force are reported beside the firmware's, and each gap
+target says whether the echo agents met it too: where they miss it, no firmware can be expected
+to meet it on this machine.
+
+The plant's cost. The plant writes its own CPU time (every thread of its process) over its run,
+the valid forces it received and the physics steps it ran beside the record
+(plant.process.PlantProcess.cost); the table gives the CPU per received force and per physics
+step, and that CPU time over the run's wall time.
 
 Scheduling. By default everything runs time-shared, as `eciton run` does. With --rt-priority P
 (auto: 10 where this process may set real-time priorities, else 0) the agents run SCHED_FIFO at
@@ -157,6 +164,7 @@ def bench_one(
     Raises RuntimeError / TimeoutError if the run fails (the launcher reaps everything first).
     """
     from deploy.launcher import Launcher, RunSpec, rim_agents
+    from plant.process import PLANT_COST_FILE
 
     kp, kd = bench_gains(n, gains)
     # Under SCHED_FIFO the floor loops run at the plant's priority, one above the agents: the
@@ -216,6 +224,8 @@ def bench_one(
             data["start"], data["period"], np.asarray(data["lateness"]),
             (t0, min(ended, t0 + seconds) if start_mono is not None else ended),
         )  # fmt: skip
+    cost_file = spec.record_path.parent / PLANT_COST_FILE
+    cost = json.loads(cost_file.read_text()) if cost_file.exists() else {}
     telemetry = _telemetry_by_agent(spec.record_path)
     jitter_ms = [t["jitter_p99_us"] / 1e3 for t in telemetry.values() if "jitter_p99_us" in t]
     body_us = [t["loop_time_p50_us"] for t in telemetry.values() if "loop_time_p50_us" in t]
@@ -261,6 +271,13 @@ def bench_one(
         if "VmRSS" in sampler.plant_rss
         else None,
         "cpu": sampler.cpu,
+        # The plant's own CPU time (every thread) over its whole run, per valid force it
+        # received and per physics step (plant.process.PlantProcess.cost).
+        "plant_cost": cost or None,
+        "plant_cpu_us_per_force": cost.get("cpu_us_per_force"),
+        "plant_cpu_us_per_step": cost.get("cpu_us_per_step"),
+        "plant_cpu_run_pct": 100.0 * cost["cpu_s"] / cost["wall_s"] if cost.get("wall_s") else None,
+        "plant_forces_received": cost.get("forces_received"),
         "agent_overruns": summary.get("agent_overruns"),
         "agent_ticks": summary.get("agent_ticks"),
         "plant_stalls": summary.get("plant_stalls"),
@@ -415,6 +432,9 @@ ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
     ("agent overruns / ticks",
      lambda r: f"{_f(r.get('agent_overruns'), 'd')} / {_f(r.get('agent_ticks'), 'd')}"),
     ("CPU: other processes [% all]", lambda r: _cpu(r, "other_processes_pct")),
+    ("plant CPU per force / per step [us]",
+     lambda r: _pair(r.get("plant_cpu_us_per_force"), r.get("plant_cpu_us_per_step"))),
+    ("plant CPU over its run [% core]", lambda r: _f(r.get("plant_cpu_run_pct"), ".1f")),
     ("plant sim/wall rate; stalls",
      lambda r: f"{_f(r.get('real_time_factor'), '.3f')}; {_f(r.get('plant_stalls'), 'd')}"),
     ("agents ever stale or gone", lambda r: str(len(r.get("agents_dropped") or []))),
@@ -429,6 +449,10 @@ ECHO_ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
     ("  gap echo - its floor [pp]", lambda r: _f(_echo(r).get("gap_pp"), ".2f", sign=True)),
     ("  CPU per echo agent tick [us]",
      lambda r: _f((_echo(r).get("cpu") or {}).get("agent_cpu_us_per_tick"), ".0f")),
+    ("  plant sim/wall rate; stalls",
+     lambda r: f"{_f(_echo(r).get('real_time_factor'), '.3f')}; "
+               f"{_f(_echo(r).get('plant_stalls'), 'd')}"),
+    ("  plant CPU per force [us]", lambda r: _f(_echo(r).get("plant_cpu_us_per_force"))),
 )  # fmt: skip
 
 
@@ -507,7 +531,7 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
         lines.append(line)
     if any(t.get("echo_status") == "MISS" for t in targets):
         lines.append(
-            "echo agents: one process per agent that only answers with a zero force "
+            "echo agents: agents that only answer with a zero force, laid out as the firmware "
             "(--echo-floor); where they miss a target, this machine misses it before any "
             "firmware runs"
         )
@@ -567,17 +591,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--echo-agents",
         action="store_true",
-        help="agents that only answer the newest state with a zero force on their own 100 Hz "
-        "loop (deploy/bench/echo_agent.py): the floor one process per agent leaves on this "
-        "machine; "
-        "targets are not judged",
+        help="agents that only answer the newest state with a zero force on a 100 Hz loop "
+        "(deploy/bench/echo_agent.py; K to a process with --agents-per-process K): the floor "
+        "the processes and the bus leave on this machine; targets are not judged",
     )
     p.add_argument(
         "--echo-floor",
         action="store_true",
-        help="after each run, run the same N again with echo agents (as --echo-agents) and "
-        "report their fresh-tick share beside the firmware's, and on each target line whether "
-        "they met it: where they miss, the machine does (doubles the bench's time)",
+        help="after each run, run the same N again with echo agents (as --echo-agents, with "
+        "the same --agents-per-process) and report their fresh-tick share, the plant's rate "
+        "and its CPU per force beside the firmware's, and on each target line whether they met "
+        "it: where they miss, the machine does (doubles the bench's time)",
     )
     p.add_argument(
         "--keep-cpus-awake",
@@ -617,11 +641,6 @@ def resolve_rt_priority(text: str, log: Callable[[str], None]) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    for flag, given in (("--echo-agents", args.echo_agents), ("--echo-floor", args.echo_floor)):
-        if given and args.agents_per_process != 1:
-            print(f"eciton bench runtime: error: {flag} runs one agent per process",
-                  file=sys.stderr)  # fmt: skip
-            return 2
     if args.echo_agents and args.echo_floor:
         print(
             "eciton bench runtime: error: --echo-floor runs echo agents beside the firmware; "
