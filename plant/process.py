@@ -64,6 +64,22 @@ PLANT_COST_FILE = "plant-cost.json"  # beside the record: PlantProcess.cost of t
 FORCE_INBOX_MIN = 256
 
 
+def plant_bus_config(cfg: PlantRunConfig) -> BusConfig:
+    """The plant's session: the run's, with Zenoh's batched unicast transport, and in real
+    time with Zenoh stamping each force as it arrives (see plant.realtime).
+
+    Batched rather than low-latency (bus.config.BusConfig.low_latency): a link's transport is
+    low-latency only if both its ends ask for it, so this makes every link to the plant
+    batched, whatever the agents ask. An agent process of K agents puts K forces a tick on its
+    one link; batched, they reach the plant in one read, and the plant's Zenoh threads spent
+    about 2 us per force instead of 6-7 at 32 agents to a process (8 processes, 256 agents:
+    6 % of a core instead of 18 %), 25 % less with one agent per process, with the same
+    plant -> agent -> plant round trip (0.3-0.4 ms p50 either way, measured here).
+    """
+    stamp = cfg.bus.stamp_arrivals or not cfg.lockstep
+    return replace(cfg.bus, low_latency=False, stamp_arrivals=stamp)
+
+
 def force_inbox_capacity(expected_agents: int) -> int:
     """Samples the real-time plant's force ring keeps between two drains (oldest dropped)."""
     return max(FORCE_INBOX_TICKS * expected_agents, FORCE_INBOX_MIN)
@@ -232,8 +248,7 @@ class PlantProcess:
         writer = WriterProcess if cfg.record_writer == "process" else None
         with (
             RunRecorder(cfg.record_path, cfg.scenario, writer=writer) as recorder,
-            # Real time: Zenoh stamps each force as it arrives (see plant.realtime).
-            Bus(cfg.bus if cfg.lockstep else replace(cfg.bus, stamp_arrivals=True)) as bus,
+            Bus(plant_bus_config(cfg)) as bus,
         ):
             keys = self.keys
             inbox = None

@@ -179,22 +179,28 @@ class RealtimeStepper:
                 if self.stop.wait(wait):
                     break
                 continue
-            # The tick's membership changes (a stall's hundreds of stale agents and their
-            # recoveries) are one change for the verdict (plant.verdict).
-            with self.events.together():
-                if not self._tick(-wait):
-                    return "diverged"
-            tick = snapshot(core, self.presence.live_now(), time.monotonic(), self.judged_at)
-            self.metrics.on_tick(tick)
-            self.record.on_tick(tick)
-            for observe in self.tick_observers:
-                observe(tick)
-            self.record.write_due()
-            self.state.publish()
-            reason = core.finished()
+            reason = self.close_tick(-wait)
             if reason:
                 return reason
         return None
+
+    def close_tick(self, behind: float) -> str | None:
+        """Run the tick just past (``behind`` s late), show it to the observers and publish
+        the next state; why the run ends there, or None."""
+        core = self.core
+        # The tick's membership changes (a stall's hundreds of stale agents and their
+        # recoveries) are one change for the verdict (plant.verdict).
+        with self.events.together():
+            if not self._tick(behind):
+                return "diverged"
+        tick = snapshot(core, self.presence.live_now(), time.monotonic(), self.judged_at)
+        self.metrics.on_tick(tick)
+        self.record.on_tick(tick)
+        for observe in self.tick_observers:
+            observe(tick)
+        self.record.write_due()
+        self.state.publish()
+        return core.finished()
 
     def _tick(self, behind: float) -> bool:
         """Integrate the tick just past with the forces that arrived in it and judge their

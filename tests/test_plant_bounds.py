@@ -7,6 +7,7 @@ a plain sequential sum written out here.
 
 from __future__ import annotations
 
+import json
 import random
 
 from bus.messages import AgentForce
@@ -105,3 +106,19 @@ def test_expiry_on_the_rows_removes_exactly_the_forces_older_than_the_timeout():
     assert gone == sorted(f"a{i}" for i in range(40) if 0.3 - 0.01 * i > 0.05)
     assert sorted(core.forces) == sorted(f"a{i}" for i in range(40) if 0.3 - 0.01 * i <= 0.05)
     assert core.resultant().tolist()[0] == float(len(core.forces))
+
+
+def test_the_plant_session_is_batched_and_stamps_forces_in_real_time(tmp_path) -> None:
+    """Every link to the plant batched (a group's forces in one read); arrival stamps only
+    where the real-time stepper reads them."""
+    from bus.session import BusConfig
+    from plant.process import PlantRunConfig, plant_bus_config
+
+    bus = BusConfig(listen=("tcp/127.0.0.1:7447",))
+    assert bus.low_latency and not bus.stamp_arrivals
+    for clock in ("realtime", "lockstep"):
+        cfg = plant_bus_config(PlantRunConfig("r", bus, tmp_path / "r.mcap", clock=clock))
+        assert cfg.low_latency is False
+        assert cfg.stamp_arrivals is (clock == "realtime")
+        assert cfg.listen == bus.listen
+        assert json.loads(cfg.to_zenoh().get_json("transport/unicast/lowlatency")) is False
