@@ -68,6 +68,7 @@ __all__ = [
     "BusClosedError",
     "BusConfig",
     "BusError",
+    "ForceReader",
     "ForceRow",
     "Inbox",
     "Latest",
@@ -100,8 +101,9 @@ INVALID_SENDER = "?"
 
 MAX_SENDER_CHARS = 64  # a Zenoh id is at most 32 hex digits
 
-MEMO_ENTRIES = 65536  # Inbox.drain_forces: keys and senders whose reading is kept, at most
+MEMO_ENTRIES = 65536  # ForceReader: keys and senders whose reading is kept, at most
 _UNSEEN = object()
+_PUT = zenoh.SampleKind.PUT
 
 ForceRow = tuple[str, int, float, float, float, float | None, str]
 """One force as ``Inbox.drain_forces`` gives it: (agent_id, seq, f_x, f_y, dwell, arrival,
@@ -278,8 +280,7 @@ class Inbox(Generic[M]):
         self._msg_type = msg_type
         self._zsub: zenoh.Subscriber[Any] | None = None
         self.foreign_stamps = 0  # drain_stamped: samples stamped by another node (no arrival)
-        self._key_ids: dict[str, str | None] = {}  # drain_forces: key -> agent_id_in_key(key)
-        self._senders: dict[bytes, str] = {}  # drain_forces: attachment -> its sender
+        self._reader = ForceReader(bus)  # drain_forces
 
     def drain(self) -> list[tuple[str, M]]:
         """(key, message) for every valid sample that arrived since the last drain."""
@@ -322,65 +323,88 @@ class Inbox(Generic[M]):
     def drain_forces(self) -> list[ForceRow]:
         """``drain_stamped`` for an AgentForce inbox, as plain values: one ForceRow
         (agent_id, seq, f_x, f_y, dwell, arrival, sender) per valid sample, the same samples in
-        the same order, with the same arrivals and senders and the same rejections counted.
-
-        No message object is built per force: a sample the msgspec fast path accepts
-        (bus.messages.decode_force_fields) whose agent id is its key's is taken as it is; any
-        other goes through the Bus's one strict check, which rejects it by reason or accepts
-        it. The key -> agent id and attachment -> sender readings are kept (at most
-        MEMO_ENTRIES each: a sender that invents keys or ids finds the memo full, not the
-        plant's memory).
+        the same order, with the same arrivals and senders and the same rejections counted
+        (read by a ForceReader: no message object per force).
         """
         assert self._zsub is not None
         if self._msg_type is not AgentForce:
             raise TypeError(f"drain_forces drains AgentForce, this inbox {self._msg_type!r}")
-        bus = self._bus
-        samples = _pending_samples(self._zsub, bus)
+        samples = _pending_samples(self._zsub, self._bus)
         if not samples:
             return []
-        own_id = bus.zid
-        wall_minus_monotonic = time.time() - time.monotonic()
-        key_ids, senders = self._key_ids, self._senders
-        put, fast, accept = zenoh.SampleKind.PUT, decode_force_fields, bus._accept
-        out: list[ForceRow] = []
-        append = out.append
-        for sample in samples:
-            if sample.kind != put:
-                continue
-            fields = fast(sample.payload.to_bytes())
-            key = str(sample.key_expr)
-            key_id = key_ids.get(key, _UNSEEN)
-            if key_id is _UNSEEN:
-                key_id = agent_id_in_key(key)
-                if len(key_ids) < MEMO_ENTRIES:
-                    key_ids[key] = key_id
-            if fields is None or (key_id is not None and key_id != fields[0]):
-                accepted = accept(sample, AgentForce)  # decides, and counts a rejection
-                if accepted is None:
-                    continue
-                m = accepted[1]
-                agent_id, seq, (fx, fy), dwell = m.agent_id, m.seq, m.f, m.dwell
-            else:
-                agent_id, seq, fx, fy, _t_agent, dwell = fields
+        reader = self._reader
+        reader.stamps_from(time.time() - time.monotonic())  # read once per drain
+        foreign = reader.foreign_stamps
+        out = [row for row in map(reader.read, samples) if row is not None]
+        self.foreign_stamps += reader.foreign_stamps - foreign
+        return out
+
+
+class ForceReader:
+    """Reads AgentForce samples as plain values (ForceRow), for receivers of many forces.
+
+    A sample the msgspec fast path accepts (bus.messages.decode_force_fields) whose agent id
+    is its key's is taken as it is; any other goes through the Bus's one strict check, which
+    rejects it by reason or accepts it: the same verdicts, values and counts as decoding each
+    into an AgentForce. The key -> agent id and attachment -> sender readings are kept, at
+    most MEMO_ENTRIES each (a sender that invents keys or ids finds the memo full, not the
+    reader's memory). ``read`` gives the arrival from this session's stamp, on the monotonic
+    clock with the offset of the last ``stamps_from`` (None without one, and for a stamp put
+    on by another node, counted in ``foreign_stamps``).
+    """
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+        self._key_ids: dict[str, str | None] = {}  # key -> agent_id_in_key(key)
+        self._senders: dict[bytes, str] = {}  # attachment -> the sender it names
+        self._wall_minus_monotonic: float | None = None
+        self.foreign_stamps = 0
+
+    def stamps_from(self, wall_minus_monotonic: float | None) -> None:
+        """Turn stamps into arrivals with this offset (None: give no arrivals)."""
+        self._wall_minus_monotonic = wall_minus_monotonic
+
+    def read(self, sample: zenoh.Sample) -> ForceRow | None:
+        """The sample's ForceRow, or None for a deletion or a rejected sample (counted)."""
+        if sample.kind != _PUT:
+            return None
+        fields = decode_force_fields(sample.payload.to_bytes())
+        key = str(sample.key_expr)
+        key_ids = self._key_ids
+        key_id = key_ids.get(key, _UNSEEN)
+        if key_id is _UNSEEN:
+            key_id = agent_id_in_key(key)
+            if len(key_ids) < MEMO_ENTRIES:
+                key_ids[key] = key_id
+        if fields is None or (key_id is not None and key_id != fields[0]):
+            accepted = self._bus._accept(sample, AgentForce)  # decides, counts a rejection
+            if accepted is None:
+                return None
+            m = accepted[1]
+            agent_id, seq, (fx, fy), dwell = m.agent_id, m.seq, m.f, m.dwell
+        else:
+            agent_id, seq, fx, fy, _t_agent, dwell = fields
+        arrival = None
+        offset = self._wall_minus_monotonic
+        if offset is not None:
             stamp = sample.timestamp  # a hybrid logical clock time: UNIX epoch, 32.32 bits
-            arrival = None
             if stamp is not None:
-                if str(stamp.get_id()) == own_id:
-                    arrival = stamp.get_time_as_ntp64().as_secs_f64() - wall_minus_monotonic
+                if str(stamp.get_id()) == self._bus.zid:
+                    arrival = stamp.get_time_as_ntp64().as_secs_f64() - offset
                 else:
                     self.foreign_stamps += 1
-            attachment = sample.attachment
-            if attachment is None:
-                sender = UNNAMED_SENDER
-            else:
-                raw = attachment.to_bytes()
-                sender = senders.get(raw)
-                if sender is None:
-                    sender = _sender_in(raw)
-                    if len(senders) < MEMO_ENTRIES:
-                        senders[raw] = sender
-            append((agent_id, seq, fx, fy, dwell, arrival, sender))
-        return out
+        attachment = sample.attachment
+        if attachment is None:
+            sender = UNNAMED_SENDER
+        else:
+            raw = attachment.to_bytes()
+            senders = self._senders
+            sender = senders.get(raw)
+            if sender is None:
+                sender = _sender_in(raw)
+                if len(senders) < MEMO_ENTRIES:
+                    senders[raw] = sender
+        return agent_id, seq, fx, fy, dwell, arrival, sender
 
 
 class LivelinessInbox:
@@ -647,6 +671,35 @@ class Bus:
             sub = self._session.declare_subscriber(
                 key_expr, self._handler(on_sample, on_zenoh_thread)
             )
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+
+    def subscribe_forces(self, key_expr: str, on_force: Callable[[ForceRow], None]) -> None:
+        """``subscribe`` for AgentForce with ``with_sender``, as plain values: ``on_force(row)``
+        with the ForceRow (agent_id, seq, f_x, f_y, dwell, None, sender) of every valid force
+        on ``key_expr`` (read by a ForceReader: no message object per force; the arrival is
+        None, the receiver knows when it is called). Rejections and handler errors are counted
+        as ``subscribe`` counts them."""
+        self._check_open()
+        read, reject = ForceReader(self).read, self._reject
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            row = read(sample)
+            if row is None:
+                return
+            try:
+                on_force(row)
+            except BusClosedError:
+                if not self._closing:
+                    reject(HANDLER_ERROR, str(sample.key_expr), "handler used a closed bus",
+                           exc_info=True)  # fmt: skip
+            except Exception as exc:
+                reject(HANDLER_ERROR, str(sample.key_expr), f"{type(exc).__name__}: {exc}",
+                       exc_info=True)  # fmt: skip
+
+        try:
+            sub = self._session.declare_subscriber(key_expr, on_sample)
         except zenoh.ZError as exc:
             raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
         self._track(sub)

@@ -46,6 +46,7 @@ def _positive(name: str, v: float) -> None:
 # Agent programs that run several agents in one process (--members, agents_per_process > 1).
 GROUPED_PROGRAMS = ("agent_fw", "deploy.bench.echo_agent")
 
+
 @dataclass(frozen=True)
 class AgentSpec:
     agent_id: str

@@ -77,7 +77,8 @@ class LockstepBarrier:
         self.holding_until: float | None = None  # a tick held for its joiners, until then
         # Guarded by cond:
         self.open_tick = -1  # the tick whose answers count, -1 while none is open
-        self.answers: dict[str, tuple[AgentForce, float]] = {}  # answers tagged open_tick
+        self.answers: dict[str, tuple[tuple[float, float], float]] = {}  # tagged open_tick:
+        # agent -> (its force, when it came)
         self.waiting: set[str] = set()  # agents the open tick still waits for
         self.late_from: set[str] = set()  # who sent late answers, since the last tick closed
         self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
@@ -91,7 +92,18 @@ class LockstepBarrier:
     def on_force(self, msg: AgentForce, now: float, sender: str | None = None) -> None:
         """An answer (from session ``sender``; None: any); the one that completes the open
         tick runs it."""
-        agent_id = msg.agent_id
+        self.on_answer(msg.agent_id, msg.seq, msg.f, msg.dwell, now, sender)
+
+    def on_answer(
+        self,
+        agent_id: str,
+        seq: int,
+        f: tuple[float, float],
+        dwell: float,
+        now: float,
+        sender: str | None = None,
+    ) -> None:
+        """on_force of an answer given as plain values (bus.session.Bus.subscribe_forces)."""
         with self.cond:
             self.forces_received += 1
             presence = self.presence
@@ -107,12 +119,12 @@ class LockstepBarrier:
                 else:
                     presence.admit(agent_id, "AgentForce")  # counted: no token, or undeclared
                 return
-            self.metrics.answer_received(msg, now)
-            if msg.seq == self.open_tick:
+            self.metrics.answer(seq, dwell, now)
+            if seq == self.open_tick:
                 if agent_id in self.answers:  # the first answer to a tick is the one that acts
                     self.metrics.duplicate_answers += 1
                     return
-                self.answers[agent_id] = (msg, now)
+                self.answers[agent_id] = (f, now)
                 waiting = self.waiting
                 if agent_id in waiting:
                     waiting.discard(agent_id)
@@ -220,9 +232,9 @@ class LockstepBarrier:
             self._report_late(late)
             # Only answers tagged k act on tick k (answers holds nothing else), in id order.
             hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
-            for agent_id, (msg, received) in sorted(answers.items()):
+            for agent_id, (commanded, received) in sorted(answers.items()):
                 hw = hardware[agent_id]  # answers come from members only: declared
-                f, clamped = apply(agent_id, msg.f, hw.f_max, t)  # at tick k's sim time
+                f, clamped = apply(agent_id, commanded, hw.f_max, t)  # at tick k's sim time
                 self.metrics.forces_clamped += clamped
                 slots[agent_id] = ForceSlot(f, hw.r, k, received)
             core.set_forces(slots)

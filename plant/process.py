@@ -34,7 +34,7 @@ from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, AgentTelemetry
 from bus.scheduling import set_realtime_priority
-from bus.session import Bus, BusConfig
+from bus.session import Bus, BusConfig, ForceRow
 from bus.signals import StopSignals
 from plant.core import PlantConfig, PlantCore
 from plant.lockstep import JOIN_WAIT, LockstepBarrier
@@ -194,10 +194,11 @@ class PlantProcess:
             )  # fmt: skip
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
-    def _on_force(self, _key: str, msg: AgentForce, sender: str) -> None:
-        """Lockstep: an answer (on Zenoh's callback thread)."""
+    def _on_force(self, row: ForceRow) -> None:
+        """Lockstep: an answer (on Zenoh's callback thread), as plain values."""
         assert self.barrier is not None
-        self.barrier.on_force(msg, time.monotonic(), sender)
+        agent_id, seq, fx, fy, dwell, _arrival, sender = row
+        self.barrier.on_answer(agent_id, seq, (fx, fy), dwell, time.monotonic(), sender)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -270,7 +271,7 @@ class PlantProcess:
                 view,
             )
             if cfg.lockstep:
-                bus.subscribe(keys.all_forces, AgentForce, self._on_force, with_sender=True)
+                bus.subscribe_forces(keys.all_forces, self._on_force)
             bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware, with_sender=True)
             bus.subscribe(keys.all_telemetry, AgentTelemetry, self._on_telemetry, with_sender=True)
             bus.watch_liveliness(keys.all_alive, self._on_alive)

@@ -33,9 +33,25 @@ def test_tiny_bench_through_the_cli_with_floor_and_cpus_kept_awake(tmp_path, cap
     assert 0 < before < 10_000 and 0 < after < 10_000
 
 
+def test_grouped_run_with_its_grouped_floor_and_the_plant_s_cost(tmp_path, capsys):
+    """K agents to a process, and the bare barrier's echo agents K to a process too; the
+    plant's CPU per answer and per step from its own counters."""
+    rc = main(
+        ["bench", "lockstep", "--agents", "4", "--agents-per-process", "2", "--seconds", "0.5",
+         "--floor", "--json", "--out", str(tmp_path / "runs")]
+    )  # fmt: skip
+    assert rc == 0
+    (r,) = json.loads(capsys.readouterr().out)["results"]
+    assert r["agents_per_process"] == 2 and r["target"] is None
+    assert r["floor_real_time_factor"] > 0 and r["barrier_timeouts"] == 0
+    assert r["plant_cpu_us_per_force"] > 0 and r["plant_cpu_us_per_step"] > 0
+    assert 0 < r["plant_cpu_pct"] < 100 * 2  # (the plant's threads on at most 2 CPUs here)
+
+
 def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):
     def result(floor: float | None, awake: float | None, steal: float | None) -> Result:
-        return Result(4, 12.5, 1250.0, 10.0, 0.8, 0, 1.1, 20.0, floor, 1, awake, steal)
+        cost = {} if floor is None else {"plant_cpu_us_per_force": 8.5, "plant_cpu_pct": 41.0}
+        return Result(4, 12.5, 1250.0, 10.0, 0.8, 0, 1.1, 20.0, floor, 1, awake, steal, **cost)
 
     print_table([result(18.0, 16.0, 21.5), result(None, None, None)], seconds=10.0)
     lines = capsys.readouterr().out.splitlines()
@@ -45,7 +61,7 @@ def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):
     assert "bare bus RTF" in header and "RTF awake" in header and "steal %" in header
     assert [len(row) for row in rows] == [len(header)] * 2, "\n".join([header, *rows])
     assert "21.5" in rows[0] and "n/a" not in rows[0]
-    assert rows[1].count("n/a") == 3
+    assert rows[1].count("n/a") == 5
 
 
 def test_seconds_must_be_positive(capsys):

@@ -256,29 +256,40 @@ class _Barrier:
             self.cond.notify()
 
 
-def echo_command(run: str, endpoint: str, agent_id: str) -> list[str]:
-    """The command line of one lockstep echo agent (deploy/bench/echo_agent.py)."""
-    return [sys.executable, "-m", "deploy.bench.echo_agent", "--run", run, "--id", agent_id,
-            "--r=0.2,0.0", "--rate", repr(RATE), "--clock", "lockstep",
+def echo_command(run: str, endpoint: str, agent_id: str | list[str]) -> list[str]:
+    """The command line of one lockstep echo agent process (deploy/bench/echo_agent.py), of
+    several agents in one process for a list of ids."""
+    ids = [agent_id] if isinstance(agent_id, str) else agent_id
+    who = (
+        ["--id", ids[0], "--r=0.2,0.0"]
+        if len(ids) == 1
+        else ["--members", json.dumps([{"id": a, "r": [0.2, 0.0]} for a in ids])]
+    )
+    return [sys.executable, "-m", "deploy.bench.echo_agent", "--run", run, *who,
+            "--rate", repr(RATE), "--clock", "lockstep",
             "--connect", endpoint, "--exit-with-parent"]  # fmt: skip
 
 
-def barrier_ticks_per_s(n: int, ticks: int, run: str) -> float:
-    """Ticks per wall second of a bare barrier with n echo agents over the same bus."""
+def barrier_ticks_per_s(n: int, ticks: int, run: str, per_process: int = 1) -> float:
+    """Ticks per wall second of a bare barrier with n echo agents over the same bus, K =
+    ``per_process`` to a process, the plant's session as the plant opens it (batched
+    transport, plant.process.plant_bus_config)."""
     keys = RunKeys(run)
     endpoint = loopback_endpoint(free_loopback_port())
     barrier = _Barrier(n)
     procs: list[subprocess.Popen] = []
-    with Bus(BusConfig(mode="router", listen=(endpoint,))) as bus:
+    ids = [f"e{i}" for i in range(n)]
+    groups = [ids[i : i + per_process] for i in range(0, n, per_process)]
+    with Bus(BusConfig(mode="router", listen=(endpoint,), low_latency=False)) as bus:
         try:
             bus.subscribe(keys.all_forces, AgentForce, barrier.on_force)
             bus.watch_liveliness(keys.all_alive, barrier.on_alive)
             state_pub = bus.publisher(keys.state)
             events_pub = bus.publisher(keys.events)
-            for i in range(n):
+            for group in groups:
                 procs.append(
                     subprocess.Popen(
-                        echo_command(run, endpoint, f"e{i}"),
+                        echo_command(run, endpoint, group),
                         stdin=subprocess.DEVNULL,
                         stdout=subprocess.DEVNULL,
                     )

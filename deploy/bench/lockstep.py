@@ -48,6 +48,7 @@ from deploy.bench.floor import barrier_ticks_per_s
 from deploy.bench.tick import machine_speed_us, speed_line
 from deploy.host_cpu import StealWindow
 from deploy.launcher import Launcher, RunSpec, rim_agents
+from plant.process import PLANT_COST_FILE
 
 DEFAULT_AGENTS = (1, 4, 16, 64)
 TARGETS = {4: 20.0, 64: 2.0}  # N -> minimum real-time factor on a 2-core machine
@@ -130,6 +131,11 @@ class Result:
     agents_per_process: int = 1
     awake_real_time_factor: float | None = None  # with every CPU kept awake, --keep-cpus-awake
     steal_pct: float | None = None  # [% of all CPUs] the VM's host took during the run (steal)
+    # The plant's own CPU time over its run (plant.process.PlantProcess.cost): per answer
+    # received, per physics step (one a tick by default), and as a share of a core.
+    plant_cpu_us_per_force: float | None = None
+    plant_cpu_us_per_step: float | None = None
+    plant_cpu_pct: float | None = None
 
     @property
     def meets_target(self) -> bool | None:
@@ -186,6 +192,8 @@ def measure(
         steal_pct = steal.share()
     rtf = s.get("real_time_factor")
     wall = float(s["wall_time"])
+    cost_file = spec.record_path.parent / PLANT_COST_FILE
+    cost = json.loads(cost_file.read_text()) if cost_file.exists() else {}
     return Result(
         agents=n,
         real_time_factor=rtf,
@@ -197,6 +205,9 @@ def measure(
         target=TARGETS.get(n) if per_process == 1 else None,
         agents_per_process=per_process,
         steal_pct=steal_pct,
+        plant_cpu_us_per_force=cost.get("cpu_us_per_force"),
+        plant_cpu_us_per_step=cost.get("cpu_us_per_step"),
+        plant_cpu_pct=100.0 * cost["cpu_s"] / cost["wall_s"] if cost.get("wall_s") else None,
     )
 
 
@@ -218,7 +229,8 @@ def print_table(results: list[Result], seconds: float) -> None:
           f"{os.cpu_count()} CPUs")  # fmt: skip
     print(f"{'N':>4} {'K':>3} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
           f"{'cold start s':>13} {'steal %':>8}" + (f" {'bare bus RTF':>13}" if floor else "")
-          + (f" {'RTF awake':>10}" if awake else "") + f" {'target':>12}")  # fmt: skip
+          + (f" {'RTF awake':>10}" if awake else "")
+          + f" {'plant us/answer':>16} {'plant % core':>13} {'target':>12}")  # fmt: skip
     for r in results:
         verdict = "" if r.target is None else (
             f">={r.target:g}x " + ("ok" if r.meets_target else "MISSED")
@@ -230,13 +242,17 @@ def print_table(results: list[Result], seconds: float) -> None:
             f"{_fmt(r.steal_pct, '8.1f')}"
             + (f" {_fmt(r.floor_real_time_factor, '13.2f')}" if floor else "")
             + (f" {_fmt(r.awake_real_time_factor, '10.2f')}" if awake else "")
+            + f" {_fmt(r.plant_cpu_us_per_force, '16.1f')} {_fmt(r.plant_cpu_pct, '13.1f')}"
             + f" {verdict:>12}"
         )
     print("K: agents per process (the targets are for K = 1, one process per agent)")
     print("steal %: the share of this VM's CPU time its host took during the run (/proc/stat)")
+    print("plant us/answer, % core: the plant process's CPU time over its run (every thread) "
+          "per answer received, and over the run's wall time")  # fmt: skip
     if floor:
         print("bare bus RTF: the same barrier over bus.Bus with echo agents and no physics, "
-              "firmware, record or launcher monitor (the transport's ceiling here)")  # fmt: skip
+              "firmware, record or launcher monitor, K to a process as the run "
+              "(the transport's ceiling here)")  # fmt: skip
     if awake:
         print("RTF awake: the same run with every CPU kept awake by a SCHED_IDLE busy loop "
               "(--keep-cpus-awake); targets are judged on RTF")  # fmt: skip
@@ -265,7 +281,7 @@ def run(args: argparse.Namespace) -> int:
         for n in args.agents:
             # K > N would be one process of N agents, the same as K = N.
             sizes = sorted({min(k, n) for k in args.agents_per_process})
-            for i, k in enumerate(sizes):
+            for k in sizes:
                 if not args.json:
                     print(f"N = {n}, K = {k} ...", file=sys.stderr, flush=True)
                 try:
@@ -275,8 +291,8 @@ def run(args: argparse.Namespace) -> int:
                             n, args.seconds, out, args.physics_dt, k, keep_cpus_awake=True
                         ).real_time_factor
                         result = Result(**{**result.__dict__, "awake_real_time_factor": awake})
-                    if args.floor and i == 0:
-                        floor = barrier_ticks_per_s(n, ticks, _run_name("floor", n)) / RATE
+                    if args.floor:  # laid out as the run: K echo agents to a process
+                        floor = barrier_ticks_per_s(n, ticks, _run_name("floor", n), k) / RATE
                         result = Result(**{**result.__dict__, "floor_real_time_factor": floor})
                 except (RuntimeError, TimeoutError) as exc:
                     print(f"eciton bench lockstep: N = {n}, K = {k} failed: {exc}", file=sys.stderr)

@@ -712,20 +712,9 @@ def test_a_stamped_inbox_gives_each_message_its_arrival_time(
     assert arrivals[-1] <= done.items[0]  # stamped before the state that came after it
 
 
-def test_drain_forces_gives_what_drain_stamped_gives_and_rejects_by_the_same_reasons(
-    endpoint: str, open_buses: Callable[[BusConfig], Bus]
-) -> None:
-    """Two inboxes on one session's forces, one drained with drain_stamped and one with
-    drain_forces: the same forces as plain values, the same arrivals and senders, and each bad
-    sample rejected once by each, under the same reason."""
-    plant = open_buses(BusConfig(listen=(endpoint,), stamp_arrivals=True))
-    agent = open_buses(BusConfig(mode="client", connect=(endpoint,)))
-    stamped, plain = plant.inbox(K.all_forces, AgentForce), plant.inbox(K.all_forces, AgentForce)
-    done: Inbox[int] = Inbox()
-    plant.subscribe(K.state, PlantState, lambda _k, s: done.put(s.seq))
-    state_pub = agent.publisher(K.state)
-    assert agent.publisher(K.force("a1")).wait_for_subscribers(WAIT)
-    assert state_pub.wait_for_subscribers(WAIT)
+def put_odd_forces(agent: Bus) -> None:
+    """Forces good, lenient and bad (one of most decode reasons, a key mismatch, odd senders,
+    a deletion) on a1's and b-2's keys; the valid ones are tagged 1, 2, 8, 9, 10, 11, 12."""
     good = msgpack.packb(
         {"v": 2, "type": "AgentForce", "agent_id": "a1", "seq": 1, "f": [1.0, 2.0], "t_agent": 0.5}
     )
@@ -758,6 +747,23 @@ def test_drain_forces_gives_what_drain_stamped_gives_and_rejects_by_the_same_rea
     agent.put_raw(K.force("a1"), encode(force(11)), attachment=b"0123abcd")  # another sender
     agent._session.delete(K.force("a1"))  # a deletion is no force
     agent.put(K.force("a1"), AgentForce("a1", 12, (3.0, 4.0), 1.0, 0.5))
+
+
+def test_drain_forces_gives_what_drain_stamped_gives_and_rejects_by_the_same_reasons(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    """Two inboxes on one session's forces, one drained with drain_stamped and one with
+    drain_forces: the same forces as plain values, the same arrivals and senders, and each bad
+    sample rejected once by each, under the same reason."""
+    plant = open_buses(BusConfig(listen=(endpoint,), stamp_arrivals=True))
+    agent = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    stamped, plain = plant.inbox(K.all_forces, AgentForce), plant.inbox(K.all_forces, AgentForce)
+    done: Inbox[int] = Inbox()
+    plant.subscribe(K.state, PlantState, lambda _k, s: done.put(s.seq))
+    state_pub = agent.publisher(K.state)
+    assert agent.publisher(K.force("a1")).wait_for_subscribers(WAIT)
+    assert state_pub.wait_for_subscribers(WAIT)
+    put_odd_forces(agent)
     state_pub.put(state(0))  # after the forces on the same link: they are in when it is
     assert done.wait_for(lambda items: len(items) == 1)
     old = stamped.drain_stamped()
@@ -880,3 +886,39 @@ def test_by_default_zenoh_runs_on_one_runtime_and_none_keeps_its_pools() -> None
     acc and net threads beside app), and runtime_threads=None leaves Zenoh's pools alone."""
     assert zenoh_pools_of_a_bus("1") == {"app"}
     assert "rx" in zenoh_pools_of_a_bus("none")  # Zenoh's own reader pool
+
+
+def test_subscribe_forces_gives_what_subscribe_gives_and_rejects_by_the_same_reasons(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    """The lockstep plant's callback: the same forces as plain values, senders and rejections
+    as subscribe(..., with_sender=True) on the same samples; a handler error is counted."""
+    plant = open_buses(BusConfig(listen=(endpoint,)))
+    agent = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    msgs: Inbox[tuple] = Inbox()
+    rows: Inbox[tuple] = Inbox()
+    plant.subscribe(K.all_forces, AgentForce, lambda _k, m, sender: msgs.put((m, sender)),
+                    with_sender=True)  # fmt: skip
+
+    def on_row(row: tuple) -> None:
+        if row[1] == 12:
+            raise ValueError("a handler that fails")
+        rows.put(row)
+
+    plant.subscribe_forces(K.all_forces, on_row)
+    assert agent.publisher(K.force("a1")).wait_for_subscribers(WAIT)
+    put_odd_forces(agent)
+    assert msgs.wait_for(lambda items: len(items) == 7)
+    assert rows.wait_for(lambda items: len(items) == 6)
+    by_seq = {m.seq: (m, sender) for m, sender in msgs.items}
+    for agent_id, seq, fx, fy, dwell, arrival, sender in rows.items:
+        m, m_sender = by_seq[seq]
+        expected = (m.agent_id, m.f[0], m.f[1], m.dwell, None, m_sender)
+        assert (agent_id, fx, fy, dwell, arrival, sender) == expected
+    assert sorted(r[1] for r in rows.items) == [1, 2, 8, 9, 10, 11]
+    snapshot = plant.rejections.snapshot()
+    assert snapshot.pop(HANDLER_ERROR) == 1
+    assert snapshot == {
+        "not_msgpack": 2, "wrong_type": 2, "missing_field": 2, "non_finite": 2,
+        "removed_field": 2, "old_version": 2, "key_mismatch": 2,
+    }  # fmt: skip
