@@ -71,10 +71,10 @@ def plant_bus_config(cfg: PlantRunConfig) -> BusConfig:
     Batched rather than low-latency (bus.config.BusConfig.low_latency): a link's transport is
     low-latency only if both its ends ask for it, so this makes every link to the plant
     batched, whatever the agents ask. An agent process of K agents puts K forces a tick on its
-    one link; batched, they reach the plant in one read, and the plant's Zenoh threads spent
-    about 2 us per force instead of 6-7 at 32 agents to a process (8 processes, 256 agents:
-    6 % of a core instead of 18 %), 25 % less with one agent per process, with the same
-    plant -> agent -> plant round trip (0.3-0.4 ms p50 either way, measured here).
+    one link; batched, they reach the plant in one read, and Zenoh's own receive cost per force
+    falls to about a third at 32 agents to a process (less, but still less, with one agent per
+    process), with the same plant -> agent -> plant round trip (docs/benchmarks.md, `eciton
+    bench runtime`: the plant's CPU per force).
     """
     stamp = cfg.bus.stamp_arrivals or not cfg.lockstep
     return replace(cfg.bus, low_latency=False, stamp_arrivals=stamp)
