@@ -116,12 +116,12 @@ EVENT_QUEUE = 4096  # events waiting for QueuedOutlet's thread, at most
 class QueuedOutlet:
     """An outlet whose puts go out in order on a thread of its own, off the plant's tick.
 
-        For the events: each put costs Zenoh a send to every session of the swarm, and a stall's
-        hundreds of stale agents and their recoveries held the tick up long enough for the next
-        stall. The record has every event at once (EventLog writes it first); the wire gets them a moment
-    later, in the same order. Bounded: beyond ``capacity`` waiting messages a put is dropped
-        and counted (``dropped``). ``close()`` sends what waits, at most ``timeout`` s, and ends the
-        thread; a put after it goes out at once, on the caller's thread.
+    For the events: each put costs Zenoh a send to every session of the swarm, and a stall's
+    hundreds of stale agents and their recoveries held the tick up long enough for the next
+    stall. The record has every event at once (EventLog writes it first); the wire gets them
+    a moment later, in the same order. Bounded: beyond ``capacity`` waiting messages a put is
+    dropped and counted (``dropped``). ``close()`` sends what waits, at most ``timeout`` s,
+    and ends the thread; a put after it goes out at once, on the caller's thread.
     """
 
     def __init__(self, outlet: Outlet, capacity: int = EVENT_QUEUE) -> None:
