@@ -43,3 +43,44 @@ def test_an_event_with_lists_in_its_data_is_recorded_as_is_and_sent_as_json_text
     assert json.loads(sent.data["acting"]) == ["a0", "a1"]
     assert json.loads(sent.data["eigenvalues"]) == eig
     assert sent.data["stable"] is True and sent.data["n"] == 2
+
+
+class SlowWire:
+    """An outlet that records what it is given, failing on request."""
+
+    def __init__(self, fail_on: int = -1) -> None:
+        self.msgs: list = []
+        self.fail_on = fail_on
+
+    def put(self, msg) -> None:
+        if len(self.msgs) == self.fail_on:
+            self.fail_on = -1
+            raise RuntimeError("a put that fails")
+        self.msgs.append(msg)
+
+
+def test_a_queued_outlet_sends_in_order_off_the_caller_and_everything_by_its_close():
+    from plant.outlets import QueuedOutlet
+
+    wire = SlowWire(fail_on=3)
+    out = QueuedOutlet(wire, capacity=1000)
+    out.start()
+    for i in range(200):
+        out.put(i)
+    assert out.close(timeout=10.0)
+    assert wire.msgs == [i for i in range(200) if i != 3]  # in order; the failed one counted
+    assert out.failed == 1 and out.dropped == 0
+    out.put("late")  # after close: at once, on this thread
+    assert wire.msgs[-1] == "late"
+
+
+def test_a_queued_outlet_is_bounded_and_counts_what_it_dropped():
+    from plant.outlets import QueuedOutlet
+
+    wire = SlowWire()
+    out = QueuedOutlet(wire, capacity=5)  # not started: nothing is taken off the queue
+    for i in range(8):
+        out.put(i)
+    assert out.dropped == 3
+    assert out.close(timeout=1.0)  # never started: sends what waits here
+    assert wire.msgs == [0, 1, 2, 3, 4]

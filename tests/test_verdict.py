@@ -377,3 +377,47 @@ def test_a_killed_agent_whose_forces_stop_before_its_token_goes_is_killed():
     run.emit("stale", "a1", "no force for 0.05 s")
     run.emit("leave", "a1", "liveliness token withdrawn")
     assert [v["data"]["cause"] for v in run.verdicts()[1:]] == ["a1 killed"]
+
+
+def test_the_changes_of_one_held_stretch_are_one_verdict_with_every_cause():
+    """A tick's stale agents and their recoveries (EventLog.together): one verdict at the
+    release, for the set as it is then, naming every cause; none if the set came back."""
+    run = started()
+    n = len(run.verdicts())
+    run.observer.hold()
+    run.emit("stale", "a1", "no force")
+    run.emit("stale", "a2", "no force")
+    run.observer.hold()  # nested: only the outermost release concludes
+    run.t = 0.5
+    run.emit("stale", "a3", "no force")
+    run.observer.release()
+    assert len(run.verdicts()) == n  # still held
+    run.observer.release()
+    (v,) = run.verdicts()[n:]
+    assert v["data"]["acting"] == ["a0"]
+    assert run.observer.verdicts[-1].t == 0.5  # at the last change held
+    assert v["data"]["cause"] == "a1, a2, a3 stale"
+    run.observer.hold()
+    run.emit("recovered", "a1", "forces arrive again")
+    run.emit("stale", "a1", "no force")  # back where it was: no change, no verdict
+    run.observer.release()
+    assert len(run.verdicts()) == n + 1
+    run.observer.hold()
+    for a in ("a1", "a2", "a3"):
+        run.emit("recovered", a, "forces arrive again")
+    run.observer.release()
+    assert run.verdicts()[-1]["data"]["acting"] == ["a0", "a1", "a2", "a3"]
+    assert run.observer.verdicts[-1].t == 0.5
+
+
+def test_a_start_inside_a_held_stretch_is_the_starting_verdict():
+    run = Run()
+    run.observer.hold()
+    run.join("a0", 0.0)
+    run.join("a1", 120.0)
+    run.join("a2", 240.0)
+    run.emit("start", "", "realtime")
+    run.observer.release()
+    (v,) = run.verdicts()
+    assert v["data"]["acting"] == ["a0", "a1", "a2"]
+    assert v["data"]["cause"].endswith("present at the start")
