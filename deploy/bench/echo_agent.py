@@ -56,9 +56,10 @@ def run(args: argparse.Namespace) -> int:
 
     with StopSignals(lambda _name: stop.set()), Bus(config) as bus:
         members = [(a.agent_id, bus.publisher(keys.force(a.agent_id))) for a in agents]
-        for a in agents:  # declared before the token
+        for i, a in enumerate(agents):  # declared before the token
             hardware_pub = bus.publisher(keys.hardware(a.agent_id))
-            hardware_pub.wait_for_subscribers(5.0)
+            if i == 0:  # one wait for the plant's subscription to every agent's key
+                hardware_pub.wait_for_subscribers(5.0)
             hardware_pub.put(AgentHardware(a.agent_id, a.r_i, a.f_max))
         bus.subscribe(keys.events, PlantEvent, on_event)
 
