@@ -84,3 +84,10 @@ def test_targets_say_whether_the_bare_bus_met_them_too(capsys):
     assert "transport alone misses" not in out  # the bare bus met every target
     print_table([result(4, 12.5, None)], seconds=10.0)
     assert "beside the bare bus" not in capsys.readouterr().out  # no --floor: no such lines
+
+
+def test_gains_are_the_paper_s_up_to_4_agents_and_scaled_beyond():
+    from deploy.bench.lockstep import bench_gains
+
+    assert bench_gains(1) == bench_gains(4) == (10.0, 5.0)
+    assert bench_gains(256) == (10.0 * 4 / 256, 5.0 * 4 / 256)

@@ -5,7 +5,8 @@ through the launcher: the plant and N agent processes, N agents evenly spaced on
 control, the whole duration (no end on settling). The figure is the plant's own
 `real_time_factor`: sim seconds integrated per wall second of its tick loop (the start-up of the
 processes is reported apart, as `cold_start_s`). Targets on a 2-core machine: >= 20x at N = 4
-and >= 2x at N = 64.
+and >= 2x at N = 64. Beyond 4 agents the gains are Table 1's times 4 / N (bench_gains), the
+N = 4 closed loop at every N: with fixed gains the loop diverges past 64 agents.
 
 With --agents-per-process K,K,... each N is run once per K with the agents K to a process
 (agent_fw/group.py); the targets are judged for K = 1 only.
@@ -53,6 +54,8 @@ from plant.process import PLANT_COST_FILE
 DEFAULT_AGENTS = (1, 4, 16, 64)
 TARGETS = {4: 20.0, 64: 2.0}  # N -> minimum real-time factor on a 2-core machine
 RATE = 100.0  # [Hz] control and tick rate
+PAPER_GAINS = (10.0, 5.0)  # (K_p, K_d) of the paper's Table 1
+GAINS_REFERENCE_N = 4  # beyond this many agents the gains are scaled down (bench_gains)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -158,6 +161,18 @@ class Result:
         }
 
 
+def bench_gains(n: int) -> tuple[float, float]:
+    """(K_p, K_d) of a run of n agents: Table 1's up to GAINS_REFERENCE_N agents, times
+    GAINS_REFERENCE_N / n beyond. The decentralized law's T is (n / 2) I for n evenly spaced
+    agents, so with fixed gains the loop gain grows with n until the sampled loop diverges
+    (past 64 agents at 100 Hz): the object's state goes non-finite, the agents refuse it and
+    every tick then waits out the barrier's deadline. Scaled, every n > 4 runs the n = 4 loop,
+    as `eciton bench runtime --gains scaled` does."""
+    kp, kd = PAPER_GAINS
+    k = min(1.0, GAINS_REFERENCE_N / n)
+    return kp * k, kd * k
+
+
 def _run_name(kind: str, n: int) -> str:
     return f"bench-{kind}-{n}-{os.getpid()}-{time.monotonic_ns() % 1_000_000}"
 
@@ -173,6 +188,7 @@ def measure(
     """One lockstep run of n agents (per_process to a process) for `seconds` of sim time."""
     angles = list(np.arange(n) * 360.0 / n)
     extra = () if physics_dt is None else ("--physics-dt", repr(physics_dt))
+    kp, kd = bench_gains(n)
     spec = RunSpec(
         run=_run_name("lockstep", n),
         agents=rim_agents(angles, 0.2),
@@ -183,6 +199,8 @@ def measure(
         end_on_settle=False,
         extra_plant_args=extra,
         agents_per_process=per_process,
+        kp=kp,
+        kd=kd,
     )
     side = keep_awake.side_processes() if keep_cpus_awake else ()
     with Launcher(spec, side_processes=side) as launcher:
