@@ -77,12 +77,14 @@ class LockstepBarrier:
         self.holding_until: float | None = None  # a tick held for its joiners, until then
         # Guarded by cond:
         self.open_tick = -1  # the tick whose answers count, -1 while none is open
-        self.answers: dict[str, tuple[AgentForce, float]] = {}  # answers tagged open_tick
+        self.answers: dict[str, tuple[tuple[float, float], float]] = {}  # tagged open_tick:
+        # agent -> (its force, when it came)
         self.waiting: set[str] = set()  # agents the open tick still waits for
         self.late_from: set[str] = set()  # who sent late answers, since the last tick closed
         self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
         self.result: str | None = None  # why the run ended (set by whoever ended it)
         self.done = False  # the loop is over: no callback may advance the plant
+        self.forces_received = 0  # valid AgentForce messages handed to on_force
         self.released: set[str] = set()  # timed out: not waited for until answering in time
         self.late_reported: set[str] = set()
 
@@ -90,8 +92,20 @@ class LockstepBarrier:
     def on_force(self, msg: AgentForce, now: float, sender: str | None = None) -> None:
         """An answer (from session ``sender``; None: any); the one that completes the open
         tick runs it."""
-        agent_id = msg.agent_id
+        self.on_answer(msg.agent_id, msg.seq, msg.f, msg.dwell, now, sender)
+
+    def on_answer(
+        self,
+        agent_id: str,
+        seq: int,
+        f: tuple[float, float],
+        dwell: float,
+        now: float,
+        sender: str | None = None,
+    ) -> None:
+        """on_force of an answer given as plain values (bus.session.Bus.subscribe_forces)."""
         with self.cond:
+            self.forces_received += 1
             presence = self.presence
             if sender is not None and not presence.from_claimant(agent_id, sender, "AgentForce"):
                 return  # a second session claiming a member's id: counted, never acts
@@ -105,12 +119,12 @@ class LockstepBarrier:
                 else:
                     presence.admit(agent_id, "AgentForce")  # counted: no token, or undeclared
                 return
-            self.metrics.answer_received(msg, now)
-            if msg.seq == self.open_tick:
+            self.metrics.answer(seq, dwell, now)
+            if seq == self.open_tick:
                 if agent_id in self.answers:  # the first answer to a tick is the one that acts
                     self.metrics.duplicate_answers += 1
                     return
-                self.answers[agent_id] = (msg, now)
+                self.answers[agent_id] = (f, now)
                 waiting = self.waiting
                 if agent_id in waiting:
                     waiting.discard(agent_id)
@@ -211,21 +225,22 @@ class LockstepBarrier:
         self.open_tick = -1
         self.answers = {}
         self.waiting = set()
-        if self.presence.pending:
-            self._apply_presence()
-        self._release(k, missing)
-        self._report_late(late)
-        # Only answers tagged k act on tick k (answers holds nothing else), in agent-id order.
-        hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
-        for agent_id, (msg, received) in sorted(answers.items()):
-            hw = hardware[agent_id]  # answers come from members only: declared
-            f, clamped = apply(agent_id, msg.f, hw.f_max, t)  # at tick k's sim time
-            self.metrics.forces_clamped += clamped
-            slots[agent_id] = ForceSlot(f, hw.r, k, received)
-        core.set_forces(slots)
-        for agent_id in sorted(self.released.intersection(answers)):
-            self.released.discard(agent_id)
-            self.events.emit("barrier_rejoin", agent_id, f"answered tick {k} in time")
+        with self.events.together():  # the tick's releases and rejoins: one verdict
+            if self.presence.pending:
+                self._apply_presence()
+            self._release(k, missing)
+            self._report_late(late)
+            # Only answers tagged k act on tick k (answers holds nothing else), in id order.
+            hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
+            for agent_id, (commanded, received) in sorted(answers.items()):
+                hw = hardware[agent_id]  # answers come from members only: declared
+                f, clamped = apply(agent_id, commanded, hw.f_max, t)  # at tick k's sim time
+                self.metrics.forces_clamped += clamped
+                slots[agent_id] = ForceSlot(f, hw.r, k, received)
+            core.set_forces(slots)
+            for agent_id in sorted(self.released.intersection(answers)):
+                self.released.discard(agent_id)
+                self.events.emit("barrier_rejoin", agent_id, f"answered tick {k} in time")
         tick = snapshot(core, live, time.monotonic())
         self.metrics.on_tick(tick)
         self.record.on_tick(tick)

@@ -34,13 +34,13 @@ from bus import security_options
 from bus.keys import RunKeys
 from bus.messages import AgentForce, AgentHardware, AgentTelemetry
 from bus.scheduling import set_realtime_priority
-from bus.session import Bus, BusConfig
+from bus.session import Bus, BusConfig, ForceRow
 from bus.signals import StopSignals
 from plant.core import PlantConfig, PlantCore
 from plant.lockstep import JOIN_WAIT, LockstepBarrier
 from plant.metrics import RunMetrics
 from plant.model import ObjectParams
-from plant.outlets import EventLog, Outlet, StatePublisher, ViewPublisher
+from plant.outlets import EventLog, Outlet, QueuedOutlet, StatePublisher, ViewPublisher
 from plant.presence import Presence
 from plant.realtime import ForceInbox, RealtimeStepper
 from plant.record import RunRecorder
@@ -60,7 +60,24 @@ REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
 # link receive buffer it arrived in (up to 64 kB: about 48 kB per waiting sample measured with
 # zenoh 1.10), so a ring of 32 ticks at 256 agents held some 400 MB.
 FORCE_INBOX_TICKS = 4
+PLANT_COST_FILE = "plant-cost.json"  # beside the record: PlantProcess.cost of the run
 FORCE_INBOX_MIN = 256
+
+
+def plant_bus_config(cfg: PlantRunConfig) -> BusConfig:
+    """The plant's session: the run's, with Zenoh's batched unicast transport, and in real
+    time with Zenoh stamping each force as it arrives (see plant.realtime).
+
+    Batched rather than low-latency (bus.config.BusConfig.low_latency): a link's transport is
+    low-latency only if both its ends ask for it, so this makes every link to the plant
+    batched, whatever the agents ask. An agent process of K agents puts K forces a tick on its
+    one link; batched, they reach the plant in one read, and Zenoh's own receive cost per force
+    falls to about a third at 32 agents to a process (less, but still less, with one agent per
+    process), with the same plant -> agent -> plant round trip (docs/benchmarks.md, `eciton
+    bench runtime`: the plant's CPU per force).
+    """
+    stamp = cfg.bus.stamp_arrivals or not cfg.lockstep
+    return replace(cfg.bus, low_latency=False, stamp_arrivals=stamp)
 
 
 def force_inbox_capacity(expected_agents: int) -> int:
@@ -155,6 +172,7 @@ class PlantProcess:
             )
             self.verdict = VerdictObserver(settings, self.events.emit, lambda: core.y.copy())
             self.events.listeners.append(self.verdict.on_event)
+            self.events.holders.append(self.verdict)
         publisher = StatePublisher(core, self.metrics, state, progress, cfg.lockstep)
         period = cfg.plant.tick_period
         self.driver: LockstepBarrier | RealtimeStepper
@@ -176,10 +194,11 @@ class PlantProcess:
             )  # fmt: skip
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
-    def _on_force(self, _key: str, msg: AgentForce, sender: str) -> None:
-        """Lockstep: an answer (on Zenoh's callback thread)."""
+    def _on_force(self, row: ForceRow) -> None:
+        """Lockstep: an answer (on Zenoh's callback thread), as plain values."""
         assert self.barrier is not None
-        self.barrier.on_force(msg, time.monotonic(), sender)
+        agent_id, seq, fx, fy, dwell, _arrival, sender = row
+        self.barrier.on_answer(agent_id, seq, (fx, fy), dwell, time.monotonic(), sender)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -230,8 +249,7 @@ class PlantProcess:
         writer = WriterProcess if cfg.record_writer == "process" else None
         with (
             RunRecorder(cfg.record_path, cfg.scenario, writer=writer) as recorder,
-            # Real time: Zenoh stamps each force as it arrives (see plant.realtime).
-            Bus(cfg.bus if cfg.lockstep else replace(cfg.bus, stamp_arrivals=True)) as bus,
+            Bus(plant_bus_config(cfg)) as bus,
         ):
             keys = self.keys
             inbox = None
@@ -241,16 +259,19 @@ class PlantProcess:
             # The live view's frames: built and published on a thread of their own, and only
             # while someone subscribes to plant/view.
             view = ViewPublisher(bus.publisher(keys.view), skip_unmatched=True)
+            # The events go out on a thread of their own (a burst does not hold up the tick).
+            events = QueuedOutlet(bus.publisher(keys.events))
+            events.start()
             self.wire(
                 recorder,
                 bus.publisher(keys.state),
                 bus.publisher(keys.progress),
-                bus.publisher(keys.events),
+                events,
                 inbox,
                 view,
             )
             if cfg.lockstep:
-                bus.subscribe(keys.all_forces, AgentForce, self._on_force, with_sender=True)
+                bus.subscribe_forces(keys.all_forces, self._on_force)
             bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware, with_sender=True)
             bus.subscribe(keys.all_telemetry, AgentTelemetry, self._on_telemetry, with_sender=True)
             bus.watch_liveliness(keys.all_alive, self._on_alive)
@@ -259,18 +280,22 @@ class PlantProcess:
             self.presence.apply()
             self.events.emit("start", detail=cfg.clock, agents=len(self.presence.seen))
             sim_wall_start = time.monotonic()
+            cpu_start = time.process_time()
             view.start()
             try:
                 reason = self.driver.run() or self.stop_reason or "stopped"
             finally:
                 view.close()
             sim_wall = time.monotonic() - sim_wall_start
+            self.write_cost(time.process_time() - cpu_start, sim_wall)
             self.presence.apply(final=True)
             summary = self.summary(reason, sim_wall, wall_start, bus.rejections.snapshot())
             if self.verdict is not None:  # the margins and predictions: after the run
                 summary["verdicts"] = self.verdict.finish(0.5 if self.stop_reason else 3.0)
                 summary["membership_events"] = list(self.verdict.history)
             self.events.emit("end", detail=reason)
+            if not events.close(timeout=2.0):
+                logger.warning("the run's last events did not go out within 2 s")
             with self.cond:
                 telemetry = list(self.metrics.telemetry.values())
             for t in telemetry:
@@ -278,6 +303,32 @@ class PlantProcess:
             recorder.summary(summary)
             bus.close(timeout=2.0)
         return summary
+
+    def cost(self, cpu_s: float, wall_s: float) -> dict[str, Any]:
+        """What the driver's run cost this process: its CPU time (every thread, Zenoh's
+        included) over the wall time, the valid forces it received and the physics steps and
+        ticks it ran, and the CPU per force and per step that makes."""
+        core, forces = self.core, self.driver.forces_received
+        steps = core.seq * core.config.substeps
+        return {
+            "clock": self.config.clock,
+            "cpu_s": cpu_s,
+            "wall_s": wall_s,
+            "forces_received": forces,
+            "physics_steps": steps,
+            "ticks": core.seq,
+            "cpu_us_per_force": 1e6 * cpu_s / forces if forces else None,
+            "cpu_us_per_step": 1e6 * cpu_s / steps if steps else None,
+        }
+
+    def write_cost(self, cpu_s: float, wall_s: float) -> None:
+        """The run's cost (``cost``) into PLANT_COST_FILE beside the record, for benchmarks:
+        a measurement of this process, not part of the run's record."""
+        path = self.config.record_path.parent / PLANT_COST_FILE
+        try:
+            path.write_text(json.dumps(self.cost(cpu_s, wall_s)))
+        except OSError:
+            logger.warning("could not write %s", path, exc_info=True)
 
     def summary(
         self, reason: str, sim_wall: float, wall_start: float, rejections: dict[str, int]

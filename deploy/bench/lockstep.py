@@ -5,7 +5,8 @@ through the launcher: the plant and N agent processes, N agents evenly spaced on
 control, the whole duration (no end on settling). The figure is the plant's own
 `real_time_factor`: sim seconds integrated per wall second of its tick loop (the start-up of the
 processes is reported apart, as `cold_start_s`). Targets on a 2-core machine: >= 20x at N = 4
-and >= 2x at N = 64.
+and >= 2x at N = 64. Beyond 4 agents the gains are Table 1's times 4 / N (bench_gains), the
+N = 4 closed loop at every N: with fixed gains the loop diverges past 64 agents.
 
 With --agents-per-process K,K,... each N is run once per K with the agents K to a process
 (agent_fw/group.py); the targets are judged for K = 1 only.
@@ -48,10 +49,13 @@ from deploy.bench.floor import barrier_ticks_per_s
 from deploy.bench.tick import machine_speed_us, speed_line
 from deploy.host_cpu import StealWindow
 from deploy.launcher import Launcher, RunSpec, rim_agents
+from plant.process import PLANT_COST_FILE
 
 DEFAULT_AGENTS = (1, 4, 16, 64)
 TARGETS = {4: 20.0, 64: 2.0}  # N -> minimum real-time factor on a 2-core machine
 RATE = 100.0  # [Hz] control and tick rate
+PAPER_GAINS = (10.0, 5.0)  # (K_p, K_d) of the paper's Table 1
+GAINS_REFERENCE_N = 4  # beyond this many agents the gains are scaled down (bench_gains)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -130,6 +134,11 @@ class Result:
     agents_per_process: int = 1
     awake_real_time_factor: float | None = None  # with every CPU kept awake, --keep-cpus-awake
     steal_pct: float | None = None  # [% of all CPUs] the VM's host took during the run (steal)
+    # The plant's own CPU time over its run (plant.process.PlantProcess.cost): per answer
+    # received, per physics step (one a tick by default), and as a share of a core.
+    plant_cpu_us_per_force: float | None = None
+    plant_cpu_us_per_step: float | None = None
+    plant_cpu_pct: float | None = None
 
     @property
     def meets_target(self) -> bool | None:
@@ -152,6 +161,18 @@ class Result:
         }
 
 
+def bench_gains(n: int) -> tuple[float, float]:
+    """(K_p, K_d) of a run of n agents: Table 1's up to GAINS_REFERENCE_N agents, times
+    GAINS_REFERENCE_N / n beyond. The decentralized law's T is (n / 2) I for n evenly spaced
+    agents, so with fixed gains the loop gain grows with n until the sampled loop diverges
+    (past 64 agents at 100 Hz): the object's state goes non-finite, the agents refuse it and
+    every tick then waits out the barrier's deadline. Scaled, every n > 4 runs the n = 4 loop,
+    as `eciton bench runtime --gains scaled` does."""
+    kp, kd = PAPER_GAINS
+    k = min(1.0, GAINS_REFERENCE_N / n)
+    return kp * k, kd * k
+
+
 def _run_name(kind: str, n: int) -> str:
     return f"bench-{kind}-{n}-{os.getpid()}-{time.monotonic_ns() % 1_000_000}"
 
@@ -167,6 +188,7 @@ def measure(
     """One lockstep run of n agents (per_process to a process) for `seconds` of sim time."""
     angles = list(np.arange(n) * 360.0 / n)
     extra = () if physics_dt is None else ("--physics-dt", repr(physics_dt))
+    kp, kd = bench_gains(n)
     spec = RunSpec(
         run=_run_name("lockstep", n),
         agents=rim_agents(angles, 0.2),
@@ -177,6 +199,8 @@ def measure(
         end_on_settle=False,
         extra_plant_args=extra,
         agents_per_process=per_process,
+        kp=kp,
+        kd=kd,
     )
     side = keep_awake.side_processes() if keep_cpus_awake else ()
     with Launcher(spec, side_processes=side) as launcher:
@@ -186,6 +210,8 @@ def measure(
         steal_pct = steal.share()
     rtf = s.get("real_time_factor")
     wall = float(s["wall_time"])
+    cost_file = spec.record_path.parent / PLANT_COST_FILE
+    cost = json.loads(cost_file.read_text()) if cost_file.exists() else {}
     return Result(
         agents=n,
         real_time_factor=rtf,
@@ -197,6 +223,9 @@ def measure(
         target=TARGETS.get(n) if per_process == 1 else None,
         agents_per_process=per_process,
         steal_pct=steal_pct,
+        plant_cpu_us_per_force=cost.get("cpu_us_per_force"),
+        plant_cpu_us_per_step=cost.get("cpu_us_per_step"),
+        plant_cpu_pct=100.0 * cost["cpu_s"] / cost["wall_s"] if cost.get("wall_s") else None,
     )
 
 
@@ -218,7 +247,8 @@ def print_table(results: list[Result], seconds: float) -> None:
           f"{os.cpu_count()} CPUs")  # fmt: skip
     print(f"{'N':>4} {'K':>3} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
           f"{'cold start s':>13} {'steal %':>8}" + (f" {'bare bus RTF':>13}" if floor else "")
-          + (f" {'RTF awake':>10}" if awake else "") + f" {'target':>12}")  # fmt: skip
+          + (f" {'RTF awake':>10}" if awake else "")
+          + f" {'plant us/answer':>16} {'plant % core':>13} {'target':>12}")  # fmt: skip
     for r in results:
         verdict = "" if r.target is None else (
             f">={r.target:g}x " + ("ok" if r.meets_target else "MISSED")
@@ -230,13 +260,17 @@ def print_table(results: list[Result], seconds: float) -> None:
             f"{_fmt(r.steal_pct, '8.1f')}"
             + (f" {_fmt(r.floor_real_time_factor, '13.2f')}" if floor else "")
             + (f" {_fmt(r.awake_real_time_factor, '10.2f')}" if awake else "")
+            + f" {_fmt(r.plant_cpu_us_per_force, '16.1f')} {_fmt(r.plant_cpu_pct, '13.1f')}"
             + f" {verdict:>12}"
         )
     print("K: agents per process (the targets are for K = 1, one process per agent)")
     print("steal %: the share of this VM's CPU time its host took during the run (/proc/stat)")
+    print("plant us/answer, % core: the plant process's CPU time over its run (every thread) "
+          "per answer received, and over the run's wall time")  # fmt: skip
     if floor:
         print("bare bus RTF: the same barrier over bus.Bus with echo agents and no physics, "
-              "firmware, record or launcher monitor (the transport's ceiling here)")  # fmt: skip
+              "firmware, record or launcher monitor, K to a process as the run "
+              "(the transport's ceiling here)")  # fmt: skip
     if awake:
         print("RTF awake: the same run with every CPU kept awake by a SCHED_IDLE busy loop "
               "(--keep-cpus-awake); targets are judged on RTF")  # fmt: skip
@@ -265,7 +299,7 @@ def run(args: argparse.Namespace) -> int:
         for n in args.agents:
             # K > N would be one process of N agents, the same as K = N.
             sizes = sorted({min(k, n) for k in args.agents_per_process})
-            for i, k in enumerate(sizes):
+            for k in sizes:
                 if not args.json:
                     print(f"N = {n}, K = {k} ...", file=sys.stderr, flush=True)
                 try:
@@ -275,8 +309,8 @@ def run(args: argparse.Namespace) -> int:
                             n, args.seconds, out, args.physics_dt, k, keep_cpus_awake=True
                         ).real_time_factor
                         result = Result(**{**result.__dict__, "awake_real_time_factor": awake})
-                    if args.floor and i == 0:
-                        floor = barrier_ticks_per_s(n, ticks, _run_name("floor", n)) / RATE
+                    if args.floor:  # laid out as the run: K echo agents to a process
+                        floor = barrier_ticks_per_s(n, ticks, _run_name("floor", n), k) / RATE
                         result = Result(**{**result.__dict__, "floor_real_time_factor": floor})
                 except (RuntimeError, TimeoutError) as exc:
                     print(f"eciton bench lockstep: N = {n}, K = {k} failed: {exc}", file=sys.stderr)
