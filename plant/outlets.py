@@ -101,13 +101,22 @@ class EventLog:
                 logger.warning("an event listener failed on %s", kind, exc_info=True)
 
 
+WIRE_LIST_MAX = 64  # a longer list (a verdict's acting agents in a large swarm) goes as its length
+
+
 def wire_data(data: dict[str, Any]) -> dict[str, Any]:
     """An event's data as PlantEvent carries it: scalars as they are, anything else (a list,
-    a map) as its JSON text."""
-    return {
-        k: v if v is None or isinstance(v, bool | int | float | str) else json.dumps(v)
-        for k, v in data.items()
-    }
+    a map) as its JSON text, and a list of more than WIRE_LIST_MAX items as its length, so that
+    the event stays within a message's bound (the record keeps it whole)."""
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        if v is None or isinstance(v, bool | int | float | str):
+            out[k] = v
+        elif isinstance(v, list | tuple) and len(v) > WIRE_LIST_MAX:
+            out[k] = len(v)
+        else:
+            out[k] = json.dumps(v)
+    return out
 
 
 EVENT_QUEUE = 4096  # events waiting for QueuedOutlet's thread, at most

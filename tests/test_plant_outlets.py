@@ -84,3 +84,13 @@ def test_a_queued_outlet_is_bounded_and_counts_what_it_dropped():
     assert out.dropped == 3
     assert out.close(timeout=1.0)  # never started: sends what waits here
     assert wire.msgs == [0, 1, 2, 3, 4]
+
+
+def test_a_verdict_of_hundreds_of_agents_fits_a_message_with_its_acting_list_as_a_count() -> None:
+    sink, wire = Sink(), Wire()
+    log = EventLog(Core(), sink, wire)
+    acting = [f"a{k}" for k in range(512)]
+    log.emit("verdict", "", "a7 killed -> 512 agents, stable", acting=acting, stable=True)
+    assert sink.events[0]["data"]["acting"] == acting  # the record keeps the list
+    [sent] = wire.received  # encoded and decoded within the message bound
+    assert sent.data["acting"] == 512 and sent.data["stable"] is True
