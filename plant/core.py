@@ -45,6 +45,8 @@ from plant.model import (
     rk4_step,
 )
 
+DIVERGED = 1e6  # ||e|| beyond which a run is ended as diverged
+
 RATING_TOLERANCE = 1e-9
 """A force within this relative margin of the rating is left as it is: an agent that clips its
 own force to f_max gets a norm a rounding away from f_max, either way, and a second clip would
@@ -314,8 +316,10 @@ class PlantCore:
         self.settle.update(self.t, self.error_norm())
 
     def finished(self) -> str | None:
-        """Why the run should end now ("settled", "duration"), or None."""
+        """Why the run should end now ("diverged", "settled", "duration"), or None."""
         c = self.config
+        if not np.all(np.isfinite(self.y)) or self.error_norm() > DIVERGED:
+            return "diverged"
         if c.end_on_settle and self.settle.held_for(self.t) >= c.settle_hold:
             return "settled"
         if self.t >= c.duration - 1e-12:

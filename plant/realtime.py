@@ -43,7 +43,7 @@ import numpy as np
 from agent_fw.faults import FaultWindow
 from agent_fw.live_faults import LiveFaults
 from plant.actuators import ActuatorModel, FaultTimeline, emit_due
-from plant.core import PlantCore
+from plant.core import DIVERGED, PlantCore
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
@@ -55,7 +55,6 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 MAX_CATCH_UP = 1.0  # [s] behind wall time beyond which the plant re-anchors its clock
-DIVERGED = 1e6  # ||e|| beyond which a run is ended as diverged
 SEQ_AHEAD = "seq_ahead"  # tagged with a state the plant has not published
 SEQ_STALE = "seq_stale"  # tagged with a state older than the staleness timeout in ticks
 SEQ_BACKWARDS = "seq_backwards"  # tagged below the agent's last admitted force

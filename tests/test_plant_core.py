@@ -118,6 +118,17 @@ def test_the_core_reports_settled_only_after_the_hold():
     assert c.finished() == "settled"
 
 
+def test_the_core_reports_a_diverged_object_in_either_clock():
+    c = core()
+    assert c.finished() is None
+    c.y = c.y.copy()  # each step makes a new state (the error is computed once per state)
+    c.y[0] = 2e6  # 2000 km off: past the bound of 1e6
+    assert c.finished() == "diverged"
+    c.y = c.y.copy()
+    c.y[0] = float("nan")
+    assert c.finished() == "diverged"
+
+
 def test_the_resultant_of_one_state_sums_only_the_forces_computed_from_it():
     """Lockstep's tick k acts with the forces tagged k alone (``resultant(only_seq=k)``)."""
     c = core()
