@@ -277,6 +277,7 @@ def compose_view(
         seqs = {a: f["state_seq"] for a, f in acting.items()}
         for agent in frame["agents"]:
             agent["force_seq"] = seqs.get(agent["id"])
+        frame["omitted"] = view.omitted  # acting agents beyond one message, not drawn
     return frame
 
 

@@ -130,3 +130,18 @@ def test_the_page_and_the_polled_frame_are_served_on_loopback():
     finally:
         server.stop()
     assert b"EventSource" in page_html()
+
+
+def test_a_live_frame_says_how_many_acting_agents_did_not_fit_its_message():
+    from bus.messages import PlantView, ViewForce
+    from deploy.live_view import FrameComposer, compose_view
+
+    scenario = {"agents": [{"agent_id": "a0", "r": [0.2, 0.0], "index": 0}],
+                "object": {"m": 1.0, "I": 1.0, "R": 0.2}, "target": [1.0, 1.0, 0.0]}  # fmt: skip
+    force = ViewForce((1.0, 0.0), (0.2, 0.0), 0)
+    frames = [
+        compose_view(FrameComposer(scenario), PlantView(1, 0.01, (0.0,) * 3, (1.0,) * 3, f, n))
+        for f, n in (({"a0": force}, 0), ({"a0": force}, 511))
+    ]
+    assert [f["omitted"] for f in frames if f is not None] == [0, 511]
+    assert b"more acting agents not drawn" in page_html()
