@@ -14,6 +14,7 @@ Conventions (object frame {O}, planar):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -152,6 +153,7 @@ def local_gain(r_i: object, a_i: object | None = None) -> np.ndarray:
 
 
 Rows2x3 = tuple[tuple[float, float, float], tuple[float, float, float]]
+Vec2 = tuple[float, float]
 
 
 def decentralized_force_floats(
@@ -253,3 +255,35 @@ def measured_attachment(r_i: object, noise: float, seed: int, agent_index: int) 
         return r.copy()
     rng = np.random.default_rng([int(seed), int(agent_index)])
     return r + noise * rng.standard_normal(2)
+
+
+class Actuator:
+    """Saturating motors: |f| <= f_max (norm clip, direction kept) and an optional rate limit.
+
+    In plain floats (this runs every control tick; see decentralized_force_floats).
+    """
+
+    def __init__(self, f_max: float | None, rate_limit: float | None) -> None:
+        self.f_max = f_max
+        self.rate_limit = rate_limit
+        self.f: Vec2 = (0.0, 0.0)
+        self._last_time: float | None = None
+
+    def apply(self, now: float, f_cmd: Vec2) -> tuple[Vec2, bool]:
+        fx, fy = f_cmd
+        saturated = False
+        if self.f_max is not None:
+            norm = math.hypot(fx, fy)
+            if norm > self.f_max:
+                scale = self.f_max / norm
+                fx, fy, saturated = fx * scale, fy * scale, True
+        if self.rate_limit is not None and self._last_time is not None:
+            max_step = self.rate_limit * max(0.0, now - self._last_time)
+            dx, dy = fx - self.f[0], fy - self.f[1]
+            norm = math.hypot(dx, dy)
+            if norm > max_step:
+                scale = max_step / norm
+                fx, fy, saturated = self.f[0] + dx * scale, self.f[1] + dy * scale, True
+        self._last_time = now
+        self.f = (fx, fy)
+        return self.f, saturated

@@ -21,15 +21,16 @@ force is not learned from, and a failsafe breaks the chain of successive states.
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from agent_fw.adaptive import AdaptiveBank, AdaptiveParams
 from agent_fw.control_law import (
+    Actuator,
     Gains,
     Rows2x3,
+    Vec2,
     as_vector,
     decentralized_force_floats,
     local_gain,
@@ -38,7 +39,6 @@ from agent_fw.control_law import (
 )
 from agent_fw.faults import FaultWindow
 
-Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
 CONTROLLERS = ("decentralized", "centralized", "adaptive")
@@ -129,38 +129,6 @@ class Outputs:
     seq: int  # plant state seq the force was computed from (-1: none, e.g. failsafe)
     phase: Phase
     saturated: bool
-
-
-class Actuator:
-    """Saturating motors: |f| <= f_max (norm clip, direction kept) and an optional rate limit.
-
-    In plain floats (this runs every control tick; see decentralized_force_floats).
-    """
-
-    def __init__(self, f_max: float | None, rate_limit: float | None) -> None:
-        self.f_max = f_max
-        self.rate_limit = rate_limit
-        self.f: Vec2 = (0.0, 0.0)
-        self._last_time: float | None = None
-
-    def apply(self, now: float, f_cmd: Vec2) -> tuple[Vec2, bool]:
-        fx, fy = f_cmd
-        saturated = False
-        if self.f_max is not None:
-            norm = math.hypot(fx, fy)
-            if norm > self.f_max:
-                scale = self.f_max / norm
-                fx, fy, saturated = fx * scale, fy * scale, True
-        if self.rate_limit is not None and self._last_time is not None:
-            max_step = self.rate_limit * max(0.0, now - self._last_time)
-            dx, dy = fx - self.f[0], fy - self.f[1]
-            norm = math.hypot(dx, dy)
-            if norm > max_step:
-                scale = max_step / norm
-                fx, fy, saturated = self.f[0] + dx * scale, self.f[1] + dy * scale, True
-        self._last_time = now
-        self.f = (fx, fy)
-        return self.f, saturated
 
 
 @dataclass

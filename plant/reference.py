@@ -43,6 +43,7 @@ from scipy.optimize import brentq
 
 from agent_fw.adaptive import AdaptiveBank, AdaptiveParams
 from agent_fw.control_law import (
+    Actuator,
     DegenerateFormationError,
     Gains,
     as_points,
@@ -315,37 +316,13 @@ class _Agent:
     K_rows: tuple[tuple[float, float, float], tuple[float, float, float]] | None
     joins_at: float  # [s] sim time from which it answers (0: from the start)
     gone_at: float  # [s] sim time of its first kill or leave (inf: none)
-    # Firmware state, fresh at the agent's first tick (agent_fw.firmware.Actuator, estimator):
-    f: Vec2 = (0.0, 0.0)
-    last_time: float | None = None
+    actuator: Actuator  # the firmware's saturation and rate limit, fresh at its first tick
     estimator: AdaptiveBank | None = None
     started: bool = False
 
     def member(self, t_k: float) -> bool:
         """Whether the agent answers the tick at sim time t_k (FaultWindow.active's compare)."""
         return self.joins_at <= t_k and not self.gone_at <= t_k
-
-    def actuate(
-        self, now: float, f_cmd: Vec2, f_max: float | None, rate_limit: float | None
-    ) -> tuple[Vec2, bool]:
-        """The firmware's saturation and rate limit (agent_fw.firmware.Actuator.apply)."""
-        fx, fy = f_cmd
-        saturated = False
-        if f_max is not None:
-            norm = math.hypot(fx, fy)
-            if norm > f_max:
-                scale = f_max / norm
-                fx, fy, saturated = fx * scale, fy * scale, True
-        if rate_limit is not None and self.last_time is not None:
-            max_step = rate_limit * max(0.0, now - self.last_time)
-            dx, dy = fx - self.f[0], fy - self.f[1]
-            norm = math.hypot(dx, dy)
-            if norm > max_step:
-                scale = max_step / norm
-                fx, fy, saturated = self.f[0] + dx * scale, self.f[1] + dy * scale, True
-        self.last_time = now
-        self.f = (fx, fy)
-        return self.f, saturated
 
 
 class _Swarm:
@@ -383,6 +360,7 @@ class _Swarm:
                     K_rows,
                     joins_at,
                     min(gone, default=math.inf),
+                    Actuator(scenario.f_max, scenario.rate_limit),
                 )
             )
         self.by_id = sorted(range(len(self.agents)), key=lambda c: self.agents[c].agent_id)
@@ -408,7 +386,7 @@ class _Swarm:
     def _commands(self, members: list[int], k: int, t_k: float, y: np.ndarray) -> dict[int, Vec2]:
         """Each member's firmware output for tick k (members in agent-id order)."""
         sc = self.scenario
-        gains, f_max, rate_limit = sc.gains, sc.f_max, sc.rate_limit
+        gains = sc.gains
         # The state as the plant's message carries it: plain floats.
         e = tuple(object_error(y, sc.params.target).tolist())
         e_dot = tuple(object_error_rate(y).tolist())
@@ -420,7 +398,7 @@ class _Swarm:
             f_all = (J_pinv @ phi(np.asarray(e), np.asarray(e_dot), gains)).reshape(-1, 2)
             for c, f in zip(members, f_all, strict=True):
                 f_cmd = (float(f[0]), float(f[1]))
-                out[c] = self.agents[c].actuate(t_k, f_cmd, f_max, rate_limit)[0]
+                out[c] = self.agents[c].actuator.apply(t_k, f_cmd)[0]
             return out
         for c in members:
             agent = self.agents[c]
@@ -439,7 +417,7 @@ class _Swarm:
             else:
                 f_cmd = decentralized_force_floats(agent.K_rows, e, e_dot, gains)
             agent.started = True
-            f, saturated = agent.actuate(t_k, f_cmd, f_max, rate_limit)
+            f, saturated = agent.actuator.apply(t_k, f_cmd)
             if saturated and agent.estimator is not None:
                 agent.estimator.mark_saturated(k)
             out[c] = f
