@@ -441,12 +441,14 @@ def test_liveliness_handler_errors_are_counted(pair: tuple[Bus, Bus]) -> None:
 
     def on_change(key: str, _alive: bool) -> None:
         calls.put(key)
-        raise ValueError("bug")
+        if key == K.alive("a1"):
+            raise ValueError("bug")
 
     plant.watch_liveliness(K.all_alive, on_change)
     agent.declare_token(K.alive("a1"))
     assert calls.wait_for(lambda xs: len(xs) == 1)
-    assert plant.wait_for_liveliness(K.alive("a1"), WAIT)
+    agent.declare_token(K.alive("a2"))  # handled after a1's change has been counted
+    assert calls.wait_for(lambda xs: len(xs) == 2)
     assert plant.rejections.snapshot() == {HANDLER_ERROR: 1}
 
 
@@ -908,14 +910,15 @@ def test_subscribe_forces_gives_what_subscribe_gives_and_rejects_by_the_same_rea
     plant.subscribe_forces(K.all_forces, on_row)
     assert agent.publisher(K.force("a1")).wait_for_subscribers(WAIT)
     put_odd_forces(agent)
-    assert msgs.wait_for(lambda items: len(items) == 7)
-    assert rows.wait_for(lambda items: len(items) == 6)
+    agent.put(K.force("a1"), force(13))  # delivered after 12: its handler error is counted by then
+    assert msgs.wait_for(lambda items: len(items) == 8)
+    assert rows.wait_for(lambda items: len(items) == 7)
     by_seq = {m.seq: (m, sender) for m, sender in msgs.items}
     for agent_id, seq, fx, fy, dwell, arrival, sender in rows.items:
         m, m_sender = by_seq[seq]
         expected = (m.agent_id, m.f[0], m.f[1], m.dwell, None, m_sender)
         assert (agent_id, fx, fy, dwell, arrival, sender) == expected
-    assert sorted(r[1] for r in rows.items) == [1, 2, 8, 9, 10, 11]
+    assert sorted(r[1] for r in rows.items) == [1, 2, 8, 9, 10, 11, 13]
     snapshot = plant.rejections.snapshot()
     assert snapshot.pop(HANDLER_ERROR) == 1
     assert snapshot == {
