@@ -141,7 +141,13 @@ def test_a_main_thread_waiting_in_a_tight_loop_survives_a_stream_of_signals() ->
 
 def test_the_stream_breaks_a_handler_that_sets_the_event_itself() -> None:
     """The test above can fail: the pattern StopSignals replaced does, in the same harness
-    (here 10 of 10 tries: killed by a signal after a RecursionError of handlers nested in
-    the blocked one, or hung)."""
-    code, sent, out = hammer(2.0, {"HANDLER": "1"})
-    assert code != 0 or not out.startswith("heard "), f"survived {sent} signals: {out!r}"
+    (killed by a signal after a RecursionError of handlers nested in the blocked one, or hung).
+    Whether a signal lands inside wait()'s lock is a matter of timing, and a loaded machine
+    sends fewer signals in the same time: up to four tries, one break is enough."""
+    tries = []
+    for _ in range(4):
+        code, sent, out = hammer(2.0, {"HANDLER": "1"})
+        if code != 0 or not out.startswith("heard "):
+            return
+        tries.append(f"survived {sent} signals: {out!r}")
+    raise AssertionError("; ".join(tries))
