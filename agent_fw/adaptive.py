@@ -84,6 +84,7 @@ the firmware, the reference simulator and the batched engine call the same funct
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,10 +107,12 @@ class AdaptiveParams:
     sat_hold: float = 0.2  # [s] after its own saturation an agent uses the scalar gain
     probe: float = 0.5  # probing term |q| / |v| until a candidate is learned (0: no probing)
     fit_tol: float = 1e-3  # first use of Theta: its cost <= fit_tol of the wrench's energy
+    track: float = 2.0  # reference tracking (A4): the command adds track * phi(e - e_ref)
+    track_max: float = 1.0  # the tracking term's norm is at most track_max * ||phi||
 
     def __post_init__(self) -> None:
         names = ("g0", "p0", "memory", "g_min", "g_max", "phi_min", "p_max", "p_trust", "s0")
-        names = (*names, "fit_tol")
+        names = (*names, "fit_tol", "track_max")
         for name in (*names, "sat_hold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -121,6 +124,8 @@ class AdaptiveParams:
                 f"adaptive g0 must lie in [g_min, g_max] = [{self.g_min}, {self.g_max}], "
                 f"got {self.g0}"
             )
+        if not (math.isfinite(self.track) and self.track >= 0):
+            raise ValueError(f"adaptive track must be a finite number >= 0, got {self.track!r}")
         lag = self.max_lag
         if isinstance(lag, bool) or not isinstance(lag, int) or not 0 <= lag <= 10:
             raise ValueError(f"adaptive max_lag must be an int in [0, 10], got {lag!r}")
@@ -159,6 +164,97 @@ def measured_wrench(
     dy = (s * vx1 + c * vy1) - (-s * vx0 + c * vy0)
     dw = e_dot0[..., 2] - e_dot1[..., 2]  # omega1 - omega0
     return np.stack([m * dx / h, m * dy / h, I * dw / h], axis=-1)
+
+
+def _error_rates(
+    e: np.ndarray, u: np.ndarray, F: np.ndarray, m: float, I: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """d/dt of the object-frame error e and of the body velocity u = (v_x, v_y, omega) under
+    the resultant F held in the object frame (eqs. 3-4 written in the error coordinates)."""
+    ex, ey = e[..., 0], e[..., 1]
+    vx, vy, w = u[..., 0], u[..., 1], u[..., 2]
+    de = np.stack([w * ey - vx, -w * ex - vy, -w], axis=-1)
+    du = np.stack([F[..., 0] / m + w * vy, F[..., 1] / m - w * vx, F[..., 2] / I], axis=-1)
+    return de, du
+
+
+def reference_step(
+    e: np.ndarray,
+    e_dot: np.ndarray,
+    h: float,
+    m: float,
+    I: float,
+    K_p: float | np.ndarray,
+    K_d: float | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The centralized sampled loop's next state (e, e_dot) after one control period h, eq. (A4).
+
+    F = phi(e) = K_p e + K_d e_dot held over h in the object frame, one RK4 step of the rigid
+    body (eqs. 3-4) in the error coordinates: e_xy' = omega (e_y, -e_x) - v, e_theta' = -omega,
+    v' = F_xy / m + omega (v_y, -v_x), omega' = M_z / I, with (v, omega) = -e_dot. Batched over
+    leading axes. One step per period: its local error is O(h^5) (about 1e-8 of the state at
+    100 Hz and Table 1 gains, far below what tracking corrects)."""
+    e = np.asarray(e, dtype=float)
+    u = -np.asarray(e_dot, dtype=float)
+    F = K_p * e - K_d * u  # phi(e), with e_dot = -u
+    a1, b1 = _error_rates(e, u, F, m, I)
+    a2, b2 = _error_rates(e + 0.5 * h * a1, u + 0.5 * h * b1, F, m, I)
+    a3, b3 = _error_rates(e + 0.5 * h * a2, u + 0.5 * h * b2, F, m, I)
+    a4, b4 = _error_rates(e + h * a3, u + h * b3, F, m, I)
+    e_next = e + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    u_next = u + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+    return e_next, -u_next
+
+
+def reference_step_floats(
+    e: Sequence[float],
+    e_dot: Sequence[float],
+    h: float,
+    m: float,
+    I: float,
+    K_p: float,
+    K_d: float,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """reference_step() for one agent in plain floats: the same equations.
+
+    A twin for speed (one RK4 step is four evaluations, where numpy's per-call overhead on
+    three numbers dominates a firmware tick); tests/test_adaptive.py checks the two agree."""
+    Fx = K_p * e[0] + K_d * e_dot[0]
+    Fy = K_p * e[1] + K_d * e_dot[1]
+    Mz = K_p * e[2] + K_d * e_dot[2]
+
+    def rates(s: tuple[float, ...]) -> tuple[float, ...]:
+        ex, ey, _, vx, vy, w = s
+        return (w * ey - vx, -w * ex - vy, -w, Fx / m + w * vy, Fy / m - w * vx, Mz / I)
+
+    s0 = (e[0], e[1], e[2], -e_dot[0], -e_dot[1], -e_dot[2])
+    k1 = rates(s0)
+    k2 = rates(tuple(a + 0.5 * h * b for a, b in zip(s0, k1, strict=True)))
+    k3 = rates(tuple(a + 0.5 * h * b for a, b in zip(s0, k2, strict=True)))
+    k4 = rates(tuple(a + h * b for a, b in zip(s0, k3, strict=True)))
+    s1 = [
+        a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4, strict=True)
+    ]
+    return (s1[0], s1[1], s1[2]), (-s1[3], -s1[4], -s1[5])
+
+
+def tracking_term(
+    phi_value: np.ndarray,
+    e_dev: np.ndarray,
+    e_dot_dev: np.ndarray,
+    K_p: float | np.ndarray,
+    K_d: float | np.ndarray,
+    params: AdaptiveParams,
+) -> np.ndarray:
+    """track * phi(e - e_ref) with its norm clipped to track_max * ||phi(e)||, eq. (A4).
+
+    e_dev, e_dot_dev: the state's deviation from the reference. The clip keeps the command
+    within (1 + track_max) of the one without tracking, whatever the deviation."""
+    term = params.track * (K_p * e_dev + K_d * e_dot_dev)
+    size = np.linalg.norm(term, axis=-1, keepdims=True)
+    limit = params.track_max * np.linalg.norm(phi_value, axis=-1, keepdims=True)
+    return term * np.where(size > limit, limit / np.where(size > 0, size, 1.0), 1.0)
 
 
 @dataclass
@@ -335,10 +431,14 @@ class AdaptiveBank:
         m: float | np.ndarray,
         I: float | np.ndarray,
         batch: tuple[int, ...] = (),
+        *,
+        K_p: float | np.ndarray,
+        K_d: float | np.ndarray,
     ) -> None:
         self.params = params
         self.period = period
         self.m, self.I = m, I
+        self.K_p, self.K_d = K_p, K_d  # phi's gains (arrays: broadcast to (*batch, 1))
         self.lam = params.forgetting(period)
         self.batch = batch
         self.lags = params.max_lag + 1
@@ -349,11 +449,14 @@ class AdaptiveBank:
         self._seq = 0  # step()'s tick counter
         self.updates = np.zeros((*batch, self.lags), dtype=int)
         self._locked = np.zeros(batch, dtype=bool)  # a candidate has passed fit_tol
+        self.reference: tuple[np.ndarray, np.ndarray] | None = None  # (e_ref, e_dot_ref) (A4)
 
     def reset_link(self) -> None:
-        """Forget the last state and commands (after a failsafe): the next pair spans a gap."""
+        """Forget the last state and commands (after a failsafe): the next pair spans a gap, and
+        the reference starts again from the next state."""
         self._prev = None
         self._history.clear()
+        self.reference = None
 
     def observe(self, seq: int, e: np.ndarray, e_dot: np.ndarray) -> None:
         """Update every lag candidate from (previous state, this one) where informative."""
@@ -378,6 +481,22 @@ class AdaptiveBank:
             self.updates += use
         if prev is None or seq != prev[0]:
             self._prev = (seq, e, e_dot)
+            self._advance_reference(prev is not None and seq == prev[0] + 1, e, e_dot)
+
+    def _advance_reference(self, successive: bool, e: np.ndarray, e_dot: np.ndarray) -> None:
+        """The reference one period on (A4), or anchored at the state (the first, after a gap)."""
+        if successive and self.reference is not None:
+            e_ref, e_dot_ref = self.reference
+            args = (self.period, self.m, self.I, self.K_p, self.K_d)
+            if self.batch == ():  # one agent (the firmware): the plain-float twin
+                a, b = reference_step_floats(e_ref.tolist(), e_dot_ref.tolist(), *args)
+                self.reference = (np.array(a), np.array(b))
+            else:
+                self.reference = reference_step(e_ref, e_dot_ref, *args)
+        else:
+            shape = (*self.batch, 3)
+            e_ref, e_dot_ref = np.broadcast_to(e, shape), np.broadcast_to(e_dot, shape)
+            self.reference = (e_ref.copy(), e_dot_ref.copy())
 
     def command(self, seq: int, phi_value: np.ndarray) -> np.ndarray:
         """v = G_hat^-1 phi for state seq, remembered for the updates it will be paired with."""
@@ -398,6 +517,8 @@ class AdaptiveBank:
         any_eligible = np.any(eligible, axis=-1)
         competing = np.where(any_eligible[..., None], eligible, ready)
         held = seq < self._hold_until
+        if params.track > 0 and self._prev is not None and self.reference is not None:
+            phi_b = phi_b + self._tracking(phi_b, held)
         G = gain_matrix(select_lag(self.estimate, competing), params, held | ~any_eligible)
         # The prior g0 I until every candidate has a sample: a delayed plant first shows W = 0,
         # which the lag-0 candidate would read as T = 0 (the largest commands).
@@ -418,6 +539,19 @@ class AdaptiveBank:
         for s in [s for s in self._history if s < seq - self.params.max_lag]:
             del self._history[s]
         return v
+
+    def _tracking(self, phi_value: np.ndarray, held: np.ndarray) -> np.ndarray:
+        """The tracking term for the current state and its phi. Where held (own saturation) the
+        reference is re-anchored at the state first: what a saturated swarm lost is not owed."""
+        assert self._prev is not None and self.reference is not None
+        _, e, e_dot = self._prev
+        e_ref, e_dot_ref = self.reference
+        here = np.broadcast_to(np.asarray(held, dtype=bool), self.batch)[..., None]
+        e_ref = np.where(here, np.broadcast_to(e, e_ref.shape), e_ref)
+        e_dot_ref = np.where(here, np.broadcast_to(e_dot, e_dot_ref.shape), e_dot_ref)
+        self.reference = (e_ref, e_dot_ref)
+        K_p, K_d = self.K_p, self.K_d
+        return tracking_term(phi_value, e - e_ref, e_dot - e_dot_ref, K_p, K_d, self.params)
 
     def mark_saturated(self, seq: int, saturated: np.ndarray | bool = True) -> None:
         """Which of the commands from state seq were clipped: not learned from, and the scalar

@@ -153,8 +153,9 @@ class Firmware:
         self.counters = Counters()
         self.estimator: AdaptiveBank | None = None
         if config.controller == "adaptive":
+            g = config.gains
             self.estimator = AdaptiveBank(
-                config.adaptive, config.period, config.mass, config.inertia
+                config.adaptive, config.period, config.mass, config.inertia, K_p=g.K_p, K_d=g.K_d
             )
 
     def calibrate(self) -> np.ndarray:

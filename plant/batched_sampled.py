@@ -123,7 +123,10 @@ def _run_group(members: list[Scenario], t_end: float, physics_dt: float) -> list
             raise ValueError("the adaptive members of a batch must share AdaptiveParams")
         width = n_max if np.any(limited & adaptive) else 1
         rows = np.flatnonzero(adaptive)  # the bank holds the adaptive members only
-        bank = AdaptiveBank(a, period, params.m, params.I, (rows.size, width))
+        bank = AdaptiveBank(
+            a, period, params.m, params.I, (rows.size, width),
+            K_p=K_p[rows][:, :, None], K_d=K_d[rows][:, :, None],
+        )  # fmt: skip
     delay = first.delay
 
     Y = np.zeros((B, ticks * n_sub + 1, 6))

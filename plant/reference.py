@@ -258,7 +258,10 @@ def adaptive_law(scenario: Scenario) -> Callable[[np.ndarray], np.ndarray]:
     K = decentralized_gains(scenario.r_hat())  # (N, 2, 3)
     gains, f_max, target = scenario.gains, scenario.f_max, scenario.params.target
     params = scenario.params
-    bank = AdaptiveBank(scenario.adaptive, 1.0 / scenario.rate, params.m, params.I, (scenario.N,))
+    bank = AdaptiveBank(
+        scenario.adaptive, 1.0 / scenario.rate, params.m, params.I, (scenario.N,),
+        K_p=gains.K_p, K_d=gains.K_d,
+    )  # fmt: skip
 
     def forces(y: np.ndarray) -> np.ndarray:
         e, e_dot = object_error(y, target), object_error_rate(y)
@@ -406,7 +409,9 @@ class _Swarm:
             if sc.controller == "adaptive":
                 if not agent.started:
                     p = sc.params
-                    agent.estimator = AdaptiveBank(sc.adaptive, 1.0 / sc.rate, p.m, p.I)
+                    agent.estimator = AdaptiveBank(
+                        sc.adaptive, 1.0 / sc.rate, p.m, p.I, K_p=gains.K_p, K_d=gains.K_d
+                    )
                 bank = agent.estimator
                 assert bank is not None
                 bank.observe(k, e, e_dot)

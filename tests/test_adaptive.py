@@ -11,7 +11,10 @@ from agent_fw.adaptive import (
     gain_matrix,
     initial_estimate,
     measured_wrench,
+    reference_step,
+    reference_step_floats,
     rls_update,
+    tracking_term,
 )
 from agent_fw.control_law import Gains
 from plant.model import ObjectParams, object_error, object_error_rate, rim_points, rk4_step
@@ -81,7 +84,7 @@ def test_no_update_without_excitation_or_when_told_not_to():
     np.testing.assert_array_equal(frozen.theta, est0.theta)
     np.testing.assert_array_equal(frozen.P, est0.P)
     # zero signal: the estimator object never updates below phi_min
-    est = AdaptiveBank(PARAMS, 0.01, 1.0, 1.0)
+    est = AdaptiveBank(PARAMS, 0.01, 1.0, 1.0, K_p=10.0, K_d=5.0)
     for k in range(200):
         est.observe(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         est.command(k, np.zeros(3))
@@ -105,7 +108,7 @@ def test_estimate_stays_bounded_under_noise_and_wrong_data():
 
 
 def test_saturated_command_is_not_learned_from():
-    est = AdaptiveBank(AdaptiveParams(max_lag=0), 0.01, 1.0, 1.0)
+    est = AdaptiveBank(AdaptiveParams(max_lag=0), 0.01, 1.0, 1.0, K_p=10.0, K_d=5.0)
     est.observe(0, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
     est.command(0, np.array([10.0, 10.0, 10.0]))
     est.mark_saturated(0)
@@ -160,7 +163,7 @@ def test_after_its_own_saturation_an_agent_uses_the_scalar_gain_for_sat_hold():
     """A trusted Theta is set aside for sat_hold (0.05 s = 5 ticks here) after a clipped force:
     v = phi / g_s, then Theta^-1 phi again."""
     params = AdaptiveParams(max_lag=0, sat_hold=0.05)
-    bank = AdaptiveBank(params, 0.01, 1.0, 1.0)
+    bank = AdaptiveBank(params, 0.01, 1.0, 1.0, K_p=10.0, K_d=5.0)
     rng = np.random.default_rng(4)
     bank.estimate = _excite(bank.estimate, T_KNOWN[None], rng, 200)
     bank.updates[:] = 200
@@ -179,11 +182,71 @@ def test_probing_learns_a_lopsided_arc_within_ticks():
     with it three samples span R^3 and the response is within 0.02 of the centralized one."""
     kw = dict(r=rim_points(18.0 * np.arange(6), 0.2), rate=100.0)
     central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
-    probed = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
-    plain = simulate(
-        Scenario(controller="adaptive", adaptive=AdaptiveParams(probe=0.0), **kw),
-        t_end=10.0,
-        method="rk4",
-    )
-    assert _rms_pose(probed.y, central.y) < 0.02
-    assert _rms_pose(plain.y, central.y) > 0.1
+
+    def adaptive(**params: float) -> np.ndarray:
+        sc = Scenario(controller="adaptive", adaptive=AdaptiveParams(**params), **kw)
+        return simulate(sc, t_end=10.0, method="rk4").y
+
+    # without tracking (A4), which would also make up for the slow start
+    assert _rms_pose(adaptive(track=0.0), central.y) < 0.02
+    assert _rms_pose(adaptive(track=0.0, probe=0.0), central.y) > 0.1
+
+
+def test_tracking_makes_up_for_the_start_on_a_lopsided_arc():
+    """The same arc: the ticks before Theta is learned leave the object behind the centralized
+    response; tracking the reference (A4) catches up, without it the lag stays."""
+    kw = dict(r=rim_points(18.0 * np.arange(6), 0.2), rate=100.0)
+    central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
+    tracked = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    untracked = Scenario(controller="adaptive", adaptive=AdaptiveParams(track=0.0), **kw)
+    assert _rms_pose(tracked.y, central.y) < 0.01
+    assert _rms_pose(simulate(untracked, t_end=10.0, method="rk4").y, central.y) > 0.015
+
+
+def test_the_reference_is_the_plants_centralized_sampled_loop():
+    """reference_step, in the error coordinates, against the plant's model in world
+    coordinates (plant.model.rk4_step at 1 ms) under F = phi held over each 10 ms period."""
+    p, gains, target = ObjectParams(m=2.0, I=0.5), Gains(10.0, 5.0), (1.0, 1.0, 1.0)
+    y = np.array([0.1, -0.2, 0.3, 0.4, -0.1, 0.8])
+    e_ref, e_dot_ref = object_error(y, target), object_error_rate(y)
+    floats = (e_ref.tolist(), e_dot_ref.tolist())
+    for _ in range(150):
+        e, e_dot = object_error(y, target), object_error_rate(y)
+        F = gains.K_p * e + gains.K_d * e_dot
+        for _ in range(10):
+            y = rk4_step(y, F, 1e-3, p)
+        e_ref, e_dot_ref = reference_step(e_ref, e_dot_ref, 0.01, p.m, p.I, gains.K_p, gains.K_d)
+        floats = reference_step_floats(*floats, 0.01, p.m, p.I, gains.K_p, gains.K_d)
+    np.testing.assert_allclose(e_ref, object_error(y, target), atol=1e-6)
+    np.testing.assert_allclose(e_dot_ref, object_error_rate(y), atol=1e-6)
+    np.testing.assert_allclose(floats[0], e_ref, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(floats[1], e_dot_ref, rtol=1e-12, atol=1e-14)
+
+
+def test_the_tracking_term_is_clipped_to_track_max_of_phi():
+    params = AdaptiveParams(track=2.0, track_max=0.5)
+    phi_value = np.array([2.0, 0.0, 0.0])
+    small = tracking_term(phi_value, np.array([0.01, 0.0, 0.0]), np.zeros(3), 10.0, 5.0, params)
+    np.testing.assert_allclose(small, [0.2, 0.0, 0.0])  # 2 * 10 * 0.01, under 0.5 * 2
+    big = tracking_term(phi_value, np.array([0.0, 1.0, 0.0]), np.zeros(3), 10.0, 5.0, params)
+    np.testing.assert_allclose(big, [0.0, 1.0, 0.0])  # 20 clipped to 0.5 * |phi| = 1
+
+
+def test_the_reference_starts_again_at_the_state_after_saturation_and_after_a_gap():
+    params = AdaptiveParams(max_lag=0, sat_hold=0.05)
+    bank = AdaptiveBank(params, 0.01, 1.0, 1.0, K_p=10.0, K_d=5.0)
+    states = [(np.array([1.0, 0.5, 0.3]) * (1 - 0.01 * k), np.full(3, -0.01 * k)) for k in range(6)]
+    bank.observe(0, *states[0])
+    bank.command(0, np.ones(3))
+    bank.observe(1, *states[1])
+    assert bank.reference is not None
+    assert not np.allclose(bank.reference[0], states[1][0])  # the reference's own motion
+    bank.mark_saturated(1)
+    bank.observe(2, *states[2])
+    bank.command(2, np.ones(3))  # held: re-anchored
+    np.testing.assert_array_equal(bank.reference[0], states[2][0])
+    np.testing.assert_array_equal(bank.reference[1], states[2][1])
+    bank.reset_link()
+    assert bank.reference is None
+    bank.observe(5, *states[5])  # after the gap: anchored at the first state again
+    np.testing.assert_array_equal(bank.reference[0], states[5][0])
