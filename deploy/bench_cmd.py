@@ -22,6 +22,7 @@ _SUB_BENCHES = (
     ("deploy.bench.callbacks", False),
     ("deploy.bench.view_cost", False),
     ("deploy.bench.faults", False),
+    ("deploy.bench.adaptive", False),
 )
 
 

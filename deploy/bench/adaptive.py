@@ -1,0 +1,243 @@
+"""`eciton bench adaptive`: the adaptive law in real time, beside the fixed and centralized laws.
+
+Two parts, each run by the launcher as `eciton run` runs it (the commands are printed, so any
+one run can be repeated by hand), at 100 Hz with Table 1 gains (K_p 10, K_d 5) on evenly spaced
+formations of radius 0.2 m:
+
+- Settling (--agents, default 32,64): for each N one run per law (centralized, the paper's fixed
+  decentralized law, adaptive), until settled or --seconds of sim time; the launcher groups the
+  agents as it would for `eciton run --agents N`. Reported: the settling time or the sim time
+  of divergence, the control delay's median, and adaptive / centralized with the goal of at
+  most 1.10.
+- Membership (--membership-agents, default 8; 0 skips it): half the swarm killed (every other
+  agent) and the swarm doubled (joiners half-way between) at t = 1 s, each run for every law
+  over 0-10 s. d(t) is the position distance to the centralized run with the same change, on
+  the sim-time grid (the centralized run interpolated at the other run's ticks). Reported:
+  d at the change, its largest value after it, and the return time: from the change to the
+  first tick after which d stays within 1 cm to the end ("never" if it is outside at the end).
+
+Real time on a shared machine: each figure is one run, and the plant's real-time factor and
+the host's steal are printed beside it so that a run the machine held back can be told apart.
+Measures and reports; it asserts nothing. Exit code 1 if a run failed to start or end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deploy.scenario_args import count_list, positive_float
+
+LAWS = ("centralized", "decentralized", "adaptive")
+LAW_NAMES = {"centralized": "centralized", "decentralized": "fixed", "adaptive": "adaptive"}
+CHANGE_T = 1.0  # [s] when agents die or join
+WINDOW = 10.0  # [s] the membership runs' sim time
+WITHIN = 0.01  # [m] "back at the centralized response"
+GOAL = 1.10  # adaptive settling time / centralized settling time
+
+
+@dataclass(frozen=True)
+class Case:
+    """One run: its label, its law and its `eciton run` arguments."""
+
+    label: str
+    law: str
+    argv: tuple[str, ...]
+
+
+def settling_cases(agents: Sequence[int], seconds: float) -> list[Case]:
+    return [
+        Case(
+            f"N = {n}", law, ("--agents", str(n), "--controller", law, "--duration", f"{seconds:g}")
+        )
+        for n in agents
+        for law in LAWS
+    ]
+
+
+def membership_cases(n: int) -> list[Case]:
+    """Every other agent killed, and n joiners half-way between the agents, at CHANGE_T."""
+    killed = "+".join(f"a{i}" for i in range(1, n, 2))
+    joins: list[str] = []
+    for i in range(n):
+        joins += ["--join", f"{360.0 / n * (i + 0.5):g}@{CHANGE_T:g}"]
+    changes = {
+        f"N = {n}, every other killed": ("--fault", f"kill:{killed}@{CHANGE_T:g}"),
+        f"N = {n}, doubled (joiners between)": tuple(joins),
+    }
+    base = ("--agents", str(n), "--duration", f"{WINDOW:g}", "--no-end-on-settle")
+    return [
+        Case(label, law, (*base, "--controller", law, *extra))
+        for label, extra in changes.items()
+        for law in LAWS
+    ]
+
+
+def distance_to(t: np.ndarray, xy: np.ndarray, t_ref: np.ndarray, xy_ref: np.ndarray) -> np.ndarray:
+    """|xy(t) - xy_ref(t)| at the times t, xy_ref interpolated linearly on its own grid t_ref
+    (held at its ends)."""
+    ref = np.stack([np.interp(t, t_ref, xy_ref[:, 0]), np.interp(t, t_ref, xy_ref[:, 1])], axis=1)
+    return np.linalg.norm(xy - ref, axis=1)
+
+
+def return_time(t: np.ndarray, d: np.ndarray, change: float, within: float) -> float | None:
+    """Time after ``change`` from which d <= within to the end; 0.0 if it never left, None if it
+    is outside at the last sample."""
+    outside = np.flatnonzero((t >= change) & (d > within))
+    if outside.size == 0:
+        return 0.0
+    last = int(outside[-1])
+    return None if last == len(t) - 1 else float(t[last + 1] - change)
+
+
+def _run(case: Case, out_dir: Path, name: str, log: Callable[[str], None]) -> dict:
+    """One `eciton run` through the launcher; its summary and its record's (t, x, y)."""
+    from deploy import run_cmd
+    from deploy.host_cpu import StealWindow
+    from deploy.launcher import Launcher
+    from plant.record import read_record
+
+    parser = argparse.ArgumentParser()
+    run_cmd.register(parser.add_subparsers())
+    argv = [*case.argv, "--run-name", name, "--out", str(out_dir), "--no-plot", "--json"]
+    spec, note = run_cmd.spec_and_layout_note(parser.parse_args(["run", *argv]))
+    log(f"{case.label}, {LAW_NAMES[case.law]}: eciton run {' '.join(case.argv)}")
+    if note:
+        log(f"  {note}")
+    with Launcher(spec) as launcher:
+        launcher.start()
+        steal = StealWindow.begin()
+        summary = launcher.wait(progress=False, timeout=spec.duration * 4 + 60.0)
+        summary["host_steal_pct"] = steal.share()
+    record = read_record(spec.record_path)
+    summary["_t"] = record.state_array("t")
+    summary["_xy"] = record.state_array("pose")[:, :2]
+    summary["_per_process"] = spec.agents_per_process
+    return summary
+
+
+def _settled_text(s: dict) -> str:
+    if s.get("end_reason") == "diverged":
+        return f"**diverged** at {s['sim_time']:.2f} s"
+    if s.get("settling_time") is None:
+        return f"not settled in {s['sim_time']:.1f} s"
+    return f"settled {s['settling_time']:.2f} s"
+
+
+def _conditions(s: dict) -> str:
+    steal = s.get("host_steal_pct")
+    steal_text = "" if steal is None else f", steal {steal:.0f} %"
+    return (
+        f"rt {s['real_time_factor']:.3f}, delay p50 {s['control_delay_p50_ms']:.1f} ms{steal_text}"
+    )
+
+
+def settling_table(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
+    lines = [
+        "| N | per process | law | result | conditions |",
+        "|---|---|---|---|---|",
+    ]
+    ratios = []
+    for case, s in zip(cases, runs, strict=True):
+        lines.append(
+            f"| {case.label} | {s['_per_process']} | {LAW_NAMES[case.law]} | {_settled_text(s)} "
+            f"| {_conditions(s)} |"
+        )
+        if case.law == "adaptive":
+            cen = next(r for c, r in zip(cases, runs, strict=True)
+                       if c.label == case.label and c.law == "centralized")  # fmt: skip
+            a, c = s.get("settling_time"), cen.get("settling_time")
+            if a is None or c is None or s.get("end_reason") == "diverged":
+                ratios.append(f"{case.label}: adaptive / centralized settling: n/a (not settled)")
+            else:
+                verdict = "met" if a / c <= GOAL else "missed"
+                ratios.append(
+                    f"{case.label}: adaptive / centralized settling {a / c:.2f} "
+                    f"(goal <= {GOAL:.2f}: {verdict})"
+                )
+    return [*lines, "", *ratios]
+
+
+def membership_table(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
+    lines = [
+        f"| change | law | d at change [m] | max d after [m] | back within {WITHIN * 100:g} cm "
+        "after [s] | conditions |",
+        "|---|---|---|---|---|---|",
+    ]
+    for case, s in zip(cases, runs, strict=True):
+        if case.law == "centralized":
+            continue
+        cen = next(r for c, r in zip(cases, runs, strict=True)
+                   if c.label == case.label and c.law == "centralized")  # fmt: skip
+        t, d = s["_t"], distance_to(s["_t"], s["_xy"], cen["_t"], cen["_xy"])
+        if s.get("end_reason") == "diverged" or t.size == 0 or t[-1] < CHANGE_T:
+            cells = f"{_settled_text(s)} | | "
+        else:
+            k = int(np.searchsorted(t, CHANGE_T))
+            rt = return_time(t, d, CHANGE_T, WITHIN)
+            back = "never" if rt is None else f"{rt:.2f}"
+            cells = f"{d[k]:.4f} | {d[k:].max():.4f} | {back}"
+        lines.append(f"| {case.label} | {LAW_NAMES[case.law]} | {cells} | {_conditions(s)} |")
+    return lines
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "adaptive",
+        help="the adaptive law in real time: settling at 32 and 64 agents, agents killed "
+        "and joined, beside the fixed and centralized laws",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--agents", type=count_list, default=(32, 64), metavar="N,N,...",
+                   help="swarm sizes of the settling part (32,64)")  # fmt: skip
+    p.add_argument("--seconds", type=positive_float, default=15.0,
+                   help="sim time limit of a settling run [s] (15)")  # fmt: skip
+    p.add_argument("--membership-agents", type=int, default=8, metavar="N",
+                   help="swarm size of the membership part; 0 skips it (8)")  # fmt: skip
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="keep the runs in DIR (default: a temporary one, removed)")  # fmt: skip
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.membership_agents < 0 or args.membership_agents == 1:
+        print(
+            "eciton bench adaptive: error: --membership-agents must be 0 or >= 2", file=sys.stderr
+        )
+        return 2
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    with tempfile.TemporaryDirectory(prefix="eciton-bench-adaptive-") as tmp:
+        out_dir = Path(args.out) if args.out else Path(tmp)
+        settling = settling_cases(args.agents, args.seconds)
+        membership = membership_cases(args.membership_agents) if args.membership_agents else []
+        runs = []
+        try:
+            for i, case in enumerate([*settling, *membership]):
+                runs.append(_run(case, out_dir, f"bench-adaptive-{i}", log))
+        except (RuntimeError, TimeoutError, ValueError) as exc:
+            print(f"eciton bench adaptive: error: {exc}", file=sys.stderr)
+            return 1
+    print("eciton bench adaptive: real time, 100 Hz, K_p 10, K_d 5, evenly spaced, radius 0.2 m")
+    print("conditions: the plant's real-time factor (rt), the control delay's median, the "
+          "host's steal")  # fmt: skip
+    print()
+    print(f"Settling (until settled or {args.seconds:g} s of sim time):")
+    print()
+    print("\n".join(settling_table(settling, runs[: len(settling)])))
+    if membership:
+        print()
+        print(f"Membership (change at t = {CHANGE_T:g} s, 0-{WINDOW:g} s; d = position distance "
+              "to the centralized run with the same change):")  # fmt: skip
+        print()
+        print("\n".join(membership_table(membership, runs[len(settling) :])))
+    return 0
