@@ -49,6 +49,23 @@ the object moves: on an 18-degree arc the scalar phase lasted about 20 ticks and
 |T v - phi| ~ 1.2 |phi|, cost an RMS of 0.11-0.13 against the centralized response (each tick
 without the right resultant costs about 0.005 of it at Table 1 gains).
 
+Reference tracking (A4). Until Theta is learned (about 4 ticks) the resultant is not phi, and
+the object falls behind the centralized response; feeding phi alone afterwards leaves that lag
+to decay at the centralized loop's own pace (an RMS of 0.012-0.021 on the arcs). Each agent
+therefore runs the centralized sampled loop itself, from the first state it saw: the
+reference (e_ref, e_dot_ref) moves one period per tick under F = phi(e_ref) held over h, by the
+rigid body (eqs. 3-4) in the error coordinates (reference_step, one RK4 step per period), and
+the agent asks for
+
+    phi_k + c_k,   c_k = track phi(e_k - e_ref,k) clipped to ||c_k|| <= track_max ||phi_k||
+
+instead of phi_k (phi linear: the deviation from the reference is driven back with (1 + track)
+times phi's gains). Every input is the agent's own (the published states, m, I, phi's gains),
+so agents that saw the same states hold the same reference and (A2) still holds. The
+reference is anchored at the state again where it cannot be owed: after a gap (a failsafe,
+a lost state) and while the agent's own force is clipped (what a saturated swarm could not do
+is not made up for later).
+
 Safety and bounds.
 - Start: Theta_0 = g_0 I with g_0 large (default 50, i.e. N up to 100 is no stiffer than the
   centralized loop): the first commands are small at any N. With P_0 = p_0 I large the first
@@ -76,6 +93,11 @@ Assumptions, and where it fails.
   G_j is near T.
 - Directions of v that are never excited keep the prior g_0 there: the loop is slow (never
   stiff) in them.
+- The reference is the undelayed centralized loop from the state the agent first saw: an agent
+  that joins a moving swarm, or a delay of d periods, makes it differ from the centralized run
+  it is compared with. The tracking term then pulls toward it with at most track_max ||phi||.
+  A disturbance (a push, a stuck object) is driven back to the reference as well, not only
+  answered from where it left the object: up to (1 + track_max) times the centralized force.
 
 Everything here works on arrays with leading batch axes (one agent, N agents, B formations):
 the firmware, the reference simulator and the batched engine call the same functions.

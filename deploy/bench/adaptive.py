@@ -15,6 +15,8 @@ formations of radius 0.2 m:
   the sim-time grid (the centralized run interpolated at the other run's ticks). Reported:
   d at the change, its largest value after it, and the return time: from the change to the
   first tick after which d stays within 1 cm to the end ("never" if it is outside at the end).
+  The centralized law runs twice: the distance between its two runs is the floor of the others
+  (two real-time runs of one law differ by their timing).
 
 Real time on a shared machine: each figure is one run, and the plant's real-time factor and
 the host's steal are printed beside it so that a run the machine held back can be told apart.
@@ -44,11 +46,16 @@ GOAL = 1.10  # adaptive settling time / centralized settling time
 
 @dataclass(frozen=True)
 class Case:
-    """One run: its label, its law and its `eciton run` arguments."""
+    """One run: its label, its law, its `eciton run` arguments and its name in the tables."""
 
     label: str
     law: str
     argv: tuple[str, ...]
+    again: bool = False  # a second centralized run: the floor of the distance between runs
+
+    @property
+    def name(self) -> str:
+        return "centralized, again" if self.again else LAW_NAMES[self.law]
 
 
 def settling_cases(agents: Sequence[int], seconds: float) -> list[Case]:
@@ -62,7 +69,9 @@ def settling_cases(agents: Sequence[int], seconds: float) -> list[Case]:
 
 
 def membership_cases(n: int) -> list[Case]:
-    """Every other agent killed, and n joiners half-way between the agents, at CHANGE_T."""
+    """Every other agent killed, and n joiners half-way between the agents, at CHANGE_T; each
+    change run once per law and the centralized law once more (two real-time runs of one law
+    differ too: that distance is the floor of the others)."""
     killed = "+".join(f"a{i}" for i in range(1, n, 2))
     joins: list[str] = []
     for i in range(n):
@@ -72,11 +81,13 @@ def membership_cases(n: int) -> list[Case]:
         f"N = {n}, doubled (joiners between)": tuple(joins),
     }
     base = ("--agents", str(n), "--duration", f"{WINDOW:g}", "--no-end-on-settle")
-    return [
-        Case(label, law, (*base, "--controller", law, *extra))
-        for label, extra in changes.items()
-        for law in LAWS
-    ]
+    cases = []
+    for label, extra in changes.items():
+        cases += [Case(label, law, (*base, "--controller", law, *extra)) for law in LAWS]
+        cases.append(
+            Case(label, "centralized", (*base, "--controller", "centralized", *extra), True)
+        )
+    return cases
 
 
 def distance_to(t: np.ndarray, xy: np.ndarray, t_ref: np.ndarray, xy_ref: np.ndarray) -> np.ndarray:
@@ -107,7 +118,7 @@ def _run(case: Case, out_dir: Path, name: str, log: Callable[[str], None]) -> di
     run_cmd.register(parser.add_subparsers())
     argv = [*case.argv, "--run-name", name, "--out", str(out_dir), "--no-plot", "--json"]
     spec, note = run_cmd.spec_and_layout_note(parser.parse_args(["run", *argv]))
-    log(f"{case.label}, {LAW_NAMES[case.law]}: eciton run {' '.join(case.argv)}")
+    log(f"{case.label}, {case.name}: eciton run {' '.join(case.argv)}")
     if note:
         log(f"  {note}")
     with Launcher(spec) as launcher:
@@ -171,10 +182,10 @@ def membership_table(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for case, s in zip(cases, runs, strict=True):
-        if case.law == "centralized":
+        if case.law == "centralized" and not case.again:
             continue
         cen = next(r for c, r in zip(cases, runs, strict=True)
-                   if c.label == case.label and c.law == "centralized")  # fmt: skip
+                   if c.label == case.label and c.law == "centralized" and not c.again)  # fmt: skip
         t, d = s["_t"], distance_to(s["_t"], s["_xy"], cen["_t"], cen["_xy"])
         if s.get("end_reason") == "diverged" or t.size == 0 or t[-1] < CHANGE_T:
             cells = f"{_settled_text(s)} | | "
@@ -183,7 +194,7 @@ def membership_table(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
             rt = return_time(t, d, CHANGE_T, WITHIN)
             back = "never" if rt is None else f"{rt:.2f}"
             cells = f"{d[k]:.4f} | {d[k:].max():.4f} | {back}"
-        lines.append(f"| {case.label} | {LAW_NAMES[case.law]} | {cells} | {_conditions(s)} |")
+        lines.append(f"| {case.label} | {case.name} | {cells} | {_conditions(s)} |")
     return lines
 
 

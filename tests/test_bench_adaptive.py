@@ -1,0 +1,66 @@
+"""deploy/bench/adaptive.py: the distance to the centralized run, the return time, and the
+membership runs as `eciton run` reads them."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+
+from deploy import run_cmd
+from deploy.bench.adaptive import distance_to, membership_cases, return_time, settling_cases
+
+
+def test_return_time_is_from_the_change_to_the_first_sample_after_the_last_one_outside():
+    t = np.arange(0.0, 5.01, 0.5)  # 0, 0.5, ..., 5
+    d = np.array([0.0, 0.0, 0.05, 0.02, 0.005, 0.02, 0.004, 0.003, 0.002, 0.001, 0.0])
+    # outside (> 0.01) at t = 1.0, 1.5 and 2.5; within from t = 3.0 on
+    assert return_time(t, d, 1.0, 0.01) == pytest.approx(2.0)
+    assert return_time(t, np.zeros_like(t), 1.0, 0.01) == 0.0  # never left
+    still_out = d.copy()
+    still_out[-1] = 0.5
+    assert return_time(t, still_out, 1.0, 0.01) is None
+    before = np.where(t < 1.0, 1.0, 0.0)  # far only before the change: not counted
+    assert return_time(t, before, 1.0, 0.01) == 0.0
+
+
+def test_distance_interpolates_the_reference_on_its_own_grid():
+    t_ref = np.array([0.0, 1.0, 2.0])
+    xy_ref = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 2.0]])
+    t = np.array([0.5, 1.5, 3.0])
+    xy = np.array([[0.5, 0.0], [1.0, 0.0], [1.0, 5.0]])
+    np.testing.assert_allclose(distance_to(t, xy, t_ref, xy_ref), [0.0, 1.0, 3.0])
+
+
+def _spec(argv: tuple[str, ...]):
+    parser = argparse.ArgumentParser()
+    run_cmd.register(parser.add_subparsers())
+    args = parser.parse_args(["run", *argv, "--run-name", "x", "--out", "/nonexistent"])
+    return run_cmd.spec_from_args(args, cpus=2)
+
+
+def test_the_membership_runs_kill_every_other_agent_and_double_the_swarm_at_one_second():
+    cases = membership_cases(8)
+    laws = ["centralized", "decentralized", "adaptive", "centralized"]
+    assert [c.law for c in cases] == laws * 2
+    assert [c.again for c in cases] == [False, False, False, True] * 2
+    killed, doubled = _spec(cases[2].argv), _spec(cases[6].argv)
+    assert killed.controller == "adaptive" and not killed.end_on_settle
+    assert len(killed.agents) == 8 and killed.duration == 10.0
+    (kill,) = killed.faults
+    assert (kill.kind, kill.t, tuple(kill.agents)) == ("kill", 1.0, ("a1", "a3", "a5", "a7"))
+    assert len(doubled.joins) == 8 and {j.t for j in doubled.joins} == {1.0}
+    angles = sorted(
+        np.degrees(np.arctan2(j.agent.r_i[1], j.agent.r_i[0])) % 360 for j in doubled.joins
+    )
+    np.testing.assert_allclose(angles, [22.5 + 45.0 * i for i in range(8)])
+
+
+def test_the_settling_runs_are_one_per_law_and_n():
+    cases = settling_cases((32, 64), 15.0)
+    assert [(c.label, c.law) for c in cases] == [
+        (f"N = {n}", law) for n in (32, 64) for law in ("centralized", "decentralized", "adaptive")
+    ]
+    spec = _spec(cases[5].argv)
+    assert (len(spec.agents), spec.controller, spec.duration) == (64, "adaptive", 15.0)
