@@ -62,9 +62,10 @@ the agent asks for
 instead of phi_k (phi linear: the deviation from the reference is driven back with (1 + track)
 times phi's gains). Every input is the agent's own (the published states, m, I, phi's gains),
 so agents that saw the same states hold the same reference and (A2) still holds. The
-reference is anchored at the state again where it cannot be owed: after a gap (a failsafe,
-a lost state) and while the agent's own force is clipped (what a saturated swarm could not do
-is not made up for later).
+reference is anchored at the state again where it cannot be owed: after a failsafe or a gap of
+more than REFERENCE_GAP periods (a state or two missed move it on by as many periods), and
+while the agent's own force is clipped (what a saturated swarm could not do is not made up
+for later).
 
 Safety and bounds.
 - Start: Theta_0 = g_0 I with g_0 large (default 50, i.e. N up to 100 is no stiffer than the
@@ -111,6 +112,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+REFERENCE_GAP = 10  # [periods] a longer gap between states re-anchors the reference (A4)
+
 
 @dataclass(frozen=True)
 class AdaptiveParams:
@@ -125,7 +128,7 @@ class AdaptiveParams:
     p_max: float = 3e4  # cap on trace(P)
     p_trust: float = 1e3  # the full matrix is used once trace(P) <= p_trust
     s0: float = 1e-4  # weight of the prior g0 in the scalar estimate
-    max_lag: int = 2  # lag candidates 0..max_lag [ticks], each with its own estimate
+    max_lag: int = 5  # lag candidates 0..max_lag [ticks], each with its own estimate
     sat_hold: float = 0.2  # [s] after its own saturation an agent uses the scalar gain
     probe: float = 0.5  # probing term |q| / |v| until a candidate is learned (0: no probing)
     fit_tol: float = 1e-3  # first use of Theta: its cost <= fit_tol of the wrench's energy
@@ -503,18 +506,22 @@ class AdaptiveBank:
             self.updates += use
         if prev is None or seq != prev[0]:
             self._prev = (seq, e, e_dot)
-            self._advance_reference(prev is not None and seq == prev[0] + 1, e, e_dot)
+            self._advance_reference(0 if prev is None else seq - prev[0], e, e_dot)
 
-    def _advance_reference(self, successive: bool, e: np.ndarray, e_dot: np.ndarray) -> None:
-        """The reference one period on (A4), or anchored at the state (the first, after a gap)."""
-        if successive and self.reference is not None:
+    def _advance_reference(self, periods: int, e: np.ndarray, e_dot: np.ndarray) -> None:
+        """The reference ``periods`` periods on (A4: a state or two missed in real time are
+        periods the reference lived through), or anchored at the state: the first, after a
+        failsafe (reset_link), after more than REFERENCE_GAP periods without a state."""
+        if self.reference is not None and 1 <= periods <= REFERENCE_GAP:
             e_ref, e_dot_ref = self.reference
             args = (self.period, self.m, self.I, self.K_p, self.K_d)
-            if self.batch == ():  # one agent (the firmware): the plain-float twin
-                a, b = reference_step_floats(e_ref.tolist(), e_dot_ref.tolist(), *args)
-                self.reference = (np.array(a), np.array(b))
-            else:
-                self.reference = reference_step(e_ref, e_dot_ref, *args)
+            for _ in range(periods):
+                if self.batch == ():  # one agent (the firmware): the plain-float twin
+                    a, b = reference_step_floats(e_ref.tolist(), e_dot_ref.tolist(), *args)
+                    e_ref, e_dot_ref = np.array(a), np.array(b)
+                else:
+                    e_ref, e_dot_ref = reference_step(e_ref, e_dot_ref, *args)
+            self.reference = (e_ref, e_dot_ref)
         else:
             shape = (*self.batch, 3)
             e_ref, e_dot_ref = np.broadcast_to(e, shape), np.broadcast_to(e_dot, shape)

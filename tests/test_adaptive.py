@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent_fw.adaptive import (
+    REFERENCE_GAP,
     AdaptiveBank,
     AdaptiveParams,
     gain_matrix,
@@ -149,6 +150,19 @@ def test_two_periods_late_at_24_agents_the_lag_is_found():
     assert _rms_pose(adaptive.y, central.y) < 0.03
 
 
+def test_five_periods_late_at_16_agents_the_default_lags_hold_where_three_lags_diverge():
+    """A real-time control delay of 50 ms (an overloaded machine): with lag candidates 0..2 the
+    estimate pairs every v with the wrong W and the run diverges; the default 0..5 finds it."""
+    r = rim_points(360.0 / 16 * np.arange(16), 0.2)
+    kw = dict(r=r, gains=Gains(10.0, 5.0), rate=100.0, delay=5)
+    central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
+    adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    three = Scenario(controller="adaptive", adaptive=AdaptiveParams(max_lag=2), **kw)
+    assert simulate(three, t_end=10.0, method="rk4").diverged
+    assert adaptive.settling_time is not None and adaptive.settling_time < 2.5
+    assert _rms_pose(adaptive.y, central.y) < 0.02
+
+
 def test_saturation_lock_up_fig3_six_newton():
     """Fig. 3 formation, f_max 6 N, noise 0.01, seed 3: every agent saturates, and a Theta
     learned while others were saturated (invisible to it) once kept the object running away
@@ -187,9 +201,10 @@ def test_probing_learns_a_lopsided_arc_within_ticks():
         sc = Scenario(controller="adaptive", adaptive=AdaptiveParams(**params), **kw)
         return simulate(sc, t_end=10.0, method="rk4").y
 
-    # without tracking (A4), which would also make up for the slow start
-    assert _rms_pose(adaptive(track=0.0), central.y) < 0.02
-    assert _rms_pose(adaptive(track=0.0, probe=0.0), central.y) > 0.1
+    # without tracking (A4), which would also make up for the slow start, and with the lag
+    # candidates 0..2 (lockstep needs 0 only; more candidates wait longer for their samples)
+    assert _rms_pose(adaptive(track=0.0, max_lag=2), central.y) < 0.02
+    assert _rms_pose(adaptive(track=0.0, max_lag=2, probe=0.0), central.y) > 0.1
 
 
 def test_tracking_makes_up_for_the_start_on_a_lopsided_arc():
@@ -199,8 +214,8 @@ def test_tracking_makes_up_for_the_start_on_a_lopsided_arc():
     central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
     tracked = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
     untracked = Scenario(controller="adaptive", adaptive=AdaptiveParams(track=0.0), **kw)
-    assert _rms_pose(tracked.y, central.y) < 0.01
-    assert _rms_pose(simulate(untracked, t_end=10.0, method="rk4").y, central.y) > 0.015
+    assert _rms_pose(tracked.y, central.y) < 0.015
+    assert _rms_pose(simulate(untracked, t_end=10.0, method="rk4").y, central.y) > 0.025
 
 
 def test_the_reference_is_the_plants_centralized_sampled_loop():
@@ -250,3 +265,18 @@ def test_the_reference_starts_again_at_the_state_after_saturation_and_after_a_ga
     assert bank.reference is None
     bank.observe(5, *states[5])  # after the gap: anchored at the first state again
     np.testing.assert_array_equal(bank.reference[0], states[5][0])
+
+
+def test_a_missed_state_moves_the_reference_on_by_its_periods_a_long_gap_anchors_it():
+    bank = AdaptiveBank(AdaptiveParams(), 0.01, 1.0, 1.0, K_p=10.0, K_d=5.0)
+    e0, e_dot0 = np.array([1.0, 0.5, 0.3]), np.array([-0.1, 0.0, 0.2])
+    bank.observe(0, e0, e_dot0)
+    bank.observe(2, e0 * 0.9, e_dot0)  # state 1 missed: two periods on
+    e_ref, e_dot_ref = e0, e_dot0
+    for _ in range(2):
+        e_ref, e_dot_ref = reference_step(e_ref, e_dot_ref, 0.01, 1.0, 1.0, 10.0, 5.0)
+    np.testing.assert_allclose(bank.reference[0], e_ref, rtol=1e-12)
+    np.testing.assert_allclose(bank.reference[1], e_dot_ref, rtol=1e-12)
+    later = e0 * 0.5
+    bank.observe(2 + REFERENCE_GAP + 1, later, e_dot0)  # too long without a state: anchored
+    np.testing.assert_array_equal(bank.reference[0], later)

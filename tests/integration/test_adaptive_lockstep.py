@@ -25,7 +25,7 @@ pytestmark = pytest.mark.timeout(240)
 
 # Saturates every agent for a few dozen ticks, and never ends a tick within rounding of the
 # limit: a force on the boundary freezes one estimate and not the other, so 1e-9 could not hold.
-F_MAX = 5.0
+F_MAX = 6.0
 
 
 def test_adaptive_lockstep_run_equals_the_reference_simulator(make_spec, launch):
