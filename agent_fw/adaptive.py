@@ -77,6 +77,12 @@ Safety and bounds.
 - Bounds: the singular values of Theta are clipped to [g_min, g_max] after every update, so
   G_hat is always invertible and never asks for more than phi / g_min; trace(P) is capped at
   p_max, so a long stretch of one-directional excitation cannot wind the covariance up.
+- Fit guard: Theta is used only while its candidate's cost stays within fit_keep (5 %) of the
+  wrench's energy, J_d <= fit_keep s_ww,d; otherwise the scalar gain. In real time agents miss
+  and repeat states at their own ticks, their estimates and so their v differ, and W is then
+  not T v for any one agent's v: a Theta fitted to that can be far from T, and without the
+  guard a real-time run of 32 agents diverged in about one run of three (a few agents'
+  inverted Theta asking for hundreds of newtons). The scalar |W| / |v| stays meaningful.
 
 Assumptions, and where it fails.
 - The plant's tick period equals the agent's control period h, and the force computed from
@@ -132,12 +138,13 @@ class AdaptiveParams:
     sat_hold: float = 0.2  # [s] after its own saturation an agent uses the scalar gain
     probe: float = 0.5  # probing term |q| / |v| until a candidate is learned (0: no probing)
     fit_tol: float = 1e-3  # first use of Theta: its cost <= fit_tol of the wrench's energy
+    fit_keep: float = 0.05  # Theta is used while its cost <= fit_keep of the wrench's energy
     track: float = 2.0  # reference tracking (A4): the command adds track * phi(e - e_ref)
     track_max: float = 1.0  # the tracking term's norm is at most track_max * ||phi||
 
     def __post_init__(self) -> None:
         names = ("g0", "p0", "memory", "g_min", "g_max", "phi_min", "p_max", "p_trust", "s0")
-        names = (*names, "fit_tol", "track_max")
+        names = (*names, "fit_tol", "fit_keep", "track_max")
         for name in (*names, "sat_hold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -543,6 +550,10 @@ class AdaptiveBank:
         first = eligible & (est.s_rr <= params.fit_tol * est.s_ww)
         self._locked |= np.any(first, axis=-1)
         eligible &= self._locked[..., None] | first
+        # And while it fits (cost <= fit_keep of the wrench's energy): in real time agents see
+        # different states and commands, W is no longer T v for any one agent's v, and a
+        # Theta fitted to such data can be far from T; the scalar gain stays near |W| / |v|.
+        eligible &= est.s_rr <= params.fit_keep * est.s_ww
         any_eligible = np.any(eligible, axis=-1)
         competing = np.where(any_eligible[..., None], eligible, ready)
         held = seq < self._hold_until

@@ -150,17 +150,24 @@ def test_two_periods_late_at_24_agents_the_lag_is_found():
     assert _rms_pose(adaptive.y, central.y) < 0.03
 
 
-def test_five_periods_late_at_16_agents_the_default_lags_hold_where_three_lags_diverge():
-    """A real-time control delay of 50 ms (an overloaded machine): with lag candidates 0..2 the
-    estimate pairs every v with the wrong W and the run diverges; the default 0..5 finds it."""
+def test_five_periods_late_at_16_agents_the_default_lags_hold_where_three_lags_fail():
+    """A real-time control delay of 50 ms (an overloaded machine). With lag candidates 0..2
+    every v is paired with the wrong W: the run diverges, or, with the fit guard (fit_keep)
+    falling back to the scalar gain, wanders far from the centralized response before it
+    settles. The default 0..5 finds the delay."""
     r = rim_points(360.0 / 16 * np.arange(16), 0.2)
     kw = dict(r=r, gains=Gains(10.0, 5.0), rate=100.0, delay=5)
+
+    def run(**params: float):
+        sc = Scenario(controller="adaptive", adaptive=AdaptiveParams(**params), **kw)
+        return simulate(sc, t_end=10.0, method="rk4")
+
     central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
-    adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
-    three = Scenario(controller="adaptive", adaptive=AdaptiveParams(max_lag=2), **kw)
-    assert simulate(three, t_end=10.0, method="rk4").diverged
+    adaptive = run()
     assert adaptive.settling_time is not None and adaptive.settling_time < 2.5
     assert _rms_pose(adaptive.y, central.y) < 0.02
+    assert _rms_pose(run(max_lag=2).y, central.y) > 1.0
+    assert run(max_lag=2, fit_keep=1e9).diverged
 
 
 def test_saturation_lock_up_fig3_six_newton():
@@ -280,3 +287,21 @@ def test_a_missed_state_moves_the_reference_on_by_its_periods_a_long_gap_anchors
     later = e0 * 0.5
     bank.observe(2 + REFERENCE_GAP + 1, later, e_dot0)  # too long without a state: anchored
     np.testing.assert_array_equal(bank.reference[0], later)
+
+
+def test_theta_is_set_aside_while_it_does_not_fit_the_wrenches():
+    """Real time: agents see different states and commands, W is not T v for one agent's v,
+    and a Theta fitted to that is no estimate of T. Beyond fit_keep of the wrench's energy
+    left unexplained the agent commands with the scalar gain."""
+    bank = AdaptiveBank(AdaptiveParams(max_lag=0), 0.01, 1.0, 1.0, K_p=10.0, K_d=5.0)
+    rng = np.random.default_rng(5)
+    phi_value = np.array([0.3, -0.2, 0.5])
+    bank.estimate = _excite(bank.estimate, T_KNOWN[None], rng, 200)
+    bank.updates[:] = 200
+    np.testing.assert_allclose(T_KNOWN @ bank.command(0, phi_value), phi_value, atol=1e-4)
+    # the same T, the wrenches off by a random 5 N per axis: a poor fit
+    bank.estimate = _excite(bank.estimate, T_KNOWN[None], rng, 200, noise=5.0)
+    est = bank.estimate
+    assert float(est.s_rr[0]) > PARAMS.fit_keep * float(est.s_ww[0])
+    g_s = float(est.g_scalar[0])
+    np.testing.assert_allclose(bank.command(1, phi_value), phi_value / g_s, rtol=1e-12)
