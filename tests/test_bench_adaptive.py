@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from deploy import run_cmd
-from deploy.bench.adaptive import distance_to, membership_cases, return_time, settling_cases
+from deploy.bench.adaptive import (
+    distance_to,
+    membership_cases,
+    return_time,
+    settling_cases,
+    settling_verdicts,
+)
 
 
 def test_return_time_is_from_the_change_to_the_first_sample_after_the_last_one_outside():
@@ -64,3 +70,28 @@ def test_the_settling_runs_are_one_per_law_and_n():
     ]
     spec = _spec(cases[5].argv)
     assert (len(spec.agents), spec.controller, spec.duration) == (64, "adaptive", 15.0)
+
+
+def test_the_settling_verdict_takes_medians_and_counts_a_diverged_run_as_never_settled():
+    cases = settling_cases((8,), 10.0, repeats=3)
+    assert [c.law for c in cases] == ["centralized", "decentralized", "adaptive"] * 3
+    times = {
+        "centralized": [{"settling_time": 2.0}, {"settling_time": 2.2}, {"settling_time": 2.1}],
+        "decentralized": [{"settling_time": None, "end_reason": "diverged"}] * 2
+        + [{"settling_time": 2.5}],
+        "adaptive": [
+            {"settling_time": 2.4},
+            {"settling_time": 9.0},
+            {"settling_time": 2.0, "end_reason": "diverged"},
+        ],  # fmt: skip
+    }
+    runs = [times[c.law][i // 3] for i, c in enumerate(cases)]
+    summary, verdict = settling_verdicts(cases, runs)
+    assert "centralized settled in 3 of 3, median 2.10 s" in summary
+    assert "fixed settled in 1 of 3, median inf s" in summary
+    assert "adaptive settled in 2 of 3, median 9.00 s" in summary
+    assert verdict.endswith("median settling 4.29 (goal within 10 %: missed)")
+    runs[5] = {"settling_time": 2.25}  # adaptive 2.4, 2.25, inf: median 2.4, 2.4 / 2.1 = 1.14
+    assert settling_verdicts(cases, runs)[1].endswith("1.14 (goal within 10 %: missed)")
+    runs[0] = {"settling_time": 2.3}  # centralized 2.3, 2.2, 2.1: median 2.2, 2.4 / 2.2 = 1.09
+    assert settling_verdicts(cases, runs)[1].endswith("1.09 (goal within 10 %: met)")

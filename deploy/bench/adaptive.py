@@ -4,11 +4,12 @@ Two parts, each run by the launcher as `eciton run` runs it (the commands are pr
 one run can be repeated by hand), at 100 Hz with Table 1 gains (K_p 10, K_d 5) on evenly spaced
 formations of radius 0.2 m:
 
-- Settling (--agents, default 32,64): for each N one run per law (centralized, the paper's fixed
-  decentralized law, adaptive), until settled or --seconds of sim time; the launcher groups the
-  agents as it would for `eciton run --agents N`. Reported: the settling time or the sim time
-  of divergence, the control delay's median, and adaptive / centralized with the goal of at
-  most 1.10.
+- Settling (--agents, default 32,64): for each N --repeats rounds (3) of one run per law
+  (centralized, the paper's fixed decentralized law, adaptive), until settled or --seconds of
+  sim time; the launcher groups the agents as it would for `eciton run --agents N`. Reported:
+  each run's settling time or the sim time of divergence and its control delay's median; per
+  law the runs that settled and the median settling time (a run that did not settle counts as
+  infinite); adaptive / centralized medians, with the goal of 10 % either way.
 - Membership (--membership-agents, default 8; 0 skips it): half the swarm killed (every other
   agent) and the swarm doubled (joiners half-way between) at t = 1 s, each run for every law
   over 0-10 s. d(t) is the position distance to the centralized run with the same change, on
@@ -26,6 +27,8 @@ Measures and reports; it asserts nothing. Exit code 1 if a run failed to start o
 from __future__ import annotations
 
 import argparse
+import math
+import statistics
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
@@ -34,14 +37,14 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.scenario_args import count_list, positive_float
+from deploy.scenario_args import count_list, positive_float, positive_int
 
 LAWS = ("centralized", "decentralized", "adaptive")
 LAW_NAMES = {"centralized": "centralized", "decentralized": "fixed", "adaptive": "adaptive"}
 CHANGE_T = 1.0  # [s] when agents die or join
 WINDOW = 10.0  # [s] the membership runs' sim time
 WITHIN = 0.01  # [m] "back at the centralized response"
-GOAL = 1.10  # adaptive settling time / centralized settling time
+GOAL = 1.10  # adaptive settling time within 10 % of the centralized one (median over runs)
 
 
 @dataclass(frozen=True)
@@ -58,12 +61,15 @@ class Case:
         return "centralized, again" if self.again else LAW_NAMES[self.law]
 
 
-def settling_cases(agents: Sequence[int], seconds: float) -> list[Case]:
+def settling_cases(agents: Sequence[int], seconds: float, repeats: int = 1) -> list[Case]:
+    """Per N, ``repeats`` rounds of one run per law (interleaved: a burst of load from elsewhere
+    falls on every law alike)."""
     return [
         Case(
             f"N = {n}", law, ("--agents", str(n), "--controller", law, "--duration", f"{seconds:g}")
         )
         for n in agents
+        for _ in range(repeats)
         for law in LAWS
     ]
 
@@ -149,30 +155,52 @@ def _conditions(s: dict) -> str:
     )
 
 
+def settling_of(s: dict) -> float:
+    """The run's settling time, inf if it diverged or did not settle."""
+    t = s.get("settling_time")
+    return math.inf if t is None or s.get("end_reason") == "diverged" else float(t)
+
+
+def settling_verdicts(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
+    """Per N: each law's runs settled and median settling time, and adaptive / centralized
+    medians against the goal |ratio - 1| <= GOAL - 1."""
+    lines = []
+    for label in dict.fromkeys(c.label for c in cases):
+        times = {
+            law: [
+                settling_of(s)
+                for c, s in zip(cases, runs, strict=True)
+                if c.label == label and c.law == law
+            ]  # fmt: skip
+            for law in LAWS
+        }
+        parts = []
+        for law in LAWS:
+            ts = times[law]
+            settled = sum(math.isfinite(t) for t in ts)
+            med = statistics.median(ts)
+            parts.append(f"{LAW_NAMES[law]} settled in {settled} of {len(ts)}, median {med:.2f} s")
+        ratio = statistics.median(times["adaptive"]) / statistics.median(times["centralized"])
+        verdict = "met" if abs(ratio - 1.0) <= GOAL - 1.0 else "missed"
+        lines.append(f"{label}: {'; '.join(parts)}")
+        lines.append(
+            f"{label}: adaptive / centralized median settling {ratio:.2f} "
+            f"(goal within {(GOAL - 1.0) * 100:.0f} %: {verdict})"
+        )
+    return lines
+
+
 def settling_table(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
     lines = [
         "| N | per process | law | result | conditions |",
         "|---|---|---|---|---|",
     ]
-    ratios = []
     for case, s in zip(cases, runs, strict=True):
         lines.append(
             f"| {case.label} | {s['_per_process']} | {LAW_NAMES[case.law]} | {_settled_text(s)} "
             f"| {_conditions(s)} |"
         )
-        if case.law == "adaptive":
-            cen = next(r for c, r in zip(cases, runs, strict=True)
-                       if c.label == case.label and c.law == "centralized")  # fmt: skip
-            a, c = s.get("settling_time"), cen.get("settling_time")
-            if a is None or c is None or s.get("end_reason") == "diverged":
-                ratios.append(f"{case.label}: adaptive / centralized settling: n/a (not settled)")
-            else:
-                verdict = "met" if a / c <= GOAL else "missed"
-                ratios.append(
-                    f"{case.label}: adaptive / centralized settling {a / c:.2f} "
-                    f"(goal <= {GOAL:.2f}: {verdict})"
-                )
-    return [*lines, "", *ratios]
+    return [*lines, "", *settling_verdicts(cases, runs)]
 
 
 def membership_table(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
@@ -208,6 +236,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--agents", type=count_list, default=(32, 64), metavar="N,N,...",
                    help="swarm sizes of the settling part (32,64)")  # fmt: skip
+    p.add_argument("--repeats", type=positive_int, default=3,
+                   help="runs per law and N of the settling part (3)")  # fmt: skip
     p.add_argument("--seconds", type=positive_float, default=15.0,
                    help="sim time limit of a settling run [s] (15)")  # fmt: skip
     p.add_argument("--membership-agents", type=int, default=8, metavar="N",
@@ -229,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
 
     with tempfile.TemporaryDirectory(prefix="eciton-bench-adaptive-") as tmp:
         out_dir = Path(args.out) if args.out else Path(tmp)
-        settling = settling_cases(args.agents, args.seconds)
+        settling = settling_cases(args.agents, args.seconds, args.repeats)
         membership = membership_cases(args.membership_agents) if args.membership_agents else []
         runs = []
         try:
