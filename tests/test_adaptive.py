@@ -305,3 +305,25 @@ def test_theta_is_set_aside_while_it_does_not_fit_the_wrenches():
     assert float(est.s_rr[0]) > PARAMS.fit_keep * float(est.s_ww[0])
     g_s = float(est.g_scalar[0])
     np.testing.assert_allclose(bank.command(1, phi_value), phi_value / g_s, rtol=1e-12)
+
+
+def test_two_agents_18_degrees_apart_reach_the_centralized_response():
+    """sigma_min(T) = 0.005 there: Theta may go that low (g_min), and the law follows the
+    centralized response where the fixed law is off by more than a metre."""
+    kw = dict(r=rim_points(np.array([0.0, 18.0]), 0.2), rate=100.0)
+    central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
+    adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    fixed = simulate(Scenario(controller="decentralized", **kw), t_end=10.0, method="rk4")
+    assert _rms_pose(adaptive.y, central.y) < 0.02
+    assert _rms_pose(fixed.y, central.y) > 1.0
+    coarse = Scenario(controller="adaptive", adaptive=AdaptiveParams(g_min=0.02), **kw)
+    assert _rms_pose(simulate(coarse, t_end=10.0, method="rk4").y, central.y) > 0.3
+
+
+def test_the_scalar_gain_is_bounded_below_by_g_scalar_min():
+    """|W| / |v| near zero (a blocked object) would scale every command up: not below 0.02."""
+    est = initial_estimate(PARAMS)
+    est.s_ww[...] = 1e-12  # nothing answered
+    est.s_vv[...] = 1.0
+    G = gain_matrix(est, PARAMS)
+    np.testing.assert_allclose(G, PARAMS.g_scalar_min * np.eye(3))
