@@ -51,7 +51,8 @@ without the right resultant costs about 0.005 of it at Table 1 gains).
 
 Reference tracking (A4). Until Theta is learned (about 4 ticks) the resultant is not phi, and
 the object falls behind the centralized response; feeding phi alone afterwards leaves that lag
-to decay at the centralized loop's own pace (an RMS of 0.012-0.021 on the arcs). Each agent
+to decay at the centralized loop's own pace (an RMS of about 0.03 on the 18-degree arcs with
+the lag candidates 0..5, where the goal is 0.02). Each agent
 therefore runs the centralized sampled loop itself, from the first state it saw: the
 reference (e_ref, e_dot_ref) moves one period per tick under F = phi(e_ref) held over h, by the
 rigid body (eqs. 3-4) in the error coordinates (reference_step, one RK4 step per period), and
@@ -75,11 +76,13 @@ Safety and bounds.
   phi_min (near the target), the agent's own force was saturated or rate limited, the two
   states are not successive ticks (a lost state, a failsafe in between), or W is not finite.
 - Bounds: the singular values of Theta are clipped to [g_min, g_max] after every update, so
-  G_hat is always invertible and never asks for more than phi / g_min (g_min = 0.001: a
-  formation as bunched as two agents 18 degrees apart has sigma_min(T) = 0.005, and the
-  centralized response needs that much in that direction); the scalar gain is clipped to
-  [g_scalar_min, g_max] (0.02: at most 50 phi in every direction); trace(P) is capped at
-  p_max, so a long stretch of one-directional excitation cannot wind the covariance up.
+  G_hat is always invertible and never asks for more than phi / g_min (50 phi); trace(P) is
+  capped at p_max, so a long stretch of one-directional excitation cannot wind the covariance
+  up. The bound g_min = 0.02 is also why formations with sigma_min(T) below 2 g_min (two agents
+  18 degrees apart: 0.005) keep the scalar gain: 0.001 lets them follow the centralized
+  response in the sampled simulation, but in real time an agent whose Theta was fitted to
+  mixed delays then asked for 1000 phi, and the wrench it caused spoilt every other agent's
+  estimate (tests/test_adaptive.py, the jittered delays).
 - Fit guard: Theta is used only while its candidate's cost stays within fit_keep (5 %) of the
   wrench's energy, J_d <= fit_keep s_ww,d; otherwise the scalar gain. In real time agents miss
   and repeat states at their own ticks, their estimates and so their v differ, and W is then
@@ -131,8 +134,7 @@ class AdaptiveParams:
     g0: float = 50.0  # starting scalar gain: Theta_0 = g0 I (conservative: large)
     p0: float = 1e4  # starting covariance P_0 = p0 I
     memory: float = 0.5  # [s] forgetting time constant: lambda = exp(-h / memory)
-    g_min: float = 0.001  # lower bound on Theta's singular values
-    g_scalar_min: float = 0.02  # lower bound on the scalar gain g_s
+    g_min: float = 0.02  # lower bound on Theta's singular values and on the scalar gain
     g_max: float = 200.0  # upper bound on Theta's singular values
     phi_min: float = 1e-2  # [N] below this ||phi|| a sample is not used
     p_max: float = 3e4  # cap on trace(P)
@@ -147,8 +149,7 @@ class AdaptiveParams:
     track_max: float = 1.0  # the tracking term's norm is at most track_max * ||phi||
 
     def __post_init__(self) -> None:
-        names = ("g0", "p0", "memory", "g_min", "g_scalar_min", "g_max", "phi_min", "p_max")
-        names = (*names, "p_trust", "s0")
+        names = ("g0", "p0", "memory", "g_min", "g_max", "phi_min", "p_max", "p_trust", "s0")
         names = (*names, "fit_tol", "fit_keep", "track_max")
         for name in (*names, "sat_hold"):
             value = getattr(self, name)
@@ -404,10 +405,8 @@ def trusted(est: Estimate, params: AdaptiveParams) -> np.ndarray:
 def gain_matrix(
     est: Estimate, params: AdaptiveParams, held: np.ndarray | bool = False
 ) -> np.ndarray:
-    """G_hat: Theta once trusted and not ``held``, otherwise g_s I, clipped to
-    [g_scalar_min, g_max]: the scalar speaks for every direction at once, and a small |W| / |v|
-    (a blocked object, other agents saturated) would scale every command up."""
-    g = np.clip(est.g_scalar, params.g_scalar_min, params.g_max)
+    """G_hat: Theta once trusted and not ``held``, otherwise g_s I (clipped to [g_min, g_max])."""
+    g = np.clip(est.g_scalar, params.g_min, params.g_max)
     scalar = g[..., None, None] * np.eye(3)
     use_theta = trusted(est, params) & ~np.asarray(held, dtype=bool)
     return np.where(use_theta[..., None, None], est.theta, scalar)

@@ -17,8 +17,15 @@ from agent_fw.adaptive import (
     rls_update,
     tracking_term,
 )
-from agent_fw.control_law import Gains
-from plant.model import ObjectParams, object_error, object_error_rate, rim_points, rk4_step
+from agent_fw.control_law import Gains, local_gain
+from plant.model import (
+    ObjectParams,
+    object_error,
+    object_error_rate,
+    resultant,
+    rim_points,
+    rk4_step,
+)
 from plant.reference import Scenario, simulate
 
 PARAMS = AdaptiveParams()
@@ -307,23 +314,50 @@ def test_theta_is_set_aside_while_it_does_not_fit_the_wrenches():
     np.testing.assert_allclose(bank.command(1, phi_value), phi_value / g_s, rtol=1e-12)
 
 
-def test_two_agents_18_degrees_apart_reach_the_centralized_response():
-    """sigma_min(T) = 0.005 there: Theta may go that low (g_min), and the law follows the
-    centralized response where the fixed law is off by more than a metre."""
+def test_two_agents_18_degrees_apart_follow_the_centralized_response_only_with_a_lower_g_min():
+    """sigma_min(T) = 0.005 there, below 2 g_min: the default keeps the scalar gain, better than
+    the fixed law but not centralized; g_min = 0.001 (unsafe in real time, see below) follows
+    the centralized response in the sampled simulation."""
     kw = dict(r=rim_points(np.array([0.0, 18.0]), 0.2), rate=100.0)
     central = simulate(Scenario(controller="centralized", **kw), t_end=10.0, method="rk4")
-    adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
     fixed = simulate(Scenario(controller="decentralized", **kw), t_end=10.0, method="rk4")
-    assert _rms_pose(adaptive.y, central.y) < 0.02
+    adaptive = simulate(Scenario(controller="adaptive", **kw), t_end=10.0, method="rk4")
+    fine = Scenario(controller="adaptive", adaptive=AdaptiveParams(g_min=0.001), **kw)
     assert _rms_pose(fixed.y, central.y) > 1.0
-    coarse = Scenario(controller="adaptive", adaptive=AdaptiveParams(g_min=0.02), **kw)
-    assert _rms_pose(simulate(coarse, t_end=10.0, method="rk4").y, central.y) > 0.3
+    assert _rms_pose(adaptive.y, central.y) < 0.5 * _rms_pose(fixed.y, central.y)
+    assert _rms_pose(simulate(fine, t_end=10.0, method="rk4").y, central.y) < 0.02
 
 
-def test_the_scalar_gain_is_bounded_below_by_g_scalar_min():
-    """|W| / |v| near zero (a blocked object) would scale every command up: not below 0.02."""
-    est = initial_estimate(PARAMS)
-    est.s_ww[...] = 1e-12  # nothing answered
-    est.s_vv[...] = 1.0
-    G = gain_matrix(est, PARAMS)
-    np.testing.assert_allclose(G, PARAMS.g_scalar_min * np.eye(3))
+def _jittered_run(params: AdaptiveParams, N: int = 16, seed: int = 3, ticks: int = 400) -> float:
+    """Real time's data in a deterministic loop: every agent's force acts 1 to 5 periods after
+    its state (drawn per agent and tick), and an agent misses a state now and then (5 %: it
+    repeats its last force). Returns the final error norm (inf once it exceeds 50)."""
+    rng = np.random.default_rng(seed)
+    r = rim_points(360.0 / N * np.arange(N), 0.2)
+    K = np.stack([local_gain(ri) for ri in r])
+    p = ObjectParams()
+    banks = [AdaptiveBank(params, 0.01, p.m, p.I, K_p=10.0, K_d=5.0) for _ in range(N)]
+    y, sent, last = np.zeros(6), [], np.zeros((N, 2))
+    for k in range(ticks):
+        e, e_dot = object_error(y, p.target), object_error_rate(y)
+        for i, bank in enumerate(banks):
+            if rng.random() >= 0.05:
+                bank.observe(k, e, e_dot)
+                last[i] = K[i] @ bank.command(k, 10.0 * e + 5.0 * e_dot)
+        sent.append(last.copy())
+        age = rng.integers(1, 6, size=N)
+        acting = np.array([sent[k - a][i] if k >= a else np.zeros(2) for i, a in enumerate(age)])
+        F = resultant(acting, r)
+        for _ in range(10):
+            y = rk4_step(y, F, 1e-3, p)
+        if not np.linalg.norm(object_error(y, p.target)) < 50.0:
+            return float("inf")
+    return float(np.linalg.norm(object_error(y, p.target)))
+
+
+def test_jittered_delays_of_one_to_five_periods_converge_with_the_default_bounds():
+    """The failure seen in real time at 32 agents: with g_min = 0.001 one agent's Theta, fitted
+    to mixed delays, asks for ~100 phi; every other agent sees the wrench it causes against its
+    own small v, its scalar gain grows to ~500 (T = 8 I here) and the swarm stops pushing."""
+    assert _jittered_run(AdaptiveParams()) < 0.01
+    assert _jittered_run(AdaptiveParams(g_min=0.001)) > 0.1
