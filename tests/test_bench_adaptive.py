@@ -12,6 +12,7 @@ from deploy import run_cmd
 from deploy.bench.adaptive import (
     distance_to,
     membership_cases,
+    membership_table,
     return_time,
     settling_cases,
     settling_verdicts,
@@ -52,6 +53,10 @@ def test_the_membership_runs_kill_every_other_agent_and_double_the_swarm_at_one_
     assert [c.law for c in cases] == laws * 2
     assert [c.again for c in cases] == [False, False, False, True] * 2
     killed, doubled = _spec(cases[2].argv), _spec(cases[6].argv)
+    rounds = membership_cases(8, repeats=2)
+    assert [(c.label[-6:], c.round) for c in rounds[:8]] == [("killed", 0)] * 4 + [
+        ("killed", 1)
+    ] * 4
     assert killed.controller == "adaptive" and not killed.end_on_settle
     assert len(killed.agents) == 8 and killed.duration == 10.0
     (kill,) = killed.faults
@@ -95,3 +100,33 @@ def test_the_settling_verdict_takes_medians_and_counts_a_diverged_run_as_never_s
     assert settling_verdicts(cases, runs)[1].endswith("1.14 (goal within 10 %: missed)")
     runs[0] = {"settling_time": 2.3}  # centralized 2.3, 2.2, 2.1: median 2.2, 2.4 / 2.2 = 1.09
     assert settling_verdicts(cases, runs)[1].endswith("1.09 (goal within 10 %: met)")
+
+
+def test_the_membership_table_compares_each_run_with_the_centralized_run_of_its_round():
+    cases = membership_cases(4, repeats=2)[:8]  # the kill, two rounds
+    t = np.arange(0.0, 10.01, 0.5)
+    here = np.zeros((t.size, 2))
+    far = here + [0.0, 0.05]  # 5 cm off everywhere
+    xy = {  # (round, law, again) -> trajectory
+        (0, "centralized", False): here, (1, "centralized", False): far,
+        (0, "decentralized", False): far, (1, "decentralized", False): far,
+        (0, "adaptive", False): here, (1, "adaptive", False): far,
+        (0, "centralized", True): here, (1, "centralized", True): here,
+    }  # fmt: skip
+    runs = [
+        {"_t": t, "_xy": xy[(c.round, c.law, c.again)], "real_time_factor": 1.0,
+         "control_delay_p50_ms": 5.0, "end_reason": "duration"}
+        for c in cases
+    ]  # fmt: skip
+    lines = membership_table(cases, runs)
+    rows = [line for line in lines if line.startswith("| N = 4")]
+    assert len(rows) == 6  # three per round: the first centralized run is the base
+    # round 0: the fixed run is 5 cm off its base; round 1's base is 5 cm off, like its runs
+    assert rows[0].split(" | ")[1:5] == ["fixed", "0.0500", "0.0500", "never"]
+    assert rows[3].split(" | ")[1:5] == ["fixed", "0.0000", "0.0000", "0.00"]
+    assert rows[5].split(" | ")[1:5] == ["centralized, again", "0.0500", "0.0500", "never"]
+    medians = [line for line in lines if "median over" in line]
+    assert medians[0].endswith("fixed: median over 2 runs: max d after 0.0250 m, "
+                               "back within 1 cm after inf s")  # fmt: skip
+    assert medians[1].endswith("adaptive: median over 2 runs: max d after 0.0000 m, "
+                               "back within 1 cm after 0.00 s")  # fmt: skip

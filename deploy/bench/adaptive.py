@@ -11,11 +11,13 @@ formations of radius 0.2 m:
   law the runs that settled and the median settling time (a run that did not settle counts as
   infinite); adaptive / centralized medians, with the goal of 10 % either way.
 - Membership (--membership-agents, default 8; 0 skips it): half the swarm killed (every other
-  agent) and the swarm doubled (joiners half-way between) at t = 1 s, each run for every law
-  over 0-10 s. d(t) is the position distance to the centralized run with the same change, on
-  the sim-time grid (the centralized run interpolated at the other run's ticks). Reported:
-  d at the change, its largest value after it, and the return time: from the change to the
-  first tick after which d stays within 1 cm to the end ("never" if it is outside at the end).
+  agent) and the swarm doubled (joiners half-way between) at t = 1 s, --repeats rounds of one
+  run per law over 0-10 s. d(t) is the position distance to the centralized run of the same
+  round with the same change, on the sim-time grid (the centralized run interpolated at the
+  other run's ticks). Reported: d at the change, its largest value after it, and the return
+  time: from the change to the first tick after which d stays within 1 cm to the end ("never"
+  if it is outside at the end); per law the medians over the rounds (a run that diverged or
+  never came back counts as infinite).
   The centralized law runs twice: the distance between its two runs is the floor of the others
   (two real-time runs of one law differ by their timing).
 
@@ -55,6 +57,7 @@ class Case:
     law: str
     argv: tuple[str, ...]
     again: bool = False  # a second centralized run: the floor of the distance between runs
+    round: int = 0  # which round of the membership part (compared within its round)
 
     @property
     def name(self) -> str:
@@ -74,10 +77,10 @@ def settling_cases(agents: Sequence[int], seconds: float, repeats: int = 1) -> l
     ]
 
 
-def membership_cases(n: int) -> list[Case]:
+def membership_cases(n: int, repeats: int = 1) -> list[Case]:
     """Every other agent killed, and n joiners half-way between the agents, at CHANGE_T; each
-    change run once per law and the centralized law once more (two real-time runs of one law
-    differ too: that distance is the floor of the others)."""
+    change run ``repeats`` rounds of once per law and the centralized law once more (two
+    real-time runs of one law differ too: that distance is the floor of the others)."""
     killed = "+".join(f"a{i}" for i in range(1, n, 2))
     joins: list[str] = []
     for i in range(n):
@@ -89,10 +92,10 @@ def membership_cases(n: int) -> list[Case]:
     base = ("--agents", str(n), "--duration", f"{WINDOW:g}", "--no-end-on-settle")
     cases = []
     for label, extra in changes.items():
-        cases += [Case(label, law, (*base, "--controller", law, *extra)) for law in LAWS]
-        cases.append(
-            Case(label, "centralized", (*base, "--controller", "centralized", *extra), True)
-        )
+        for r in range(repeats):
+            argv = {law: (*base, "--controller", law, *extra) for law in LAWS}
+            cases += [Case(label, law, argv[law], round=r) for law in LAWS]
+            cases.append(Case(label, "centralized", argv["centralized"], True, r))
     return cases
 
 
@@ -209,20 +212,33 @@ def membership_table(cases: Sequence[Case], runs: Sequence[dict]) -> list[str]:
         "after [s] | conditions |",
         "|---|---|---|---|---|---|",
     ]
+    figures: dict[tuple[str, str], list[tuple[float, float]]] = {}
     for case, s in zip(cases, runs, strict=True):
         if case.law == "centralized" and not case.again:
             continue
         cen = next(r for c, r in zip(cases, runs, strict=True)
-                   if c.label == case.label and c.law == "centralized" and not c.again)  # fmt: skip
+                   if c.label == case.label and c.round == case.round
+                   and c.law == "centralized" and not c.again)  # fmt: skip
         t, d = s["_t"], distance_to(s["_t"], s["_xy"], cen["_t"], cen["_xy"])
         if s.get("end_reason") == "diverged" or t.size == 0 or t[-1] < CHANGE_T:
             cells = f"{_settled_text(s)} | | "
+            figure = (math.inf, math.inf)
         else:
             k = int(np.searchsorted(t, CHANGE_T))
             rt = return_time(t, d, CHANGE_T, WITHIN)
             back = "never" if rt is None else f"{rt:.2f}"
             cells = f"{d[k]:.4f} | {d[k:].max():.4f} | {back}"
+            figure = (float(d[k:].max()), math.inf if rt is None else rt)
+        figures.setdefault((case.label, case.name), []).append(figure)
         lines.append(f"| {case.label} | {case.name} | {cells} | {_conditions(s)} |")
+    lines.append("")
+    for (label, name), values in figures.items():
+        worst = statistics.median(v[0] for v in values)
+        back = statistics.median(v[1] for v in values)
+        lines.append(
+            f"{label}, {name}: median over {len(values)} runs: max d after {worst:.4f} m, "
+            f"back within {WITHIN * 100:g} cm after {back:.2f} s"
+        )
     return lines
 
 
@@ -237,7 +253,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--agents", type=count_list, default=(32, 64), metavar="N,N,...",
                    help="swarm sizes of the settling part (32,64)")  # fmt: skip
     p.add_argument("--repeats", type=positive_int, default=3,
-                   help="runs per law and N of the settling part (3)")  # fmt: skip
+                   help="rounds of runs per law, N and change (3)")  # fmt: skip
     p.add_argument("--seconds", type=positive_float, default=15.0,
                    help="sim time limit of a settling run [s] (15)")  # fmt: skip
     p.add_argument("--membership-agents", type=int, default=8, metavar="N",
@@ -260,7 +276,8 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="eciton-bench-adaptive-") as tmp:
         out_dir = Path(args.out) if args.out else Path(tmp)
         settling = settling_cases(args.agents, args.seconds, args.repeats)
-        membership = membership_cases(args.membership_agents) if args.membership_agents else []
+        n_m = args.membership_agents
+        membership = membership_cases(n_m, args.repeats) if n_m else []
         runs = []
         try:
             for i, case in enumerate([*settling, *membership]):
