@@ -4,8 +4,9 @@ The plant's side of a tick of N agents: decode N answers, close the barrier, int
 (the plant's half: JSON and frames down a pipe to a record writer process, plant/record_writer.py,
 which writes the MCAP file in a temporary directory, as it does beside the plant), encode and
 "publish" the next state. One agent's side: decode the state, step the firmware, encode its
-force. Both run the code the processes run (PlantProcess's and AgentNode's message handlers),
-with publishers that encode each message and drop it instead of handing it to Zenoh. No bus,
+force, with the paper's law and with the adaptive one. Both run the code the processes run
+(PlantProcess's and AgentNode's message handlers), with publishers that encode each message and
+drop it instead of handing it to Zenoh. No bus,
 thread or socket is on the timed path (the writer works beside it), so these are the hot-cache
 costs; `eciton bench lockstep` measures the same work in place, where the transport, process
 switches and cold caches come on top.
@@ -95,17 +96,18 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
     return 1e6 * statistics.median(passes)
 
 
-def _booted_agent(clock: str) -> AgentNode:
+def _booted_agent(clock: str, controller: str = "decentralized") -> AgentNode:
     """One agent's node, calibrated, publishing to _DroppingPublishers: no bus."""
-    agent = AgentNode(AgentConfig(agent_id="a0", r_i=(0.2, 0.0)), RunKeys("bench-tick"), clock)
+    config = AgentConfig(agent_id="a0", r_i=(0.2, 0.0), controller=controller)
+    agent = AgentNode(config, RunKeys("bench-tick"), clock)
     agent.boot()
     agent.force_pub = agent.telemetry_pub = _DroppingPublisher()
     return agent
 
 
-def agent_tick_us(ticks: int) -> float:
+def agent_tick_us(ticks: int, controller: str = "decentralized") -> float:
     """Median microseconds per lockstep tick of one agent (decode, firmware step, encode)."""
-    agent = _booted_agent("lockstep")
+    agent = _booted_agent("lockstep", controller)
     z = (0.1, -0.2, 0.3)
     passes = []
     seq = 0
@@ -122,9 +124,11 @@ def agent_tick_us(ticks: int) -> float:
     return 1e6 * statistics.median(passes)
 
 
-def agent_tick_after_sleep_us(ticks: int, sleep: float = COLD_SLEEP) -> float:
+def agent_tick_after_sleep_us(
+    ticks: int, sleep: float = COLD_SLEEP, controller: str = "decentralized"
+) -> float:
     """Median microseconds of one agent's real-time tick, each after ``sleep`` seconds idle."""
-    agent = _booted_agent("realtime")
+    agent = _booted_agent("realtime", controller)
     z = (0.1, -0.2, 0.3)
     payloads = [encode(PlantState(k, k / 100.0, z, z, z, z)) for k in range(ticks)]
     times = []
@@ -190,12 +194,16 @@ def run(args: argparse.Namespace) -> int:
     agent = agent_tick_us(args.ticks)
     cold_ticks = min(args.ticks, COLD_TICKS)
     agent_cold = agent_tick_after_sleep_us(cold_ticks)
+    adaptive = agent_tick_us(args.ticks, "adaptive")
+    adaptive_cold = agent_tick_after_sleep_us(cold_ticks, controller="adaptive")
     if args.json:
         print(json.dumps({
             "ticks": args.ticks,
             "plant_tick_us": plant,
             "agent_tick_us": agent,
             "agent_tick_after_sleep_us": agent_cold,
+            "adaptive_agent_tick_us": adaptive,
+            "adaptive_agent_tick_after_sleep_us": adaptive_cold,
         }))  # fmt: skip
         return 0
     print(f"one lockstep tick in this process, no bus (median of {REPEATS} x {args.ticks} ticks)")
@@ -206,5 +214,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"one agent, real-time tick after {COLD_SLEEP * 1e3:.0f} ms asleep as in a run: "
         f"{agent_cold:.1f} us (median of {cold_ticks}; {agent_cold / agent:.1f}x the hot tick)"
+    )
+    print(
+        f"one agent with the adaptive law (--controller adaptive): {adaptive:.1f} us/tick hot, "
+        f"{adaptive_cold:.1f} us after {COLD_SLEEP * 1e3:.0f} ms asleep"
     )
     return 0
