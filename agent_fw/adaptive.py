@@ -419,6 +419,8 @@ def select_lag(est: Estimate, ready: np.ndarray | None = None) -> Estimate:
     residual to compare) compete; ties, and the start, go to the smallest lag."""
     s_rr = est.s_rr if ready is None else np.where(ready, est.s_rr, np.inf)
     d = np.argmin(s_rr, axis=-1)
+    if d.ndim == 0:  # one agent (the firmware): plain indexing, the same values
+        return Estimate(est.theta[d], est.P[d], est.s_vv[d], est.s_ww[d], est.s_rr[d])
 
     def take(a: np.ndarray, tail: int) -> np.ndarray:
         axis = a.ndim - 1 - tail
@@ -505,14 +507,17 @@ class AdaptiveBank:
             W = measured_wrench(prev[1], prev[2], e, e_dot, self.period, self.m, self.I)
             W = np.broadcast_to(W, (*self.batch, 3))
             v = np.zeros((*self.batch, self.lags, 3))
-            use = np.zeros((*self.batch, self.lags), dtype=bool)
+            phis = np.zeros((*self.batch, self.lags, 3))
+            clipped = np.zeros((*self.batch, self.lags), dtype=bool)
+            paired_lags = np.zeros(self.lags, dtype=bool)
             for d in range(self.lags):
                 paired = self._history.get(prev[0] - d)
                 if paired is None:
                     continue
                 phi_k, v_k, saturated = paired
-                v[..., d, :] = v_k
-                use[..., d] = informative(phi_k, W, self.params) & ~saturated
+                v[..., d, :], phis[..., d, :], clipped[..., d] = v_k, phi_k, saturated
+                paired_lags[d] = True
+            use = informative(phis, W[..., None, :], self.params) & ~clipped & paired_lags
             self.estimate = rls_update(
                 self.estimate, v, W[..., None, :], use, self.lam, self.params
             )
