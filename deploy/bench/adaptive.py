@@ -23,13 +23,15 @@ formations of radius 0.2 m:
 
 Real time on a shared machine: each figure is one run, and the plant's real-time factor and
 the host's steal are printed beside it so that a run the machine held back can be told apart.
-Measures and reports; it asserts nothing. Exit code 1 if a run failed to start or end.
+Measures and reports; it asserts nothing. Exit code 1 if a run failed to start or end, 130 on
+Ctrl-C (every process of the run in progress is stopped first).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import sys
 import tempfile
@@ -281,10 +283,14 @@ def run(args: argparse.Namespace) -> int:
         runs = []
         try:
             for i, case in enumerate([*settling, *membership]):
-                runs.append(_run(case, out_dir, f"bench-adaptive-{i}", log))
+                # the run name is its Zenoh namespace too: this process's own
+                runs.append(_run(case, out_dir, f"bench-adaptive-{os.getpid()}-{i}", log))
         except (RuntimeError, TimeoutError, ValueError) as exc:
             print(f"eciton bench adaptive: error: {exc}", file=sys.stderr)
             return 1
+        except KeyboardInterrupt:  # the launcher has stopped the run's processes
+            print("eciton bench adaptive: interrupted", file=sys.stderr)
+            return 130
     print("eciton bench adaptive: real time, 100 Hz, K_p 10, K_d 5, evenly spaced, radius 0.2 m")
     print("conditions: the plant's real-time factor (rt), the control delay's median, the "
           "host's steal")  # fmt: skip
