@@ -117,7 +117,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="decentralized (default): each agent's own K_i phi(e), no communication; "
         "centralized: the paper's benchmark, a coordinator process computes J+ phi(e) from every "
         "agent's reported attachment and commands each agent's force; adaptive: each agent "
-        "learns how the swarm answers its signal and feeds K_i G_hat^-1 phi(e), no "
+        "learns how the swarm answers its signal and feeds K_i G_hat^-1 phi(e), plus a term "
+        "that tracks the centralized loop's response from the first state it saw, no "
         "communication; experimental: see docs/adaptive.md for where it fails",
     )
     p.add_argument(
