@@ -597,10 +597,11 @@ class AdaptiveBank:
         assert self._prev is not None and self.reference is not None
         _, e, e_dot = self._prev
         e_ref, e_dot_ref = self.reference
-        here = np.broadcast_to(np.asarray(held, dtype=bool), self.batch)[..., None]
-        e_ref = np.where(here, np.broadcast_to(e, e_ref.shape), e_ref)
-        e_dot_ref = np.where(here, np.broadcast_to(e_dot, e_dot_ref.shape), e_dot_ref)
-        self.reference = (e_ref, e_dot_ref)
+        if np.any(held):
+            here = np.broadcast_to(np.asarray(held, dtype=bool), self.batch)[..., None]
+            e_ref = np.where(here, np.broadcast_to(e, e_ref.shape), e_ref)
+            e_dot_ref = np.where(here, np.broadcast_to(e_dot, e_dot_ref.shape), e_dot_ref)
+            self.reference = (e_ref, e_dot_ref)
         K_p, K_d = self.K_p, self.K_d
         return tracking_term(phi_value, e - e_ref, e_dot - e_dot_ref, K_p, K_d, self.params)
 

@@ -184,14 +184,16 @@ def membership_cases(args: argparse.Namespace) -> list[tuple[str, dict[str, obje
     return cases
 
 
-def return_time(d: np.ndarray, t: np.ndarray) -> float | None:
-    """Time after CHANGE_T from which d <= WITHIN to the end (None: still outside at the end)."""
-    after = t >= CHANGE_T
-    outside = np.flatnonzero(after & (d > WITHIN))
+def return_time(
+    t: np.ndarray, d: np.ndarray, change: float = CHANGE_T, within: float = WITHIN
+) -> float | None:
+    """Time after ``change`` from which d <= within to the end; 0.0 if it never left, None if it
+    is outside at the last sample."""
+    outside = np.flatnonzero((t >= change) & (d > within))
     if outside.size == 0:
         return 0.0
     last = int(outside[-1])
-    return None if last == len(t) - 1 else float(t[last + 1] - CHANGE_T)
+    return None if last == len(t) - 1 else float(t[last + 1] - change)
 
 
 def print_membership(args: argparse.Namespace) -> None:
@@ -231,7 +233,7 @@ def print_membership(args: argparse.Namespace) -> None:
                 continue
             d = np.linalg.norm(res.y[:, :2] - cen.y[:, :2], axis=1)
             k = int(np.searchsorted(cen.t, CHANGE_T))
-            rt = return_time(d, cen.t)
+            rt = return_time(cen.t, d)
             cells[c] = (f"{d[k]:.4f}", f"{d[k:].max():.4f}", "never" if rt is None else f"{rt:.2f}")
         f, a = cells["decentralized"], cells["adaptive"]
         print(f"| {label} | {f[0]} | {a[0]} | {f[1]} | {a[1]} | {f[2]} | {a[2]} |", flush=True)

@@ -41,13 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.adaptive_study import CHANGE_T, WINDOW, WITHIN, return_time
 from deploy.scenario_args import count_list, positive_float, positive_int
 
 LAWS = ("centralized", "decentralized", "adaptive")
 LAW_NAMES = {"centralized": "centralized", "decentralized": "fixed", "adaptive": "adaptive"}
-CHANGE_T = 1.0  # [s] when agents die or join
-WINDOW = 10.0  # [s] the membership runs' sim time
-WITHIN = 0.01  # [m] "back at the centralized response"
 GOAL = 1.10  # adaptive settling time within 10 % of the centralized one (median over runs)
 
 
@@ -106,16 +104,6 @@ def distance_to(t: np.ndarray, xy: np.ndarray, t_ref: np.ndarray, xy_ref: np.nda
     (held at its ends)."""
     ref = np.stack([np.interp(t, t_ref, xy_ref[:, 0]), np.interp(t, t_ref, xy_ref[:, 1])], axis=1)
     return np.linalg.norm(xy - ref, axis=1)
-
-
-def return_time(t: np.ndarray, d: np.ndarray, change: float, within: float) -> float | None:
-    """Time after ``change`` from which d <= within to the end; 0.0 if it never left, None if it
-    is outside at the last sample."""
-    outside = np.flatnonzero((t >= change) & (d > within))
-    if outside.size == 0:
-        return 0.0
-    last = int(outside[-1])
-    return None if last == len(t) - 1 else float(t[last + 1] - change)
 
 
 def _run(case: Case, out_dir: Path, name: str, log: Callable[[str], None]) -> dict:
