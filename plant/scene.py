@@ -74,12 +74,30 @@ WARNING_KINDS = frozenset(
 )
 
 _ENCODER = msgspec.json.Encoder()
+_DECODER = msgspec.json.Decoder()
+_FORCE_SCALE_ENTRY = {"key": "force_scale", "value": repr(FORCE_SCALE)}
 
 
 @cache
 def scene_schemas() -> dict[str, dict[str, Any]]:
     """Schema name -> JSON schema, as shipped in plant/foxglove_schemas.json."""
     return json.loads(SCHEMAS_PATH.read_text())
+
+
+def _decode(data: bytes) -> Any:
+    """A record message: by msgspec, or by json where the recorder wrote NaN or Infinity
+    (json's spelling of a non-finite float, which msgspec does not read)."""
+    try:
+        return _DECODER.decode(data)
+    except msgspec.DecodeError:
+        return json.loads(data)
+
+
+def _pair_text(f: tuple[float, float]) -> str:
+    """json.dumps(list(f)), without json's encoder for the common case of two finite floats."""
+    if math.isfinite(f[0]) and math.isfinite(f[1]):
+        return f"[{f[0]!r}, {f[1]!r}]"
+    return json.dumps(list(f))
 
 
 def _encode(msg: dict) -> bytes:
@@ -134,6 +152,7 @@ class SceneBuilder:
         self.presence: dict[str, str] = {}  # agent_id -> last presence event kind
         self.presence_due: list[tuple[int, str, str]] = []  # (log_ns, agent_id, kind)
         self.states: dict[str, str] = {}  # agent_id -> state in the last scene
+        self._parts: dict[tuple[str, str], tuple[list, dict, list, list]] = {}
         self.tick: tuple[int, int, dict[str, dict]] | None = None  # (seq, log_ns, forces)
         self.last_scene_ns: int | None = None
         self.last_log_ns = 0
@@ -142,22 +161,22 @@ class SceneBuilder:
 
     def feed(self, topic: str, log_ns: int, data: bytes) -> Iterator[tuple[str, int, bytes]]:
         if topic == "/state":
-            msg = json.loads(data)
+            msg = _decode(data)
             yield from self._close_tick()
             yield from self._faults_due(log_ns)
             x, y, theta = msg["pose"]
             yield TOPIC_TF, log_ns, self._transform(log_ns, x, y, theta)
             self.tick = (int(msg["seq"]), log_ns, {})
         elif topic == "/forces":
-            msg = json.loads(data)
+            msg = _decode(data)
             if self.tick is not None and int(msg["seq"]) == self.tick[0]:
                 self.tick[2].update(msg["forces"])
             else:  # forces of a tick whose state came before the recorder saw it: scene now
                 yield from self._scene(log_ns, msg["forces"])
         elif topic == "/events":
-            yield from self._event(log_ns, json.loads(data))
+            yield from self._event(log_ns, _decode(data))
         elif topic == "/scenario":
-            self._scenario(json.loads(data))
+            self._scenario(_decode(data))
 
     def finish(self) -> Iterator[tuple[str, int, bytes]]:
         """The scene of the last tick, forced out."""
@@ -347,29 +366,26 @@ class SceneBuilder:
             ],
         }
 
-    def _agent_entity(self, stamp: dict, agent_id: str, state: str, force: dict | None) -> dict:
-        rx, ry = self.mounts[agent_id]
-        colour = _colour(STATE_COLOURS[state])
-        f = (0.0, 0.0) if force is None else (float(force["f"][0]), float(force["f"][1]))
-        entity: dict[str, Any] = {
-            "timestamp": stamp,
-            "frame_id": OBJECT_FRAME,
-            "id": f"agent/{agent_id}",
-            "frame_locked": True,
-            "metadata": [
+    def _agent_parts(self, agent_id: str, state: str) -> tuple[list, dict, list, list]:
+        """The parts of an agent's entity that only its mounting point and state decide: its
+        colour, metadata (all but f), sphere and label, built once per agent and state (they
+        are encoded as they are and never changed, so every scene can share them)."""
+        parts = self._parts.get((agent_id, state))
+        if parts is None:
+            rx, ry = self.mounts[agent_id]
+            colour = _colour(STATE_COLOURS[state])
+            metadata = [
                 {"key": "agent_id", "value": agent_id},
                 {"key": "state", "value": state},
-                {"key": "f", "value": json.dumps(list(f))},
-                {"key": "force_scale", "value": repr(FORCE_SCALE)},
-            ],
-            "spheres": [
+            ]
+            spheres = [
                 {
                     "pose": _pose(rx, ry),
                     "size": {"x": AGENT_DIAMETER, "y": AGENT_DIAMETER, "z": AGENT_DIAMETER},
                     "color": colour,
                 }
-            ],
-            "texts": [
+            ]
+            texts = [
                 {
                     "pose": _pose(rx * 1.25, ry * 1.25),
                     "billboard": True,
@@ -378,13 +394,19 @@ class SceneBuilder:
                     "color": colour,
                     "text": f"{agent_id} {state}",
                 }
-            ],
-            "arrows": [],
-        }
+            ]
+            parts = self._parts[(agent_id, state)] = (metadata, colour, spheres, texts)
+        return parts
+
+    def _agent_entity(self, stamp: dict, agent_id: str, state: str, force: dict | None) -> dict:
+        metadata, colour, spheres, texts = self._agent_parts(agent_id, state)
+        f = (0.0, 0.0) if force is None else (float(force["f"][0]), float(force["f"][1]))
+        arrows: list[dict[str, Any]] = []
         length = FORCE_SCALE * math.hypot(*f)
         if force is not None and length > 0:
+            rx, ry = self.mounts[agent_id]
             head = min(0.03, 0.3 * length)
-            entity["arrows"].append(
+            arrows.append(
                 {
                     "pose": _pose(rx, ry, math.atan2(f[1], f[0])),
                     "shaft_length": length - head,
@@ -394,7 +416,20 @@ class SceneBuilder:
                     "color": colour,
                 }
             )
-        return entity
+        return {
+            "timestamp": stamp,
+            "frame_id": OBJECT_FRAME,
+            "id": f"agent/{agent_id}",
+            "frame_locked": True,
+            "metadata": [
+                *metadata,
+                {"key": "f", "value": _pair_text(f)},
+                _FORCE_SCALE_ENTRY,
+            ],
+            "spheres": spheres,
+            "texts": texts,
+            "arrows": arrows,
+        }
 
 
 def page_frame(transform: dict, scene: dict) -> dict[str, Any]:

@@ -18,7 +18,14 @@ import pytest
 
 from plant.record import TOPIC_STATE, RunRecorder, read_record
 from plant.record_writer import WriterProcess
-from plant.scene import SCENE_PERIOD, SCHEMA_NAMES, TOPIC_LOG, TOPIC_SCENE, TOPIC_TF
+from plant.scene import (
+    SCENE_PERIOD,
+    SCHEMA_NAMES,
+    STATE_COLOURS,
+    TOPIC_LOG,
+    TOPIC_SCENE,
+    TOPIC_TF,
+)
 from tests.scene_check import agents_of, arrow_force, drawing_messages, metadata
 
 DT = 0.01
@@ -202,3 +209,45 @@ def test_the_layout_draws_channels_the_record_has(tmp_path):
     for topic in named:
         assert f'"{topic}' in text, f"the layout does not show {topic}"
     assert named <= topics
+
+
+def test_a_non_finite_force_is_drawn_from_what_the_record_wrote(tmp_path):
+    """The recorder writes a non-finite float as json writes it (NaN), which msgspec does not
+    read: the scene still comes, and the agent's f reads back as the recorded values."""
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path, SCENARIO) as rec:
+        rec.state(
+            {"seq": 0, "t": 0.0, "pose": pose(0), "velocity": [0.0] * 3, "e": [0.0] * 3,
+             "e_dot": [0.0] * 3, "error_norm": 1.0}
+        )  # fmt: skip
+        forces = acting(0)
+        forces["a0"]["f"] = [float("nan"), 1.5]
+        forces["a1"]["f"] = [float("inf"), -2.0]
+        rec.forces({"t": 0.0, "seq": 0, "forces": forces})
+        rec.summary({"converged": False})
+    (scene,) = [update for _, update in drawing_messages(path)[TOPIC_SCENE]]
+    agents = agents_of(scene)
+    f_a0 = json.loads(metadata(agents["a0"])["f"])
+    assert math.isnan(f_a0[0]) and f_a0[1] == 1.5
+    assert json.loads(metadata(agents["a1"])["f"]) == [math.inf, -2.0]
+    assert json.loads(metadata(agents["a2"])["f"]) == forces["a2"]["f"]
+
+
+def test_an_agent_s_colour_label_and_f_follow_its_state_and_force_on_every_scene(tmp_path):
+    """Each scene's agent entity shows that tick's state (colour and label) and force (its f
+    text), not those of an earlier scene."""
+    path = tmp_path / "run.mcap"
+    write_run(path)
+    seen_states = set()
+    for log_ns, update in drawing_messages(path)[TOPIC_SCENE]:
+        k = tick_of(log_ns)
+        forces = acting(k)
+        for agent_id, entity in agents_of(update).items():
+            state = expected_state(agent_id, k)
+            seen_states.add(state)
+            rgba = entity["spheres"][0]["color"]
+            assert (rgba["r"], rgba["g"], rgba["b"], rgba["a"]) == STATE_COLOURS[state]
+            assert entity["texts"][0]["text"] == f"{agent_id} {state}"
+            f = json.loads(metadata(entity)["f"])
+            assert f == (forces[agent_id]["f"] if agent_id in forces else [0.0, 0.0])
+    assert seen_states == {"running", "failsafe", "stale", "dead"}
