@@ -138,15 +138,17 @@ def local_gain(r_i: object, a_i: object | None = None) -> np.ndarray:
     a = mirrored_virtual_agent(r) if a_i is None else as_vector(a_i, 2, "a_i")
     ax, ay = a
     rx, ry = r
-    Re = (ax - rx) ** 2 + (ay - ry) ** 2  # the paper's fraktur R_i
+    # Squares as products (correctly rounded, where a scalar's ** 2 goes through pow), as in
+    # decentralized_gains: an agent's own K_i and the plant's are the same bits.
+    Re = (ax - rx) * (ax - rx) + (ay - ry) * (ay - ry)  # the paper's fraktur R_i
     if np.sqrt(Re) < MIN_LEVER_ARM:
         raise DegenerateFormationError(
             f"virtual agent a_i = {a.tolist()} coincides with r_i = {r.tolist()}: J_i has rank 2"
         )
     k = np.array(
         [
-            [Re + ay**2 - ry**2, -(ax + rx) * (ay - ry), 2.0 * (ay - ry)],
-            [-(ax - rx) * (ay + ry), Re + ax**2 - rx**2, -2.0 * (ax - rx)],
+            [Re + ay * ay - ry * ry, -(ax + rx) * (ay - ry), 2.0 * (ay - ry)],
+            [-(ax - rx) * (ay + ry), Re + ax * ax - rx * rx, -2.0 * (ax - rx)],
         ]
     )
     return k / (2.0 * Re)
@@ -176,12 +178,32 @@ def decentralized_force_floats(
 
 
 def decentralized_gains(r: object, a: object | None = None) -> np.ndarray:
-    """Every agent's K_i stacked as an (N, 2, 3) array (a: (N, 2) virtual agents or None)."""
+    """Every agent's K_i stacked as an (N, 2, 3) array (a: (N, 2) virtual agents or None).
+
+    ``local_gain``'s closed form on arrays, the same operations in the same order, so each
+    K_i is bit for bit the one the agent computes for itself (the plant judges a swarm of
+    hundreds at every change of who acts); the first agent the closed form refuses raises
+    ``local_gain``'s error."""
     pts = as_points(r)
-    virt = [None] * pts.shape[0] if a is None else as_points(a, "a")
+    virt = -pts if a is None else as_points(a, "a")
     if len(virt) != pts.shape[0]:
         raise ValueError(f"a has {len(virt)} rows but r has {pts.shape[0]}")
-    return np.stack([local_gain(r_i, a_i) for r_i, a_i in zip(pts, virt, strict=True)])
+    rx, ry, ax, ay = pts[:, 0], pts[:, 1], virt[:, 0], virt[:, 1]
+    Re = (ax - rx) * (ax - rx) + (ay - ry) * (ay - ry)  # the paper's fraktur R_i
+    bad = np.sqrt(Re) < MIN_LEVER_ARM
+    if a is None:
+        bad |= np.hypot(rx, ry) < MIN_LEVER_ARM
+    if bad.any():
+        i = int(np.argmax(bad))
+        local_gain(pts[i], None if a is None else virt[i])  # raises, naming agent i's problem
+    k = np.empty((pts.shape[0], 2, 3))
+    k[:, 0, 0] = Re + ay * ay - ry * ry
+    k[:, 0, 1] = -(ax + rx) * (ay - ry)
+    k[:, 0, 2] = 2.0 * (ay - ry)
+    k[:, 1, 0] = -(ax - rx) * (ay + ry)
+    k[:, 1, 1] = Re + ax * ax - rx * rx
+    k[:, 1, 2] = -2.0 * (ax - rx)
+    return k / (2.0 * Re)[:, None, None]
 
 
 def resultant_map(r: object, a: object | None = None) -> np.ndarray:

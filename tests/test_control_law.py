@@ -145,6 +145,20 @@ def test_decentralized_force_is_the_agents_rows_of_J_i_pinv_phi(pts, e, e_dot, k
         np.testing.assert_allclose(f, full[:2], rtol=1e-9, atol=1e-9 * scale)
 
 
+@pytest.mark.parametrize("virtual", [False, True], ids=["mirrored", "virtual agents"])
+def test_the_stacked_gains_are_the_bits_each_agent_computes_for_itself(virtual):
+    """The plant and the simulators stack K_i on arrays; each agent's firmware computes its
+    own with local_gain: the two are the same numbers, not merely close ones. (A thousand
+    random points: an expression that rounds differently in one of them differs in some.)"""
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-1.0, 1.0, (1000, 2))
+    a = pts + rng.uniform(0.05, 0.5, pts.shape) if virtual else None
+    K = decentralized_gains(pts, a)
+    for i, r_i in enumerate(pts):
+        own = local_gain(r_i, None if a is None else a[i])
+        assert np.array_equal(K[i], own), (i, K[i] - own)
+
+
 # --- eqs. (15), (17), (18), (19): the resultant map T -----------------------------------------
 
 
