@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -98,8 +99,7 @@ class AgentConfig:
         return 1.0 / self.rate
 
 
-@dataclass(frozen=True)
-class PlantSample:
+class PlantSample(NamedTuple):
     """The latest plant state the agent has, stamped on the agent's own clock on arrival."""
 
     seq: int
@@ -108,8 +108,7 @@ class PlantSample:
     received_at: float  # driving clock [s]
 
 
-@dataclass(frozen=True)
-class Command:
+class Command(NamedTuple):
     """Centralized mode: the coordinator's force command for this agent."""
 
     seq: int
@@ -117,14 +116,12 @@ class Command:
     received_at: float
 
 
-@dataclass(frozen=True)
-class Inputs:
+class Inputs(NamedTuple):
     state: PlantSample | None = None
     command: Command | None = None
 
 
-@dataclass(frozen=True)
-class Outputs:
+class Outputs(NamedTuple):
     f: Vec2  # force to apply, object frame [N], after the actuator model
     seq: int  # plant state seq the force was computed from (-1: none, e.g. failsafe)
     phase: Phase
