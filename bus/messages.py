@@ -759,30 +759,51 @@ def _decode_fast(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any | 
     return spec.cls(*msgspec.structs.astuple(wire)[:-2])  # all but "v" and "type"
 
 
-_FORCE_SPEC = _SPECS[AgentForce]
-_FORCE_DECODER = _FORCE_SPEC.wire_decoder
-_FORCE_REMOVED_MARKS = _FORCE_SPEC.removed_marks
+def _force_fields_decoder() -> msgspec.msgpack.Decoder:
+    """AgentForce's typed decoder for decode_force_fields: the wire decoder's fields with the
+    agent id as a plain str (decode_force_fields checks it, or knows it from the key) and no
+    field beyond the message's, so a removed field's entry fails it (the Python checks then
+    decide and say why) without a search of the payload for its name."""
+    wire_fields: list[tuple[str, Any] | tuple[str, Any, Any]] = []
+    for f, (name, kind) in zip(fields(AgentForce), _FIELD_KINDS[AgentForce], strict=True):
+        typ = str if kind == "agent_id" else _WIRE_TYPES[kind]
+        wire_fields.append((name, typ) if f.default is MISSING else (name, typ, f.default))
+    wire_fields.append(("v", Literal[SCHEMA_VERSION]))  # type: ignore[valid-type]
+    wire_fields.append(("type", Literal["AgentForce"]))
+    return msgspec.msgpack.Decoder(
+        msgspec.defstruct(
+            "WireAgentForceFields", wire_fields, kw_only=True, forbid_unknown_fields=True
+        )
+    )
+
+
+_FORCE_FIELDS_DECODER = _force_fields_decoder()
 
 ForceFields = tuple[str, int, float, float, float, float]
 """An AgentForce's fields as plain values: (agent_id, seq, f_x, f_y, t_agent, dwell)."""
 
 
-def decode_force_fields(payload: bytes) -> ForceFields | None:
+def decode_force_fields(payload: bytes, key_id: str | None = None) -> ForceFields | None:
     """An AgentForce payload's fields by the msgspec fast path, with no message object built
     (a receiver of hundreds of forces a tick keeps them as plain values); None where the fast
-    path does not accept it: ``decode(payload, AgentForce)`` then decides, and names the
-    reason. Whatever this accepts, ``decode`` accepts with the same values."""
+    path does not accept it (a field beyond the message's included): ``decode(payload,
+    AgentForce)`` then decides, and names the reason. Whatever this accepts, ``decode``
+    accepts with the same values.
+
+    ``key_id``: a valid agent id (the one the sample's key names, bus.keys.agent_id_in_key);
+    an agent_id equal to it is not matched against the agent-id pattern again.
+    """
     if len(payload) > MAX_PAYLOAD_BYTES:
         return None
-    for mark in _FORCE_REMOVED_MARKS:
-        if mark in payload:
-            return None  # perhaps a removed field's entry: the Python checks decide
     try:
-        wire = _FORCE_DECODER.decode(payload)  # type: ignore[union-attr]
+        wire = _FORCE_FIELDS_DECODER.decode(payload)
     except (msgspec.ValidationError, msgspec.DecodeError):
         return None
+    agent_id = wire.agent_id
+    if agent_id != key_id and not is_valid_agent_id(agent_id):
+        return None
     fx, fy = wire.f
-    return wire.agent_id, wire.seq, fx, fy, wire.t_agent, wire.dwell
+    return agent_id, wire.seq, fx, fy, wire.t_agent, wire.dwell
 
 
 def _decode_checked(spec: _Spec, payload: bytes | bytearray | memoryview) -> Any:

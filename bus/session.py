@@ -368,7 +368,6 @@ class ForceReader:
         """The sample's ForceRow, or None for a deletion or a rejected sample (counted)."""
         if sample.kind != _PUT:
             return None
-        fields = decode_force_fields(sample.payload.to_bytes())
         key = str(sample.key_expr)
         key_ids = self._key_ids
         key_id = key_ids.get(key, _UNSEEN)
@@ -376,6 +375,7 @@ class ForceReader:
             key_id = agent_id_in_key(key)
             if len(key_ids) < MEMO_ENTRIES:
                 key_ids[key] = key_id
+        fields = decode_force_fields(sample.payload.to_bytes(), key_id)
         if fields is None or (key_id is not None and key_id != fields[0]):
             accepted = self._bus._accept(sample, AgentForce)  # decides, counts a rejection
             if accepted is None:

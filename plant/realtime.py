@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -96,12 +97,14 @@ class ArrivalQueue:
         return len(self._items)
 
     def add(self, arrivals: Iterable[Arrival]) -> None:
-        items = self._items
+        items, append = self._items, self._items.append
+        last = items[-1][0] if len(items) > self._head else -math.inf  # newest arrival kept
         for arrival in arrivals:
-            if len(items) > self._head and arrival[0] < items[-1][0]:
+            if arrival[0] < last:
                 bisect.insort(items, arrival, lo=self._head, key=_arrived)
             else:
-                items.append(arrival)
+                append(arrival)
+                last = arrival[0]
 
     def take_until(self, t: float) -> list[Arrival]:
         """The forces that arrived at or before t, in order, taken off the queue."""
@@ -224,10 +227,9 @@ class RealtimeStepper:
         gone = was_live - live
         if gone and pending:
             pending.drop_agents(gone)
-        apply = self._apply
         for j in range(substeps):
-            for arrival in pending.take_until(tick_start + j * dt):
-                apply(*arrival)
+            if pending:
+                self._apply(pending.take_until(tick_start + j * dt))
             core.physics_step(core.resultant())
         core.seq += 1
         core.t = core.seq * period
@@ -297,20 +299,25 @@ class RealtimeStepper:
             return False
         return True
 
-    def _apply(self, received: float, agent_id: str, seq: int, fx: float, fy: float) -> None:
+    def _apply(self, arrivals: list[Arrival]) -> None:
+        """Let each of these forces act, in order, through its agent's motor, from now on."""
         core = self.core  # the motor acts at the sim time of the tick the force arrived in
-        if seq < core.seq - core.config.stale_ticks:
-            # Admitted within the timeout, but its arrival time came only after the plant
-            # stepped on: a plant catching up after a stall (or a freeze) runs many ticks in a
-            # moment of wall time, and an answer to an old state must not act as fresh.
-            with self.presence.cond:
-                self.presence.refuse(agent_id, SEQ_STALE, "AgentForce")
-            return
-        hw = self.presence.hardware[agent_id]  # admitted: declared (never removed)
-        f, clamped = self.actuators.apply(
-            agent_id, (fx, fy), hw.f_max, core.seq * core.config.tick_period
-        )
-        if clamped:
-            self.metrics.forces_clamped += 1
-        if core.receive_force(agent_id, f, hw.r, seq, received):
-            self.presence.force_arrived(agent_id)
+        oldest = core.seq - core.config.stale_ticks
+        t = core.seq * core.config.tick_period
+        presence, motor, receive = self.presence, self.actuators.apply, core.receive_force
+        hardware, dropped = presence.hardware, presence.dropped
+        for received, agent_id, seq, fx, fy in arrivals:
+            if seq < oldest:
+                # Admitted within the timeout, but its arrival time came only after the plant
+                # stepped on: a plant catching up after a stall (or a freeze) runs many ticks
+                # in a moment of wall time, and an answer to an old state must not act as
+                # fresh.
+                with presence.cond:
+                    presence.refuse(agent_id, SEQ_STALE, "AgentForce")
+                continue
+            hw = hardware[agent_id]  # admitted: declared (never removed)
+            f, clamped = motor(agent_id, (fx, fy), hw.f_max, t)
+            if clamped:
+                self.metrics.forces_clamped += 1
+            if receive(agent_id, f, hw.r, seq, received) and agent_id in dropped:
+                presence.force_arrived(agent_id)

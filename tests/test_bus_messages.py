@@ -819,13 +819,25 @@ def test_force_fields_agree_with_decode_on_tampered_forces(data: st.DataObject) 
         else:
             d[key] = data.draw(ODD_VALUES, label="value")
     payload = pack(d)
-    fields = decode_force_fields(payload)
-    try:
-        expected = _fields_of(decode(payload, AgentForce))
-    except DecodeError:
-        assert fields is None, d
-        return
-    assert fields is None or fields == expected, d
+    # without the key's id, and with it (a valid id, which the tampered one may or may not be)
+    for key_id in (None, FORCE.agent_id):
+        fields = decode_force_fields(payload, key_id)
+        try:
+            expected = _fields_of(decode(payload, AgentForce))
+        except DecodeError:
+            assert fields is None, (d, key_id)
+            continue
+        assert fields is None or fields == expected, (d, key_id)
+
+
+def test_force_fields_check_an_agent_id_that_is_not_the_key_s() -> None:
+    """The key's id spares the pattern check only for an agent_id equal to it."""
+    bad = pack({**as_map(FORCE), "agent_id": "a0/../a1"})
+    assert decode_force_fields(bad) is None
+    assert decode_force_fields(bad, FORCE.agent_id) is None
+    good = pack(as_map(FORCE))
+    assert decode_force_fields(good, FORCE.agent_id) == _fields_of(FORCE)
+    assert decode_force_fields(good, "another") == _fields_of(FORCE)  # valid all the same
 
 
 def test_force_fields_refuse_oversized_and_non_msgpack_payloads() -> None:

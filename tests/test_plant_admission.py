@@ -307,7 +307,7 @@ def test_realtime_applies_a_force_at_the_declared_point_clipped_to_the_rating():
     s.core.seq = 0
     s.inbox.items.append(("k", AgentForce("a0", 0, (0.0, -1e9), 0.0), time.monotonic(), ""))
     (arrival,) = s.stepper.take_arrivals()
-    s.stepper._apply(*arrival)
+    s.stepper._apply([arrival])
     slot = s.core.forces["a0"]
     assert slot.r == R_I
     assert slot.f == pytest.approx((0.0, -1.5), rel=1e-12)
@@ -322,9 +322,9 @@ def test_an_answer_admitted_in_time_but_due_only_after_the_plant_stepped_on_does
     s.core.seq = 100
     s.inbox.items += [("k", AgentForce(a, 99, (1.0, 0.0), 0.0), 1.0, "") for a in ("a0", "a1")]
     due_now, due_later = s.stepper.take_arrivals()  # both within the bound when drained
-    s.stepper._apply(*due_now)  # due at once: acts
+    s.stepper._apply([due_now])  # due at once: acts
     s.core.seq = 190
-    s.stepper._apply(*due_later)  # due 90 ticks on: refused as stale
+    s.stepper._apply([due_later])  # due 90 ticks on: refused as stale
     assert set(s.core.forces) == {"a0"}
     assert s.presence.rejected == {"seq_stale": 1}
 
@@ -351,3 +351,26 @@ def test_status_from_a_declaration_waiting_for_its_token_is_no_intruder_but_from
         assert not rig.presence.admit_status("a0", "other")  # a second session, a member's id
     assert rig.presence.rejected == {"no_token": 2, "duplicate_id": 1}
     assert rig.presence.intruders == {"a0": {"AgentTelemetry": 1}, "ghost": {"AgentTelemetry": 1}}
+
+
+def test_an_agent_whose_force_went_stale_recovers_with_its_next_force():
+    """The stale event when its force expires, and the recovered event when a force of it
+    acts again (and none for an agent that never went stale)."""
+    s = Stepper({"a0": None, "a1": None})
+    s.core.seq = 10
+    t0 = time.monotonic() - 1.0  # arrivals in the past (one later than now is taken as now)
+    s.inbox.items += [("k", AgentForce(a, 10, (1.0, 0.0), 0.0), t0, "") for a in ("a0", "a1")]
+    s.stepper._apply(s.stepper.take_arrivals())
+    assert s.core.expire(t0 + 0.01) == []
+    s.inbox.items.append(("k", AgentForce("a1", 10, (1.0, 0.0), 0.0), t0 + 0.06, ""))
+    s.stepper._apply(s.stepper.take_arrivals())
+    for agent_id in s.core.expire(t0 + 0.07):  # a0's force is 70 ms old, a1's 10 ms
+        s.presence.went_stale(agent_id, s.core.config.stale_timeout)
+    s.core.seq = 11
+    s.inbox.items += [
+        ("k", AgentForce(a, 11, (1.0, 0.0), 0.0), t0 + 0.08, "") for a in ("a0", "a1")
+    ]
+    s.stepper._apply(s.stepper.take_arrivals())
+    kinds = [(e["kind"], e["agent_id"]) for e in s.record.event_msgs if e["kind"] != "join"]
+    assert kinds == [("stale", "a0"), ("recovered", "a0")]
+    assert set(s.core.forces) == {"a0", "a1"}
