@@ -41,6 +41,7 @@ from bus.messages import (
     AgentTelemetry,
     ForceCommand,
     PlantState,
+    encode_force,
 )
 from bus.session import Bus, Latest, Publisher
 
@@ -260,15 +261,13 @@ class AgentNode:
         self.last_seq = max(self.last_seq, seq)
         now = time.monotonic()
         assert self.force_pub is not None, "declare() the node's ports first"
-        force = AgentForce(
-            agent_id=self.config.agent_id,
-            seq=int(seq),
-            f=out.f,
-            t_agent=now,
-            dwell=max(0.0, now - arrived) if out.seq >= 0 else 0.0,
-        )
+        dwell = max(0.0, now - arrived) if out.seq >= 0 else 0.0
         self.published += 1
-        if not self.faults.empty and self.faults.link_out(force, now) is None:
+        if self.faults.empty:  # the common case: encoded as it goes, no message object
+            self.force_pub.put_raw(encode_force(self.config.agent_id, int(seq), out.f, now, dwell))
+            return
+        force = AgentForce(self.config.agent_id, int(seq), out.f, now, dwell)
+        if self.faults.link_out(force, now) is None:
             return  # lost, or held by a delaying link until a later tick
         self.force_pub.put(force)
 
@@ -316,14 +315,8 @@ class AgentNode:
         self.last_seq = msg.seq
         started, sent = self._tick_started, time.monotonic()
         assert self.force_pub is not None, "declare() the node's ports first"
-        self.force_pub.put(
-            AgentForce(
-                agent_id=self.config.agent_id,
-                seq=msg.seq,
-                f=held.f,
-                t_agent=sent,
-                dwell=sent - started,
-            )
+        self.force_pub.put_raw(
+            encode_force(self.config.agent_id, msg.seq, held.f, sent, sent - started)
         )
         self.published += 1
         self.loop_stats.record(started, started, time.monotonic())

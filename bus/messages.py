@@ -666,6 +666,40 @@ def encode(msg: Message) -> bytes:
     Raises EncodeError if ``msg`` is not a message, a value cannot be coerced, a vector has the
     wrong length, or the payload would exceed MAX_PAYLOAD_BYTES.
     """
+    if type(msg) is AgentForce:
+        return encode_force(msg.agent_id, msg.seq, msg.f, msg.t_agent, msg.dwell)
+    return _encode_fields(msg)
+
+
+def encode_force(agent_id: str, seq: int, f: Vec2, t_agent: float, dwell: float = 0.0) -> bytes:
+    """``encode(AgentForce(agent_id, seq, f, t_agent, dwell))`` without the message object: the
+    same bytes and the same errors, field by field as ``encode`` coerces them (a process of
+    many agents encodes one force per agent per tick)."""
+    try:
+        fx, fy = f
+        payload = _ENCODER.encode(
+            {
+                "v": SCHEMA_VERSION,
+                "type": "AgentForce",
+                "agent_id": _to_str(agent_id),
+                "seq": _index(seq),
+                "f": (float(fx), float(fy)),
+                "t_agent": float(t_agent),
+                "dwell": float(dwell),
+            }
+        )
+    except (TypeError, ValueError, OverflowError, msgspec.EncodeError) as exc:
+        raise EncodeError(f"AgentForce: {exc}") from exc
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise EncodeError(
+            f"AgentForce encodes to {len(payload)} bytes > MAX_PAYLOAD_BYTES={MAX_PAYLOAD_BYTES}"
+        )
+    return payload
+
+
+def _encode_fields(msg: Message) -> bytes:
+    """encode() field by field, by the message type's coercers (the reference for every
+    type)."""
     spec = _SPECS.get(type(msg))
     if spec is None:
         raise EncodeError(f"not an Eciton message: {type(msg).__name__}")

@@ -34,10 +34,12 @@ from bus.messages import (
     ViewForce,
     _decode_checked,
     _decode_fast,
+    _encode_fields,
     decode,
     decode_any,
     decode_force_fields,
     encode,
+    encode_force,
 )
 
 # --------------------------------------------------------------------------------------------
@@ -844,3 +846,40 @@ def test_force_fields_refuse_oversized_and_non_msgpack_payloads() -> None:
     assert decode_force_fields(b"\xc1") is None
     assert decode_force_fields(pack({**as_map(FORCE), "pad": "x" * MAX_PAYLOAD_BYTES})) is None
     assert decode_force_fields(encode(STATE)) is None  # another type
+
+
+# --------------------------------------------------------------------------------------------
+# encode_force: AgentForce's bytes without the message object
+# --------------------------------------------------------------------------------------------
+
+
+def _encoded_or_error(make: Any) -> bytes | str:
+    try:
+        return make()
+    except EncodeError:
+        return "EncodeError"
+
+
+class _Index:
+    """An int-like that is not an int (operator.index takes it)."""
+
+    def __index__(self) -> int:
+        return 7
+
+
+@pytest.mark.parametrize("field", ["agent_id", "seq", "f", "t_agent", "dwell"])
+def test_encode_force_writes_the_bytes_and_raises_the_errors_of_encoding_the_message(field):
+    """Every field set to every odd value (and a few numpy and int-like ones): encode_force
+    and the field-by-field encoding of the message agree on the bytes or both refuse."""
+    base = {"agent_id": "a1", "seq": 3, "f": (0.5, -1.25), "t_agent": 12.5, "dwell": 1e-4}
+    odd = [*ODD_CONSTANTS, np.float64(2.5), np.int64(4), _Index(), (np.float32(1.5), 2),
+           "x" * MAX_PAYLOAD_BYTES]  # fmt: skip
+    refused = 0
+    for value in odd:
+        kw = {**base, field: value}
+        fast = _encoded_or_error(lambda kw=kw: encode_force(**kw))
+        slow = _encoded_or_error(lambda kw=kw: _encode_fields(AgentForce(**kw)))
+        assert fast == slow, (field, value)
+        assert _encoded_or_error(lambda kw=kw: encode(AgentForce(**kw))) == slow
+        refused += slow == "EncodeError"
+    assert refused > 0  # each field has values that cannot be encoded

@@ -54,6 +54,9 @@ class _DroppingPublisher:
     def put(self, msg: Message) -> None:
         encode(msg)
 
+    def put_raw(self, payload: bytes) -> None:
+        pass  # encoded already
+
 
 def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
     """Median microseconds per lockstep tick of the plant with n agents answering at once."""
