@@ -9,7 +9,10 @@ them, three channels that Foxglove draws as they are:
   line), the target pose (an outline in ``world``), and per agent a sphere at its mounting
   point r_i and its applied force f_i as an arrow from r_i, both in the ``object`` frame
   (``frame_locked``, so they ride on /tf between updates), coloured by the agent's state. One
-  update per SCENE_PERIOD of sim time at most, and one at every change of an agent's state.
+  update per SCENE_PERIOD of sim time at most, and one at every change of an agent's state,
+  but never more entities than SCENE_ENTITY_RATE per sim second: a swarm of hundreds is drawn
+  less often (512 agents: 10 times a sim second, a change at most 0.1 s late), so drawing it
+  never costs more than a small swarm's, also while hundreds of agents go stale and recover.
 - ``/log``   foxglove.Log, one per /events message, and one per fault of the scenario's
   schedule when the run reaches its time.
 
@@ -50,6 +53,7 @@ SCHEMAS_PATH = Path(__file__).with_name("foxglove_schemas.json")
 WORLD_FRAME = "world"
 OBJECT_FRAME = "object"
 SCENE_PERIOD = 0.04  # [s] sim: at most one /scene per this much sim time (25 Hz), bar changes
+SCENE_ENTITY_RATE = 5000.0  # [1/s] sim: at most this many entities drawn per sim second
 FORCE_SCALE = 0.01  # [m/N] arrow length per newton
 AGENT_DIAMETER = 0.03  # [m]
 DISC_HEIGHT = 0.002  # [m]
@@ -100,6 +104,21 @@ def _pair_text(f: tuple[float, float]) -> str:
     return json.dumps(list(f))
 
 
+class _TickSeq(msgspec.Struct):
+    seq: int
+
+
+_SEQ_DECODER = msgspec.json.Decoder(_TickSeq)
+
+
+def _tick_seq(data: bytes) -> int | None:
+    """The seq of a recorded /forces message, read without decoding its forces."""
+    try:
+        return _SEQ_DECODER.decode(data).seq
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return int(json.loads(data)["seq"])
+
+
 def _encode(msg: dict) -> bytes:
     data = _ENCODER.encode(msg)
     if b"null" in data:  # msgspec writes a non-finite float as null; json keeps NaN
@@ -142,8 +161,11 @@ class SceneBuilder:
     drawing messages due, as (topic, log_ns, data); ``finish()`` yields the last scene.
     """
 
-    def __init__(self, scene_period: float = SCENE_PERIOD) -> None:
+    def __init__(
+        self, scene_period: float = SCENE_PERIOD, entity_rate: float = SCENE_ENTITY_RATE
+    ) -> None:
         self.scene_period = scene_period
+        self.entity_rate = entity_rate
         self.radius: float | None = None
         self.target: list[float] | None = None
         self.mounts: dict[str, tuple[float, float]] = {}  # agent_id -> r_i (object frame)
@@ -153,7 +175,8 @@ class SceneBuilder:
         self.presence_due: list[tuple[int, str, str]] = []  # (log_ns, agent_id, kind)
         self.states: dict[str, str] = {}  # agent_id -> state in the last scene
         self._parts: dict[tuple[str, str], tuple[list, dict, list, list]] = {}
-        self.tick: tuple[int, int, dict[str, dict]] | None = None  # (seq, log_ns, forces)
+        # (seq, log_ns, its /forces messages as recorded): decoded only if it is drawn
+        self.tick: tuple[int, int, list[bytes]] | None = None
         self.last_scene_ns: int | None = None
         self.last_log_ns = 0
 
@@ -166,13 +189,12 @@ class SceneBuilder:
             yield from self._faults_due(log_ns)
             x, y, theta = msg["pose"]
             yield TOPIC_TF, log_ns, self._transform(log_ns, x, y, theta)
-            self.tick = (int(msg["seq"]), log_ns, {})
+            self.tick = (int(msg["seq"]), log_ns, [])
         elif topic == "/forces":
-            msg = _decode(data)
-            if self.tick is not None and int(msg["seq"]) == self.tick[0]:
-                self.tick[2].update(msg["forces"])
+            if self.tick is not None and _tick_seq(data) == self.tick[0]:
+                self.tick[2].append(data)
             else:  # forces of a tick whose state came before the recorder saw it: scene now
-                yield from self._scene(log_ns, msg["forces"])
+                yield from self._scene(log_ns, [data])
         elif topic == "/events":
             yield from self._event(log_ns, _decode(data))
         elif topic == "/scenario":
@@ -267,11 +289,20 @@ class SceneBuilder:
         return "stale"
 
     def _scene(
-        self, log_ns: int, forces: dict[str, dict], force: bool = False
+        self, log_ns: int, recorded: list[bytes], force: bool = False
     ) -> Iterator[tuple[str, int, bytes]]:
+        """The scene of a tick from its /forces messages, if one is due."""
         while self.presence_due and self.presence_due[0][0] <= log_ns:
             _, agent_id, kind = self.presence_due.pop(0)
             self.presence[agent_id] = kind
+        last = self.last_scene_ns
+        if not force and last is not None:
+            entities = len(self.mounts) + 2  # at most: the agents, the object and the target
+            if log_ns - last < round(entities / self.entity_rate * 1e9):
+                return  # over the drawing budget: a change waits for the next scene
+        forces: dict[str, dict] = {}
+        for data in recorded:
+            forces.update(_decode(data)["forces"])
         for agent_id, entry in forces.items():
             if agent_id not in self.mounts and "r" in entry:
                 self.mounts[agent_id] = (float(entry["r"][0]), float(entry["r"][1]))
@@ -280,13 +311,8 @@ class SceneBuilder:
             state = self.agent_state(agent_id, forces.get(agent_id))
             if state is not None:
                 states[agent_id] = state
-        due = (
-            force
-            or self.last_scene_ns is None
-            or log_ns - self.last_scene_ns >= round(self.scene_period * 1e9)
-            or states != self.states
-        )
-        if not due:
+        recent = last is not None and log_ns - last < round(self.scene_period * 1e9)
+        if not force and recent and states == self.states:
             return
         self.states = states
         self.last_scene_ns = log_ns

@@ -19,6 +19,7 @@ import pytest
 from plant.record import TOPIC_STATE, RunRecorder, read_record
 from plant.record_writer import WriterProcess
 from plant.scene import (
+    SCENE_ENTITY_RATE,
     SCENE_PERIOD,
     SCHEMA_NAMES,
     STATE_COLOURS,
@@ -251,3 +252,40 @@ def test_an_agent_s_colour_label_and_f_follow_its_state_and_force_on_every_scene
             f = json.loads(metadata(entity)["f"])
             assert f == (forces[agent_id]["f"] if agent_id in forces else [0.0, 0.0])
     assert seen_states == {"running", "failsafe", "stale", "dead"}
+
+
+def test_a_swarm_of_hundreds_is_drawn_within_the_entity_budget_and_a_change_still_shows(tmp_path):
+    """512 agents: at most SCENE_ENTITY_RATE entities per sim second (about 10 scenes a
+    second, not 25), and an agent that stops acting is drawn stale within one budget
+    interval of it."""
+    n, ticks, gone_at = 512, 100, 57  # 1 s of sim at 100 Hz; a7 stops acting at tick 57
+    mounts = {f"a{i}": [R * math.cos(i), R * math.sin(i)] for i in range(n)}
+    scenario = {
+        "agents": [{"agent_id": a, "r": r, "index": i} for i, (a, r) in enumerate(mounts.items())],
+        "object": {"m": 1.0, "I": 1.0, "R": R},
+    }
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path, scenario) as rec:
+        for agent_id in mounts:
+            rec.event({"t": 0.0, "kind": "join", "agent_id": agent_id, "detail": ""})
+        for k in range(ticks):
+            rec.state(
+                {"seq": k, "t": k * DT, "pose": pose(k), "velocity": [0.0] * 3, "e": [0.0] * 3,
+                 "e_dot": [0.0] * 3, "error_norm": 1.0}
+            )  # fmt: skip
+            forces = {
+                a: {"f": [0.1, 0.0], "r": r, "state_seq": k}
+                for a, r in mounts.items()
+                if not (a == "a7" and k >= gone_at)
+            }
+            rec.forces({"t": k * DT, "seq": k, "forces": forces})
+        rec.summary({"converged": True})
+    scenes = drawing_messages(path)[TOPIC_SCENE]
+    interval = (n + 2) / SCENE_ENTITY_RATE  # [s] sim between two scenes at most this often
+    times = [ns * 1e-9 for ns, _ in scenes]
+    assert min(b - a for a, b in zip(times, times[1:-1], strict=False)) >= interval - 1e-9
+    assert len(scenes) <= ticks * DT / interval + 2  # the last one is forced out at the end
+    first_stale = next(t for t, (_, u) in zip(times, scenes, strict=True)
+                       if metadata(agents_of(u)["a7"])["state"] == "stale")  # fmt: skip
+    assert gone_at * DT <= first_stale <= gone_at * DT + interval + DT
+    assert all(len(agents_of(u)) == n for _, u in scenes)
