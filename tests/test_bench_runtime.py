@@ -32,6 +32,7 @@ from deploy.bench.runtime import (
     bench_gains,
     evaluate_targets,
     format_table,
+    median_round,
 )
 from deploy.cli import main
 
@@ -310,3 +311,45 @@ def test_echo_options_that_cannot_go_together_are_refused_before_any_run(
     rc = main(["bench", "runtime", "--agents", "2", "--no-progress", "--out", str(out), *extra])
     assert rc == 2 and says in capsys.readouterr().err
     assert not out.exists()  # refused before anything was started or written
+
+
+def _round(run: str, fresh: float | None, echo: float | None, error: str | None = None) -> dict:
+    r = {"n": 512, "run": run, "error": error, "fresh_tick_share": fresh}
+    if echo is not None:
+        r["echo_floor"] = {"fresh_tick_share": echo}
+    return r
+
+
+def test_several_rounds_show_the_round_of_median_fresh_share_and_the_median_paired_gap():
+    rounds = [_round("r1", 0.90, 1.0), _round("r2", 0.999, 0.998), _round("r3", 0.95, 0.97)]
+    shown = median_round(rounds)
+    assert shown["run"] == "r3"  # 0.95: the middle of 0.90, 0.95, 0.999
+    assert [g["run"] for g in shown["rounds"]] == ["r1", "r2", "r3"]  # in run order
+    # paired gaps -10, +0.1, -2 pp: median -2 (not the gap of the medians, 95 - 99.8)
+    assert shown["gap_echo_pp_median"] == pytest.approx(-2.0)
+    table = format_table([shown], [])
+    assert "90.00/100.00 99.90/99.80 95.00/97.00" in table
+    assert "gap fresh - echo, median of rounds [pp]" in table and "-2.00" in table
+    # an even count shows the lower middle; a failed round counts as none and is listed
+    even = median_round([_round("a", 0.5, None), _round("b", None, None, "boom"),
+                         _round("c", 0.7, None), _round("d", 0.9, None)])  # fmt: skip
+    assert even["run"] == "a" and even["gap_echo_pp_median"] is None
+    assert "50.00 failed 70.00 90.00" in format_table([even], [])
+    single = _round("s", 0.8, 0.9)
+    assert median_round([single]) is single and "rounds" not in single
+
+
+def test_repeats_through_the_cli_interleave_the_firmware_and_its_echo_agents(tmp_path, capsys):
+    rc = main(
+        ["bench", "runtime", "--agents", "2", "--seconds", "1", "--no-idle-floor", "--echo-floor",
+         "--repeats", "2", "--no-progress", "--json", "--out", str(tmp_path / "runs")]
+    )  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["repeats"] == 2
+    (r,) = out["results"]
+    names = [g["run"] for g in r["rounds"]]
+    assert [name.rsplit("-", 1)[1] for name in names] == ["r1", "r2"]
+    made = sorted(d.name for d in (tmp_path / "runs").iterdir())
+    assert made == sorted([*names, *(name + "-echo" for name in names)])
+    assert all(g["echo_fresh_tick_share"] is not None for g in r["rounds"])
+    assert r["run"] in names and r["gap_echo_pp_median"] is not None

@@ -397,6 +397,51 @@ def _echo(r: dict) -> dict:
     return r.get("echo_floor") or {}
 
 
+def _gap_echo(r: dict) -> float | None:
+    """fresh - echo fresh share of one round [pp] (--echo-floor), or None."""
+    return _pp(r.get("fresh_tick_share"), _echo(r).get("fresh_tick_share"))
+
+
+def median_round(rounds: Sequence[dict]) -> dict:
+    """The result to show for one N run in several rounds (--repeats): the round with the
+    median fresh-tick share (the lower of the two middle ones for an even count; a failed round
+    counts as none), with every round's fresh share, its echo floor's and their gap
+    (``rounds``) and the median of those paired gaps (``gap_echo_pp_median``)."""
+    if len(rounds) == 1:
+        return rounds[0]
+
+    def share(r: dict) -> float:
+        value = None if r.get("error") else r.get("fresh_tick_share")
+        return -1.0 if value is None else value
+
+    chosen = dict(sorted(rounds, key=share)[(len(rounds) - 1) // 2])
+    chosen["rounds"] = [
+        {
+            "run": r.get("run"),
+            "error": r.get("error"),
+            "fresh_tick_share": r.get("fresh_tick_share"),
+            "echo_fresh_tick_share": _echo(r).get("fresh_tick_share"),
+            "gap_echo_pp": _gap_echo(r),
+        }
+        for r in rounds
+    ]
+    gaps = [g["gap_echo_pp"] for g in chosen["rounds"] if g["gap_echo_pp"] is not None]
+    chosen["gap_echo_pp_median"] = float(np.median(gaps)) if gaps else None
+    return chosen
+
+
+def _rounds_text(r: dict) -> str:
+    """Each round's fresh share (and its echo floor's) in percent, in run order."""
+    parts = []
+    for g in r.get("rounds") or []:
+        if g["error"]:
+            parts.append("failed")
+            continue
+        echo = g["echo_fresh_tick_share"]
+        parts.append(_pct(g["fresh_tick_share"]) + ("" if echo is None else f"/{_pct(echo)}"))
+    return " ".join(parts) or "n/a"
+
+
 def _cpu(r: dict, key: str, spec: str = ".1f") -> str:
     return _f((r.get("cpu") or {}).get(key), spec)
 
@@ -453,6 +498,15 @@ ECHO_ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
      lambda r: f"{_f(_echo(r).get('real_time_factor'), '.3f')}; "
                f"{_f(_echo(r).get('plant_stalls'), 'd')}"),
     ("  plant CPU per force [us]", lambda r: _f(_echo(r).get("plant_cpu_us_per_force"))),
+    ("  gap fresh - echo [pp]", lambda r: _f(_gap_echo(r), ".2f", sign=True)),
+)  # fmt: skip
+
+# --repeats: at the top, when any N ran in several rounds
+ROUND_ROWS: tuple[tuple[str, Callable[[dict], str]], ...] = (
+    ("rounds: fresh[/echo] share [%]", _rounds_text),
+    ("  gap fresh - echo, median of rounds [pp]",
+     lambda r: _f(r.get("gap_echo_pp_median"), ".2f", sign=True)),
+    ("  the column below: the round of median fresh share", lambda r: ""),
 )  # fmt: skip
 
 
@@ -479,6 +533,8 @@ def format_table(results: Sequence[dict], targets: Sequence[dict], header: str =
     row_spec = ROWS
     if any(_echo(r) for r in results):
         row_spec = ROWS[:ECHO_AFTER] + ECHO_ROWS + ROWS[ECHO_AFTER:]
+    if any(r.get("rounds") for r in results):
+        row_spec = ROUND_ROWS + row_spec
     label_w = max(len(label) for label, _ in row_spec)
     cols = []
     for r in results:
@@ -618,6 +674,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"eciton run; auto: {AUTO_RT_PRIORITY} where this process may set it (root, "
         "CAP_SYS_NICE or `ulimit -r`), else 0. The table's header says which ran",
     )
+    p.add_argument(
+        "--repeats",
+        type=scenario_args.positive_int,
+        default=1,
+        metavar="R",
+        help="run each N R times, each firmware run followed by its echo agents with "
+        "--echo-floor, so the rounds interleave; each column shows the round of median "
+        "fresh-tick share, and a row lists every round and the median of the paired gaps "
+        "fresh - echo (a shared machine's speed changes from one minute to the next) (1)",
+    )
     p.add_argument("--out", default="runs", metavar="DIR", help="where runs are written (runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress on stderr")
@@ -691,11 +757,15 @@ def run(args: argparse.Namespace) -> int:
     results: list[dict] = []
     speed_before = machine_speed_us()
     for n in args.agents:
-        r = one(n, args.echo_agents, f"bench-rt-{stamp}-n{n}", not args.no_idle_floor)
-        if args.echo_floor and not r.get("error"):
-            # Right after, under the same conditions: the machine has had no time to change.
-            r["echo_floor"] = one(n, True, f"bench-rt-{stamp}-n{n}-echo", False)
-        results.append(r)
+        rounds = []
+        for i in range(args.repeats):
+            name = f"bench-rt-{stamp}-n{n}" + (f"-r{i + 1}" if args.repeats > 1 else "")
+            r = one(n, args.echo_agents, name, not args.no_idle_floor)
+            if args.echo_floor and not r.get("error"):
+                # Right after, under the same conditions: the machine has had no time to change.
+                r["echo_floor"] = one(n, True, f"{name}-echo", False)
+            rounds.append(r)
+        results.append(median_round(rounds))
     speed = (speed_before, machine_speed_us())
     per = args.agents_per_process
     targets = evaluate_targets(results)
@@ -712,7 +782,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({
             "rate": RATE, "seconds": args.seconds, "cpus": os.cpu_count(), "gains": args.gains,
-            "rt_priority": rt_priority, "hot_agent_tick_us": speed, "results": results,
+            "rt_priority": rt_priority, "repeats": args.repeats, "hot_agent_tick_us": speed,
+            "results": results,
             "targets": targets,
         }))  # fmt: skip
     else:
@@ -722,6 +793,7 @@ def run(args: argparse.Namespace) -> int:
             + (f", {per} agents per process" if per != 1 else ", one process per agent")
             + (", echo agents (deploy/bench/echo_agent.py)" if args.echo_agents else "")
             + (", each run followed by echo agents (--echo-floor)" if args.echo_floor else "")
+            + (f", {args.repeats} rounds per N" if args.repeats > 1 else "")
             + (", CPUs kept awake" if args.keep_cpus_awake else "")
             + (
                 f", SCHED_FIFO: agents {rt_priority}, plant and floor loops {rt_priority + 1}"
