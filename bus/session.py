@@ -102,6 +102,8 @@ INVALID_SENDER = "?"
 MAX_SENDER_CHARS = 64  # a Zenoh id is at most 32 hex digits
 
 MEMO_ENTRIES = 65536  # ForceReader: keys and senders whose reading is kept, at most
+FORCE_BATCH_CAPACITY = 4096  # subscribe_force_batches: samples its FIFO channel holds
+DRAIN_JOIN_TIMEOUT = 1.0  # [s] close(): wait for a drain thread's last call at most this long
 _UNSEEN = object()
 _PUT = zenoh.SampleKind.PUT
 
@@ -468,6 +470,7 @@ class Bus:
         self._log = RateLimitedLog(log_interval_s, logger)
         self._lock = threading.Lock()
         self._declared: list[Any] = []
+        self._drains: list[threading.Thread] = []  # subscribe_force_batches' threads
         self._threads_kept: set[int] = set()  # Zenoh threads whose thread state is kept
         self._tokens: dict[str, Any] = {}
         self._closing = False
@@ -704,6 +707,53 @@ class Bus:
             raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
         self._track(sub)
 
+    def subscribe_force_batches(
+        self,
+        key_expr: str,
+        on_forces: Callable[[list[ForceRow]], None],
+        *,
+        capacity: int = FORCE_BATCH_CAPACITY,
+    ) -> None:
+        """``subscribe_forces``, with the forces that arrived together handed over as one list:
+        ``on_forces(rows)`` on a thread of this Bus's own, which waits on a Zenoh FIFO channel
+        (no Python runs on Zenoh's side) and takes every sample waiting there at once, so a
+        receiver of a burst of hundreds of forces makes one call, not hundreds. The same rows
+        (arrival None), rejections and handler-error counts as ``subscribe_forces``. The
+        channel holds ``capacity`` samples; beyond that Zenoh waits for room (its receive
+        side slows down, nothing is dropped). The thread ends when the Bus closes."""
+        self._check_open()
+        read, reject = ForceReader(self).read, self._reject
+        try:
+            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        except zenoh.ZError as exc:
+            raise self._error(f"declare_subscriber({key_expr!r})", exc) from exc
+        self._track(sub)
+        channel = sub.handler  # recv() on the handler: the subscriber stays free to undeclare
+
+        def drain() -> None:
+            while True:
+                try:
+                    samples = [channel.recv()]  # blocks without the GIL
+                    while (sample := channel.try_recv()) is not None:
+                        samples.append(sample)
+                except zenoh.ZError:
+                    return  # undeclared: the channel is empty and closed
+                rows = [row for row in map(read, samples) if row is not None]
+                if not rows:
+                    continue
+                try:
+                    on_forces(rows)
+                except BusClosedError:
+                    if not self._closing:
+                        reject(HANDLER_ERROR, key_expr, "handler used a closed bus", exc_info=True)
+                except Exception as exc:
+                    reject(HANDLER_ERROR, key_expr, f"{type(exc).__name__}: {exc}", exc_info=True)
+
+        thread = threading.Thread(target=drain, name=f"bus-forces {key_expr}", daemon=True)
+        with self._lock:
+            self._drains.append(thread)
+        thread.start()
+
     def latest(self, key_expr: str, msg_type: type[M], *, stamp_arrival: bool = False) -> Latest[M]:
         """The newest valid ``msg_type`` published on ``key_expr``, polled with ``.take()``.
 
@@ -875,6 +925,11 @@ class Bus:
                 obj.undeclare()
             except Exception:
                 logger.debug("undeclare failed during close", exc_info=True)
+        with self._lock:
+            drains, self._drains = self._drains, []
+        for thread in drains:  # each ends once its channel is closed, after its last call
+            if thread is not threading.current_thread():
+                thread.join(DRAIN_JOIN_TIMEOUT)
         try:
             self._session.close()
         except Exception:

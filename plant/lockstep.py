@@ -23,6 +23,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 from agent_fw.faults import FaultWindow
 from agent_fw.live_faults import LiveFaults
@@ -33,6 +34,9 @@ from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
 from plant.tick_record import TickRecord, TickRecorder, snapshot
+
+if TYPE_CHECKING:
+    from bus.session import ForceRow
 
 BARRIER_FLUSH_AFTER = 0.1  # [s] wall: a barrier waiting longer flushes the record
 JOIN_WAIT = 30.0  # [s] wall: how long a tick waits for an agent due to join at it
@@ -105,34 +109,56 @@ class LockstepBarrier:
     ) -> None:
         """on_force of an answer given as plain values (bus.session.Bus.subscribe_forces)."""
         with self.cond:
-            self.forces_received += 1
-            presence = self.presence
-            if sender is not None and not presence.from_claimant(agent_id, sender, "AgentForce"):
-                return  # a second session claiming a member's id: counted, never acts
-            if agent_id not in presence.live:
-                if agent_id in presence.left and agent_id not in presence.tokens:
-                    # Sent before its agent's token was withdrawn, but zenoh-python hands each
-                    # subscription's samples to a thread of its own, so the answer and the
-                    # leave are handled here in either order. Its tick closed without it
-                    # (dropped, bus/PROTOCOL.md section 7): not the agent's lateness.
-                    self.metrics.answers_after_leave += 1
-                else:
-                    presence.admit(agent_id, "AgentForce")  # counted: no token, or undeclared
+            self._answer(agent_id, seq, f, dwell, now, sender)
+
+    def on_answers(self, rows: Sequence[ForceRow], now: float) -> None:
+        """on_answer of every answer of a burst (bus.session.Bus.subscribe_force_batches's
+        rows: agent_id, seq, f_x, f_y, dwell, arrival, sender), all received at ``now``, in
+        order, under one hold of the lock; the one that completes the open tick runs it, and
+        those after it are answers to the next."""
+        answer = self._answer
+        with self.cond:
+            for agent_id, seq, fx, fy, dwell, _arrival, sender in rows:
+                answer(agent_id, seq, (fx, fy), dwell, now, sender)
+
+    def _answer(
+        self,
+        agent_id: str,
+        seq: int,
+        f: tuple[float, float],
+        dwell: float,
+        now: float,
+        sender: str | None,
+    ) -> None:
+        """One answer (the caller holds cond)."""
+        self.forces_received += 1
+        presence = self.presence
+        if sender is not None and not presence.from_claimant(agent_id, sender, "AgentForce"):
+            return  # a second session claiming a member's id: counted, never acts
+        if agent_id not in presence.live:
+            if agent_id in presence.left and agent_id not in presence.tokens:
+                # Sent before its agent's token was withdrawn, but zenoh-python hands each
+                # subscription's samples to a thread of its own, so the answer and the
+                # leave are handled here in either order. Its tick closed without it
+                # (dropped, bus/PROTOCOL.md section 7): not the agent's lateness.
+                self.metrics.answers_after_leave += 1
+            else:
+                presence.admit(agent_id, "AgentForce")  # counted: no token, or undeclared
+            return
+        self.metrics.answer(seq, dwell, now)
+        if seq == self.open_tick:
+            if agent_id in self.answers:  # the first answer to a tick is the one that acts
+                self.metrics.duplicate_answers += 1
                 return
-            self.metrics.answer(seq, dwell, now)
-            if seq == self.open_tick:
-                if agent_id in self.answers:  # the first answer to a tick is the one that acts
-                    self.metrics.duplicate_answers += 1
-                    return
-                self.answers[agent_id] = (f, now)
-                waiting = self.waiting
-                if agent_id in waiting:
-                    waiting.discard(agent_id)
-                    if not waiting:
-                        self.advance()
-            else:  # tagged with a tick that is closed: never applied to another one
-                self.metrics.late_answers += 1
-                self.late_from.add(agent_id)
+            self.answers[agent_id] = (f, now)
+            waiting = self.waiting
+            if agent_id in waiting:
+                waiting.discard(agent_id)
+                if not waiting:
+                    self.advance()
+        else:  # tagged with a tick that is closed: never applied to another one
+            self.metrics.late_answers += 1
+            self.late_from.add(agent_id)
 
     def on_leave(self, agent_id: str) -> None:
         """An agent's token went: its answer is void and the open tick no longer waits for it."""

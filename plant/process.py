@@ -134,8 +134,8 @@ class PlantRunConfig:
 class PlantProcess:
     """One run of the plant: the bus feeds the pieces, one driver advances PlantCore.
 
-    The Zenoh callbacks and the driver share the pieces under one lock, ``cond``: in lockstep
-    the callback whose answer completes a tick runs it.
+    The Zenoh callbacks, the Bus's force drain and the driver share the pieces under one
+    lock, ``cond``: in lockstep the drain whose burst of answers completes a tick runs it.
     """
 
     def __init__(self, config: PlantRunConfig) -> None:
@@ -194,11 +194,11 @@ class PlantProcess:
             )  # fmt: skip
 
     # --- Zenoh callbacks: store and signal --------------------------------------------------
-    def _on_force(self, row: ForceRow) -> None:
-        """Lockstep: an answer (on Zenoh's callback thread), as plain values."""
+    def _on_forces(self, rows: list[ForceRow]) -> None:
+        """Lockstep: the answers that arrived together, as plain values (on the Bus's drain
+        thread, bus.session.Bus.subscribe_force_batches)."""
         assert self.barrier is not None
-        agent_id, seq, fx, fy, dwell, _arrival, sender = row
-        self.barrier.on_answer(agent_id, seq, (fx, fy), dwell, time.monotonic(), sender)
+        self.barrier.on_answers(rows, time.monotonic())
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -271,7 +271,7 @@ class PlantProcess:
                 view,
             )
             if cfg.lockstep:
-                bus.subscribe_forces(keys.all_forces, self._on_force)
+                bus.subscribe_force_batches(keys.all_forces, self._on_forces)
             bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware, with_sender=True)
             bus.subscribe(keys.all_telemetry, AgentTelemetry, self._on_telemetry, with_sender=True)
             bus.watch_liveliness(keys.all_alive, self._on_alive)

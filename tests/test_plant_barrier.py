@@ -183,3 +183,26 @@ def test_an_answer_overtaken_by_its_agents_leave_is_dropped_but_not_called_late(
         rig.presence.on_alive("a1", True)  # back: its lateness counts again
     rig.answer("a1", 0, (5.0, 0.0))
     assert (rig.metrics.answers_after_leave, rig.metrics.late_answers) == (1, 1)
+
+
+def test_a_burst_of_answers_closes_the_tick_where_it_completes_and_the_rest_are_late():
+    """on_answers: the answers of a burst in order, as one by one: the one that completes
+    tick 0 closes it (the answers before it act on it), and a second answer to tick 0 after
+    that is late, never applied to tick 1; a burst with answers to two ticks closes both."""
+    rig = Rig(["a0", "a1", "a2"])
+    rig.open()
+
+    def row(agent_id: str, seq: int, fx: float) -> tuple:
+        return (agent_id, seq, fx, 0.0, 0.0, None, None)  # a ForceRow
+
+    rig.barrier.on_answers([row("a0", 0, 1.0), row("a1", 0, 2.0), row("a2", 0, 3.0),
+                            row("a0", 0, 9.0)], time.monotonic())  # fmt: skip
+    assert rig.acted(0) == {"a0": (1.0, 0.0), "a1": (2.0, 0.0), "a2": (3.0, 0.0)}
+    assert rig.barrier.open_tick == 1 and rig.metrics.late_answers == 1
+    rig.barrier.on_answers(
+        [row(a, 1, 4.0) for a in ("a0", "a1", "a2")] + [row(a, 2, 5.0) for a in ("a2", "a1", "a0")],
+        time.monotonic(),
+    )
+    assert rig.acted(1) == {a: (4.0, 0.0) for a in ("a0", "a1", "a2")}
+    assert rig.acted(2) == {a: (5.0, 0.0) for a in ("a0", "a1", "a2")}
+    assert rig.barrier.open_tick == 3 and rig.metrics.late_answers == 1

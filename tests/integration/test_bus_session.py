@@ -925,3 +925,51 @@ def test_subscribe_forces_gives_what_subscribe_gives_and_rejects_by_the_same_rea
         "not_msgpack": 2, "wrong_type": 2, "missing_field": 2, "non_finite": 2,
         "removed_field": 2, "old_version": 2, "key_mismatch": 2,
     }  # fmt: skip
+
+
+def test_force_batches_give_what_subscribe_forces_gives_in_bursts_and_end_with_the_bus(
+    endpoint: str, open_buses: Callable[[BusConfig], Bus]
+) -> None:
+    """The lockstep plant's drain: the same rows as subscribe_forces on the same samples, in
+    order, several to a call when they come together; the same rejections, a handler error
+    counted; its thread gone once the Bus is closed."""
+    plant = open_buses(BusConfig(listen=(endpoint,)))
+    agent = open_buses(BusConfig(mode="client", connect=(endpoint,)))
+    rows: Inbox[tuple] = Inbox()
+    batches: Inbox[list] = Inbox()
+    plant.subscribe_forces(K.all_forces, rows.put)
+    release = threading.Event()  # the drain waits at the burst's first row until it is set
+
+    def on_forces(batch: list) -> None:
+        batches.put(batch)
+        if any(row[1] == 12 for row in batch):
+            raise ValueError("a handler that fails")
+        if any(row[:2] == ("a0", 20) for row in batch):
+            release.wait(WAIT)
+
+    plant.subscribe_force_batches(K.all_forces, on_forces)
+    drains = [t for t in threading.enumerate() if t.name.startswith("bus-forces ")]
+    assert len(drains) == 1
+    assert agent.publisher(K.force("a1")).wait_for_subscribers(WAIT)
+    put_odd_forces(agent)
+    agent.put(K.force("a1"), force(13))  # delivered after 12: its handler error is counted by then
+    burst = [f"a{i}" for i in range(40)]
+    for a in burst:
+        agent.put(K.force(a), AgentForce(a, 20, (1.0, 0.0), 0.0))
+    assert rows.wait_for(lambda items: len(items) == 8 + len(burst))
+    release.set()  # the rest of the burst waits in the channel by now: taken together
+
+    def flat(items: list) -> list:
+        return [row for batch in items for row in batch]
+
+    assert batches.wait_for(lambda items: len(flat(items)) == len(rows.items))
+    assert flat(batches.items) == rows.items  # the same rows, in the same order
+    assert max(len(batch) for batch in batches.items) >= 2  # several to a call
+    snapshot = plant.rejections.snapshot()
+    assert snapshot.pop(HANDLER_ERROR) == 1
+    assert snapshot == {  # each bad sample counted once per subscription
+        "not_msgpack": 2, "wrong_type": 2, "missing_field": 2, "non_finite": 2,
+        "removed_field": 2, "old_version": 2, "key_mismatch": 2,
+    }  # fmt: skip
+    assert plant.close(timeout=5.0)
+    assert not drains[0].is_alive()
