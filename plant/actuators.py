@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from agent_fw.faults import PARAMS, FaultSpecError, FaultWindow
 from agent_fw.live_faults import LiveFaults, window_at
@@ -62,6 +62,12 @@ class ActuatorModel:
                 self._of[agent_id] = (*self._of.get(agent_id, ()), (i, w))
         self._last: dict[str, Vec2] = {}  # agent -> the force last applied (faulted agents)
         self._stuck: dict[tuple[int, str], Vec2] = {}  # (window index, agent) -> held force
+
+    @property
+    def faulted(self) -> Mapping[str, object]:
+        """The agents with an actuator fault window, past, present or to come (live ones
+        included as they are added): any other agent's motor only clips to its rating."""
+        return self._of
 
     def add(self, w: FaultWindow) -> None:
         """A window injected while the run goes (live injection); other kinds are ignored."""

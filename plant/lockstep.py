@@ -258,10 +258,14 @@ class LockstepBarrier:
             self._report_late(late)
             # Only answers tagged k act on tick k (answers holds nothing else), in id order.
             hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
+            faulted = self.actuators.faulted
             for agent_id, (commanded, received) in sorted(answers.items()):
                 hw = hardware[agent_id]  # answers come from members only: declared
-                f, clamped = apply(agent_id, commanded, hw.f_max, t)  # at tick k's sim time
-                self.metrics.forces_clamped += clamped
+                if hw.f_max is None and agent_id not in faulted:  # a motor that only obeys
+                    f = (float(commanded[0]), float(commanded[1]))
+                else:
+                    f, clamped = apply(agent_id, commanded, hw.f_max, t)  # at tick k's sim time
+                    self.metrics.forces_clamped += clamped
                 slots[agent_id] = ForceSlot(f, hw.r, k, received)
             core.set_forces(slots)
             for agent_id in sorted(self.released.intersection(answers)):

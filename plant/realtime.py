@@ -305,7 +305,7 @@ class RealtimeStepper:
         oldest = core.seq - core.config.stale_ticks
         t = core.seq * core.config.tick_period
         presence, motor, receive = self.presence, self.actuators.apply, core.receive_force
-        hardware, dropped = presence.hardware, presence.dropped
+        hardware, dropped, faulted = presence.hardware, presence.dropped, self.actuators.faulted
         for received, agent_id, seq, fx, fy in arrivals:
             if seq < oldest:
                 # Admitted within the timeout, but its arrival time came only after the plant
@@ -316,8 +316,11 @@ class RealtimeStepper:
                     presence.refuse(agent_id, SEQ_STALE, "AgentForce")
                 continue
             hw = hardware[agent_id]  # admitted: declared (never removed)
-            f, clamped = motor(agent_id, (fx, fy), hw.f_max, t)
-            if clamped:
-                self.metrics.forces_clamped += 1
+            if hw.f_max is None and agent_id not in faulted:  # a motor that only obeys
+                f = (fx, fy)
+            else:
+                f, clamped = motor(agent_id, (fx, fy), hw.f_max, t)
+                if clamped:
+                    self.metrics.forces_clamped += 1
             if receive(agent_id, f, hw.r, seq, received) and agent_id in dropped:
                 presence.force_arrived(agent_id)

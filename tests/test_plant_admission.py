@@ -13,7 +13,9 @@ import time
 import numpy as np
 import pytest
 
+from agent_fw.faults import FaultWindow
 from bus.messages import AgentForce, AgentHardware
+from plant.actuators import ActuatorModel
 from plant.core import PlantConfig, PlantCore
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
@@ -374,3 +376,14 @@ def test_an_agent_whose_force_went_stale_recovers_with_its_next_force():
     kinds = [(e["kind"], e["agent_id"]) for e in s.record.event_msgs if e["kind"] != "join"]
     assert kinds == [("stale", "a0"), ("recovered", "a0")]
     assert set(s.core.forces) == {"a0", "a1"}
+
+
+def test_realtime_an_unrated_agent_s_faulty_motor_still_acts_as_its_fault_says():
+    s = Stepper({"a0": None, "a1": None})
+    s.stepper.actuators = ActuatorModel([FaultWindow("motor_dead", 0.0, ("a0",))])
+    s.core.seq = 3
+    for agent_id in ("a0", "a1"):
+        s.inbox.items.append(("k", AgentForce(agent_id, 3, (1.5, -0.5), 0.0), 1.0, ""))
+    s.stepper._apply(s.stepper.take_arrivals())
+    assert s.core.forces["a0"].f == (0.0, 0.0)
+    assert s.core.forces["a1"].f == (1.5, -0.5)

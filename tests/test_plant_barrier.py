@@ -6,7 +6,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from agent_fw.faults import FaultWindow
 from bus.messages import AgentForce, AgentHardware, Message
+from plant.actuators import ActuatorModel
 from plant.core import PlantConfig, PlantCore
 from plant.lockstep import LockstepBarrier
 from plant.metrics import RunMetrics
@@ -206,3 +208,17 @@ def test_a_burst_of_answers_closes_the_tick_where_it_completes_and_the_rest_are_
     assert rig.acted(1) == {a: (4.0, 0.0) for a in ("a0", "a1", "a2")}
     assert rig.acted(2) == {a: (5.0, 0.0) for a in ("a0", "a1", "a2")}
     assert rig.barrier.open_tick == 3 and rig.metrics.late_answers == 1
+
+
+def test_an_unrated_agent_s_faulty_motor_still_acts_as_its_fault_says():
+    """An agent without a rating whose motor is under a fault: what acts is the fault's
+    force (a dead motor: none; an inverted one: the command turned round), not the command;
+    its unrated, healthy neighbour's command acts as sent."""
+    rig = Rig(["a0", "a1", "a2"])
+    rig.barrier.actuators = ActuatorModel(
+        [FaultWindow("motor_dead", 0.0, ("a0",)), FaultWindow("motor_inverted", 0.0, ("a1",))]
+    )
+    rig.open()
+    for agent_id in ("a0", "a1", "a2"):
+        rig.answer(agent_id, 0, (1.5, -0.5))
+    assert rig.acted(0) == {"a0": (0.0, 0.0), "a1": (-1.5, 0.5), "a2": (1.5, -0.5)}
