@@ -56,9 +56,11 @@ RECORD_BATCH = 25  # lockstep ticks recorded together
 REALTIME_PHYSICS_DT = 1e-3  # [s] default physics step on the wall clock
 # Real time: forces kept per agent between two drains. The plant drains once a tick, so a few
 # ticks' worth covers a late wake-up; a plant further behind than that needs only each agent's
-# newest force. The bound is also the memory bound: a sample waiting in Zenoh's ring keeps the
-# link receive buffer it arrived in (up to 64 kB: about 48 kB per waiting sample measured with
-# zenoh 1.10), so a ring of 32 ticks at 256 agents held some 400 MB.
+# newest force. Lockstep: the answers its drain's FIFO channel holds before Zenoh waits for
+# room (each agent answers a tick once). The bound is also the memory bound: a sample waiting
+# in Zenoh's ring or channel keeps the link receive buffer it arrived in (up to 64 kB: about
+# 48 kB per waiting sample measured with zenoh 1.10), so a ring of 32 ticks at 256 agents held
+# some 400 MB.
 FORCE_INBOX_TICKS = 4
 PLANT_COST_FILE = "plant-cost.json"  # beside the record: PlantProcess.cost of the run
 FORCE_INBOX_MIN = 256
@@ -271,7 +273,9 @@ class PlantProcess:
                 view,
             )
             if cfg.lockstep:
-                bus.subscribe_force_batches(keys.all_forces, self._on_forces)
+                # FIFO, not ring: an answer is never dropped; at most this many wait
+                capacity = force_inbox_capacity(cfg.expected_agents)
+                bus.subscribe_force_batches(keys.all_forces, self._on_forces, capacity=capacity)
             bus.subscribe(keys.all_hardware, AgentHardware, self._on_hardware, with_sender=True)
             bus.subscribe(keys.all_telemetry, AgentTelemetry, self._on_telemetry, with_sender=True)
             bus.watch_liveliness(keys.all_alive, self._on_alive)
