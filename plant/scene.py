@@ -111,7 +111,7 @@ class _TickSeq(msgspec.Struct):
 _SEQ_DECODER = msgspec.json.Decoder(_TickSeq)
 
 
-def _tick_seq(data: bytes) -> int | None:
+def _tick_seq(data: bytes) -> int:
     """The seq of a recorded /forces message, read without decoding its forces."""
     try:
         return _SEQ_DECODER.decode(data).seq

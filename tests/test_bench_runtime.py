@@ -328,13 +328,13 @@ def test_several_rounds_show_the_round_of_median_fresh_share_and_the_median_pair
     # paired gaps -10, +0.1, -2 pp: median -2 (not the gap of the medians, 95 - 99.8)
     assert shown["gap_echo_pp_median"] == pytest.approx(-2.0)
     table = format_table([shown], [])
-    assert "90.00/100.00 99.90/99.80 95.00/97.00" in table
+    assert "90.0/100.0 99.9/99.8 95.0/97.0" in table
     assert "gap fresh - echo, median of rounds [pp]" in table and "-2.00" in table
     # an even count shows the lower middle; a failed round counts as none and is listed
     even = median_round([_round("a", 0.5, None), _round("b", None, None, "boom"),
                          _round("c", 0.7, None), _round("d", 0.9, None)])  # fmt: skip
     assert even["run"] == "a" and even["gap_echo_pp_median"] is None
-    assert "50.00 failed 70.00 90.00" in format_table([even], [])
+    assert "50.0 failed 70.0 90.0" in format_table([even], [])
     single = _round("s", 0.8, 0.9)
     assert median_round([single]) is single and "rounds" not in single
 

@@ -388,6 +388,10 @@ def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{100.0 * v:.2f}"
 
 
+def _pct1(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.1f}"
+
+
 def _pair(a: Any, b: Any, spec: str = ".2f") -> str:
     return f"{_f(a, spec)} / {_f(b, spec)}"
 
@@ -431,14 +435,15 @@ def median_round(rounds: Sequence[dict]) -> dict:
 
 
 def _rounds_text(r: dict) -> str:
-    """Each round's fresh share (and its echo floor's) in percent, in run order."""
+    """Each round's fresh share (and its echo floor's) in percent, one decimal, in run
+    order."""
     parts = []
     for g in r.get("rounds") or []:
         if g["error"]:
             parts.append("failed")
             continue
-        echo = g["echo_fresh_tick_share"]
-        parts.append(_pct(g["fresh_tick_share"]) + ("" if echo is None else f"/{_pct(echo)}"))
+        fresh, echo = g["fresh_tick_share"], g["echo_fresh_tick_share"]
+        parts.append(_pct1(fresh) + ("" if echo is None else f"/{_pct1(echo)}"))
     return " ".join(parts) or "n/a"
 
 
