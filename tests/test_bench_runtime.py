@@ -293,8 +293,10 @@ def test_table_notes_a_host_that_stole_cpu_time() -> None:
 def test_bench_tick_times_the_plant_and_an_agent(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "tick", "--agents", "1,3", "--ticks", "30", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out["plant_tick_us"]) == {"1", "3"}
+    assert set(out["plant_tick_us"]) == set(out["realtime_plant_tick_us"]) == {"1", "3"}
     assert all(us > 0 for us in out["plant_tick_us"].values()) and out["agent_tick_us"] > 0
+    # (realtime_plant_tick_us checked that every force was taken and held, none stale)
+    assert all(us > 0 for us in out["realtime_plant_tick_us"].values())
     assert out["agent_tick_after_sleep_us"] > 0  # (AgentProcess.tick answered every tick)
 
 

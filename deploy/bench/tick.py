@@ -1,4 +1,4 @@
-"""`eciton bench tick`: the Python work of one lockstep tick, timed in this process.
+"""`eciton bench tick`: the Python work of one plant or agent tick, timed in this process.
 
 The plant's side of a tick of N agents: decode N answers, close the barrier, integrate, record
 (the plant's half: JSON and frames down a pipe to a record writer process, plant/record_writer.py,
@@ -10,6 +10,13 @@ drop it instead of handing it to Zenoh. No bus,
 thread or socket is on the timed path (the writer works beside it), so these are the hot-cache
 costs; `eciton bench lockstep` measures the same work in place, where the transport, process
 switches and cold caches come on top.
+
+The real-time plant's tick is timed the same way: N forces a tick handed to its stepper as the
+Bus's drain gives them (plain values, with arrival times inside the tick; plant.realtime), each
+admitted, applied at its physics step, the ten physics steps integrated, the tick recorded and
+the next state "published". Per force, it is the figure of the plant's cost that has to stay
+small as N grows; the drain's own cost (reading each Zenoh sample) and Zenoh's come on top in
+a run, where `eciton bench runtime` measures the whole.
 
 A firmware in a run sleeps between its ticks, so it is also timed that way: one agent's
 real-time tick (AgentNode.tick: take the state, step, encode the force) after a sleep of one
@@ -38,6 +45,7 @@ from deploy import scenario_args
 from plant.core import PlantConfig
 from plant.model import rim_points
 from plant.process import PlantProcess, PlantRunConfig
+from plant.realtime import RealtimeStepper
 from plant.record import RunRecorder
 from plant.record_writer import WriterProcess
 
@@ -96,6 +104,68 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
             passes.append((time.perf_counter() - started) / ticks)
             if barrier.open_tick != first + ticks:  # every tick must have closed on its answers
                 raise RuntimeError(f"the plant is at tick {barrier.open_tick}, not {first + ticks}")
+    return 1e6 * statistics.median(passes)
+
+
+class _HandedInbox:
+    """Stands in for the real-time plant's force inbox: the rows of one tick, handed over."""
+
+    foreign_stamps = 0
+
+    def __init__(self) -> None:
+        self.rows: list[tuple] = []
+
+    def drain_forces(self) -> list[tuple]:
+        rows, self.rows = self.rows, []
+        return rows
+
+
+def realtime_plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
+    """Median microseconds per real-time plant tick with n forces arriving in it."""
+    config = PlantRunConfig(
+        run="bench-tick-rt",
+        bus=BusConfig(),
+        record_path=out_dir / f"plant-rt-{n}.mcap",
+        clock="realtime",
+        expected_agents=n,
+        plant=PlantConfig(duration=1e9, end_on_settle=False),
+    )
+    plant = PlantProcess(config)
+    ids = [f"a{i}" for i in range(n)]
+    r = [tuple(map(float, p)) for p in rim_points([360.0 * i / n for i in range(n)], 0.2)]
+    inbox = _HandedInbox()
+    passes = []
+    with RunRecorder(config.record_path, {}, writer=WriterProcess) as recorder:
+        dropping = _DroppingPublisher()
+        plant.wire(recorder, dropping, dropping, dropping, inbox)
+        stepper = plant.driver
+        assert isinstance(stepper, RealtimeStepper)
+        plant.presence.live.update(ids)
+        plant.presence.hardware.update(
+            {a: AgentHardware(a, p) for a, p in zip(ids, r, strict=True)}
+        )
+        stepper.members = plant.presence.live_now()
+        period = config.plant.tick_period
+        for _ in range(REPEATS):
+            elapsed = 0.0
+            for _ in range(ticks):
+                k = plant.core.seq
+                # The tick just past ended 0.5 ms ago; its forces came 1-6 ms into it,
+                # answering the state before: admitted, and fresh when they act.
+                stepper.t0 = time.monotonic() - (k + 1) * period - 5e-4
+                start = stepper.t0 + k * period
+                inbox.rows = [
+                    (a, max(0, k - 1), 0.1, 0.0, 1e-4, start + 1e-3 + 1e-5 * j, "")
+                    for j, a in enumerate(ids)
+                ]
+                started = time.perf_counter()
+                stepper.close_tick(0.0)
+                elapsed += time.perf_counter() - started
+            passes.append(elapsed / ticks)
+        if stepper.forces_received != REPEATS * ticks * n:
+            raise RuntimeError(f"the plant took {stepper.forces_received} forces")
+        if len(plant.core.forces) != n:  # every agent's force held: none went stale
+            raise RuntimeError(f"{len(plant.core.forces)} of {n} forces held")
     return 1e6 * statistics.median(passes)
 
 
@@ -169,7 +239,8 @@ def speed_line(before: float, after: float) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "tick",
-        help="the Python work of one lockstep tick (plant and agent), without the bus",
+        help="the Python work of one tick (the plant in lockstep and in real time, an agent), "
+        "without the bus",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -194,6 +265,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="eciton-bench-tick-") as tmp:
         plant = {n: plant_tick_us(n, args.ticks, Path(tmp)) for n in args.agents}
+        realtime = {n: realtime_plant_tick_us(n, args.ticks, Path(tmp)) for n in args.agents}
     agent = agent_tick_us(args.ticks)
     cold_ticks = min(args.ticks, COLD_TICKS)
     agent_cold = agent_tick_after_sleep_us(cold_ticks)
@@ -203,16 +275,20 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({
             "ticks": args.ticks,
             "plant_tick_us": plant,
+            "realtime_plant_tick_us": realtime,
             "agent_tick_us": agent,
             "agent_tick_after_sleep_us": agent_cold,
             "adaptive_agent_tick_us": adaptive,
             "adaptive_agent_tick_after_sleep_us": adaptive_cold,
         }))  # fmt: skip
         return 0
-    print(f"one lockstep tick in this process, no bus (median of {REPEATS} x {args.ticks} ticks)")
-    print(f"{'N':>4} {'plant us/tick':>14} {'per answer us':>14}")
+    print(f"one plant tick in this process, no bus (median of {REPEATS} x {args.ticks} ticks)")
+    print(f"{'':>4} {'lockstep':>29}   {'real time':>29}")
+    print(f"{'N':>4} {'plant us/tick':>14} {'per answer us':>14}   "
+          f"{'plant us/tick':>14} {'per force us':>14}")  # fmt: skip
     for n, us in plant.items():
-        print(f"{n:>4} {us:14.1f} {us / n:14.1f}")
+        rt = realtime[n]
+        print(f"{n:>4} {us:14.1f} {us / n:14.1f}   {rt:14.1f} {rt / n:14.2f}")
     print(f"one agent: {agent:.1f} us/tick (decode state, firmware step, encode force)")
     print(
         f"one agent, real-time tick after {COLD_SLEEP * 1e3:.0f} ms asleep as in a run: "
