@@ -690,11 +690,7 @@ def encode_force(agent_id: str, seq: int, f: Vec2, t_agent: float, dwell: float 
         )
     except (TypeError, ValueError, OverflowError, msgspec.EncodeError) as exc:
         raise EncodeError(f"AgentForce: {exc}") from exc
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise EncodeError(
-            f"AgentForce encodes to {len(payload)} bytes > MAX_PAYLOAD_BYTES={MAX_PAYLOAD_BYTES}"
-        )
-    return payload
+    return _within_size("AgentForce", payload)
 
 
 def _encode_fields(msg: Message) -> bytes:
@@ -710,9 +706,14 @@ def _encode_fields(msg: Message) -> bytes:
         payload = _ENCODER.encode(d)
     except (TypeError, ValueError, OverflowError, msgspec.EncodeError) as exc:
         raise EncodeError(f"{spec.name}: {exc}") from exc
+    return _within_size(spec.name, payload)
+
+
+def _within_size(name: str, payload: bytes) -> bytes:
+    """``payload`` of a ``name`` message, or EncodeError if it exceeds MAX_PAYLOAD_BYTES."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise EncodeError(
-            f"{spec.name} encodes to {len(payload)} bytes > MAX_PAYLOAD_BYTES={MAX_PAYLOAD_BYTES}"
+            f"{name} encodes to {len(payload)} bytes > MAX_PAYLOAD_BYTES={MAX_PAYLOAD_BYTES}"
         )
     return payload
 

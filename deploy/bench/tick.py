@@ -66,6 +66,16 @@ class _DroppingPublisher:
         pass  # encoded already
 
 
+def _members_on_the_rim(plant: PlantProcess, n: int) -> list[str]:
+    """Make n agents, evenly spaced on the rim, members of the plant (token and declaration,
+    as if they had joined); their ids."""
+    ids = [f"a{i}" for i in range(n)]
+    r = [tuple(map(float, p)) for p in rim_points([360.0 * i / n for i in range(n)], 0.2)]
+    plant.presence.live.update(ids)
+    plant.presence.hardware.update({a: AgentHardware(a, p) for a, p in zip(ids, r, strict=True)})
+    return ids
+
+
 def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
     """Median microseconds per lockstep tick of the plant with n agents answering at once."""
     config = PlantRunConfig(
@@ -76,18 +86,13 @@ def plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
         plant=PlantConfig(physics_dt=0.01, duration=1e9, end_on_settle=False),
     )
     plant = PlantProcess(config)
-    ids = [f"a{i}" for i in range(n)]
-    r = [tuple(map(float, p)) for p in rim_points([360.0 * i / n for i in range(n)], 0.2)]
     passes = []
     with RunRecorder(config.record_path, {}, writer=WriterProcess) as recorder:
         dropping = _DroppingPublisher()
         plant.wire(recorder, dropping, dropping, dropping)
         barrier = plant.barrier
         assert barrier is not None
-        plant.presence.live.update(ids)
-        plant.presence.hardware.update(
-            {a: AgentHardware(a, p) for a, p in zip(ids, r, strict=True)}
-        )
+        ids = _members_on_the_rim(plant, n)
         with plant.cond:
             barrier.open()
         for _ in range(REPEATS):
@@ -131,8 +136,6 @@ def realtime_plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
         plant=PlantConfig(duration=1e9, end_on_settle=False),
     )
     plant = PlantProcess(config)
-    ids = [f"a{i}" for i in range(n)]
-    r = [tuple(map(float, p)) for p in rim_points([360.0 * i / n for i in range(n)], 0.2)]
     inbox = _HandedInbox()
     passes = []
     with RunRecorder(config.record_path, {}, writer=WriterProcess) as recorder:
@@ -140,10 +143,7 @@ def realtime_plant_tick_us(n: int, ticks: int, out_dir: Path) -> float:
         plant.wire(recorder, dropping, dropping, dropping, inbox)
         stepper = plant.driver
         assert isinstance(stepper, RealtimeStepper)
-        plant.presence.live.update(ids)
-        plant.presence.hardware.update(
-            {a: AgentHardware(a, p) for a, p in zip(ids, r, strict=True)}
-        )
+        ids = _members_on_the_rim(plant, n)
         stepper.members = plant.presence.live_now()
         period = config.plant.tick_period
         for _ in range(REPEATS):
