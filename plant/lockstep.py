@@ -25,6 +25,8 @@ import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from agent_fw.faults import FaultWindow
 from agent_fw.live_faults import LiveFaults
 from bus.messages import AgentForce
@@ -241,7 +243,9 @@ class LockstepBarrier:
     def close_tick(self) -> None:
         """Close the open tick k, apply its answers, integrate to k+1 and open it (or end).
 
-        Called on whichever thread closed the tick. Agents still awaited are released.
+        Called on whichever thread closed the tick. Agents still awaited are released. Tick
+        k+1's state is published before tick k is counted, recorded and shown, so that the
+        agents compute while the plant keeps its books.
         """
         core = self.core
         k = self.open_tick
@@ -256,35 +260,44 @@ class LockstepBarrier:
                 self._apply_presence()
             self._release(k, missing)
             self._report_late(late)
-            # Only answers tagged k act on tick k (answers holds nothing else), in id order.
+            # Only answers tagged k act on tick k (answers holds nothing else), in id order,
+            # and their resultant is summed as they are taken: model.resultant_floats, bit
+            # for bit (the same products and sums in the same order).
             hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
             faulted = self.actuators.faulted
+            Fx = Fy = Mz = 0.0
             for agent_id, (commanded, received) in sorted(answers.items()):
                 hw = hardware[agent_id]  # answers come from members only: declared
                 if hw.f_max is None and agent_id not in faulted:  # a motor that only obeys
-                    f = (float(commanded[0]), float(commanded[1]))
+                    f = fx, fy = float(commanded[0]), float(commanded[1])
                 else:
                     f, clamped = apply(agent_id, commanded, hw.f_max, t)  # at tick k's sim time
+                    fx, fy = f
                     self.metrics.forces_clamped += clamped
-                slots[agent_id] = ForceSlot(f, hw.r, k, received)
+                rx, ry = r = hw.r
+                slots[agent_id] = ForceSlot(f, r, k, received)
+                Fx += fx
+                Fy += fy
+                Mz += rx * fy - ry * fx
             core.set_forces(slots)
             for agent_id in sorted(self.released.intersection(answers)):
                 self.released.discard(agent_id)
                 self.events.emit("barrier_rejoin", agent_id, f"answered tick {k} in time")
         tick = snapshot(core, live, time.monotonic())
+        core.advance_tick(np.array((Fx, Fy, Mz)))
+        core.observe()
+        reason = core.finished()
+        if not reason:
+            self.open()  # tick k+1's state goes out first: the agents compute while ...
+        # ... tick k is counted, recorded and shown.
         self.metrics.on_tick(tick)
         self.record.on_tick(tick)
         for observe in self.tick_observers:
             observe(tick)
-        core.advance_tick(core.resultant(only_seq=k))
-        core.observe()
-        reason = core.finished()
         if reason:
             self.result = reason
             self.cond.notify_all()
             return
-        self.open()
-        # The record of the ticks so far is written while the agents compute k+1.
         self.record.write_due()
 
     def _hold_for_joiners(self) -> bool:

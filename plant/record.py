@@ -47,9 +47,12 @@ the caller stops writing (a blocked plant), call ``flush()`` before blocking. Th
 the data is in the OS page cache, which survives the process, not a power cut.
 
 Where the writing runs. ``RunRecorder`` does the cheap half (JSON, log times, the flush
-schedule) and hands each message to a RecordSink: ``McapFile`` in this process by default, or,
-as the plant does, ``plant.record_writer.WriterProcess``, which frames the messages down a pipe
-to a writer process that runs the McapFile, so that the MCAP work stays off the plant's tick.
+schedule) and hands each message to a RecordSink (a tick's /forces, the largest message of a
+large swarm, as plain values packed in msgpack: ``tick_forces``, ``pack_forces``; the sink
+builds the message and its JSON, ``forces_json``, the same bytes): ``McapFile`` in this process
+by default, or, as the plant does, ``plant.record_writer.WriterProcess``, which frames the
+messages down a pipe to a writer process that runs the McapFile, so that the MCAP work stays off
+the plant's tick.
 There a SIGKILLed plant loses only the frames not yet sent (at most 16 KiB), and the writer
 still finishes the file, footer included.
 
@@ -64,7 +67,7 @@ import difflib
 import json
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -240,16 +243,65 @@ def _json_bytes(msg: dict) -> bytes:
 
 
 _JSON_ENCODER = msgspec.json.Encoder(enc_hook=_to_json_value)
+_PACK_ENCODER = msgspec.msgpack.Encoder(enc_hook=_to_json_value)
+_PACK_DECODER = msgspec.msgpack.Decoder()
 
 
 def _sim_ns(t: float) -> int:
     return round(float(t) * 1e9)
 
 
+def forces_message(
+    t: float,
+    seq: int,
+    forces: Mapping[str, Sequence[Any]],
+    period: float,
+    judged_at: float | None,
+) -> dict:
+    """The /forces message of tick ``seq`` at sim time ``t``: for each agent, its force held
+    as (f, r, state_seq, received_at) (a plant.core.ForceSlot, or the same four as a list),
+    with its age in ticks of ``period`` and how long it was held before ``judged_at`` (the
+    plant-clock time its staleness was judged at; None in lockstep: held 0)."""
+    return {
+        "t": t,
+        "seq": seq,
+        "forces": {
+            agent_id: {
+                "f": f,
+                "r": r,
+                "state_seq": state_seq,
+                "age": (seq - state_seq) * period,
+                "held": 0.0 if judged_at is None else judged_at - received_at,
+            }
+            for agent_id, (f, r, state_seq, received_at) in forces.items()
+        },
+    }
+
+
+def pack_forces(
+    t: float,
+    seq: int,
+    forces: Mapping[str, Sequence[Any]],
+    period: float,
+    judged_at: float | None,
+) -> bytes:
+    """forces_message's arguments in msgpack: about ten times cheaper than building the
+    message and its JSON, so a plant hands this to its record writer, which builds them
+    (forces_json). Floats travel as IEEE doubles: the JSON is the same to the byte."""
+    return _PACK_ENCODER.encode((t, seq, period, judged_at, forces))
+
+
+def forces_json(packed: bytes) -> bytes:
+    """The /forces message's JSON from pack_forces's bytes."""
+    t, seq, period, judged_at, forces = _PACK_DECODER.decode(packed)
+    return _json_bytes(forces_message(t, seq, forces, period, judged_at))
+
+
 class RecordSink(Protocol):
     """Where RunRecorder's encoded messages go: the MCAP file, in this process or another."""
 
     def add(self, topic: str, log_ns: int, sequence: int, data: bytes) -> None: ...
+    def add_forces(self, log_ns: int, sequence: int, packed: bytes) -> None: ...
     def flush(self) -> None: ...
     def close(self) -> None: ...
 
@@ -308,6 +360,10 @@ class McapFile:
         )
         if self._scene is not None:
             self._add_drawing(self._scene.feed(topic, log_ns, data))
+
+    def add_forces(self, log_ns: int, sequence: int, packed: bytes) -> None:
+        """A /forces message given as pack_forces's bytes."""
+        self.add(TOPIC_FORCES, log_ns, sequence, forces_json(packed))
 
     def _add_drawing(self, messages: Iterable[tuple[str, int, bytes]]) -> None:
         """Write the drawing messages; a failure to draw stops the drawing, never the record."""
@@ -393,6 +449,21 @@ class RunRecorder:
         """The forces applied at one plant tick: {"t", "seq", "forces": {agent_id: {...}}}."""
         self._write(TOPIC_FORCES, msg, _sim_ns(msg["t"]))
 
+    def tick_forces(
+        self,
+        t: float,
+        seq: int,
+        forces: Mapping[str, Sequence[Any]],
+        period: float,
+        judged_at: float | None = None,
+    ) -> None:
+        """forces(forces_message(t, seq, forces, period, judged_at)), with the message and its
+        JSON built by the sink (pack_forces): where the sink is the record writer process,
+        off the plant's tick."""
+        log_ns, sequence = self._stamp(TOPIC_FORCES, _sim_ns(t))
+        self._sink.add_forces(log_ns, sequence, pack_forces(t, seq, forces, period, judged_at))
+        self._written()
+
     def event(self, msg: dict) -> None:
         """An event: {"t", "kind", "agent_id", "detail", "data"}."""
         self._write(TOPIC_EVENTS, msg, _sim_ns(msg["t"]))
@@ -451,8 +522,15 @@ class RunRecorder:
             raise RuntimeError(f"{self.path}: recorder is closed")
 
     def _write(self, topic: str, msg: dict, log_ns: int) -> None:
-        self._check_open()
         data = _json_bytes(msg)
+        log_ns, sequence = self._stamp(topic, log_ns)
+        self._sink.add(topic, log_ns, sequence, data)
+        self._written()
+
+    def _stamp(self, topic: str, log_ns: int) -> tuple[int, int]:
+        """The log time (never earlier than the channel's last) and sequence of the next
+        message on ``topic``."""
+        self._check_open()
         last = self._last_log_ns[topic]
         if log_ns < last:
             if self.clamped_count == 0:
@@ -469,7 +547,10 @@ class RunRecorder:
         self._last_log_ns[topic] = log_ns
         self._latest_ns = max(self._latest_ns, log_ns)
         self._sequence[topic] += 1
-        self._sink.add(topic, log_ns, self._sequence[topic], data)
+        return log_ns, self._sequence[topic]
+
+    def _written(self) -> None:
+        """A message went to the sink: flush if it is time."""
         self.message_count += 1
         if self._clock() - self._last_flush >= self._flush_interval_s:
             self.flush()

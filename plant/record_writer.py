@@ -5,7 +5,9 @@ flush compresses a chunk), and in lockstep the plant's tick is the critical path
 swarm: while it records, every agent waits. So the plant keeps the cheap half of recording
 (RunRecorder: the JSON encoding, log times, the flush schedule) and sends each encoded message
 down a pipe to this process, which runs the McapFile (and so also builds the record's
-Foxglove drawing channels, plant/scene.py, from those messages: off the plant's tick).
+Foxglove drawing channels, plant/scene.py, from those messages: off the plant's tick). A tick's
+/forces comes packed (plant.record.pack_forces) and its JSON is built here: for hundreds of
+agents that message is the plant's largest recording cost.
 `WriterProcess` is the plant's end (a RecordSink), `main` the process
 (`python -m plant.record_writer FD`).
 
@@ -15,6 +17,9 @@ plant.record.TOPICS, sequence, log_ns, data length) and the data:
 
     op 0  a message: McapFile.add(TOPICS[topic], log_ns, sequence, data)
     op 1  flush:     McapFile.flush()
+    op 2  a tick's forces as plant.record.pack_forces packed them:
+                     McapFile.add_forces(log_ns, sequence, data), which builds the /forces
+                     message and its JSON here (the costliest message of a large swarm)
 
 End of the pipe closes the file (footer and summary section) and exits 0; a frame cut off by
 the end (the plant died while writing) is dropped with a warning, and what came before it is
@@ -46,6 +51,7 @@ logger = logging.getLogger(__name__)
 
 OP_MESSAGE = 0
 OP_FLUSH = 1
+OP_FORCES = 2
 FRAME_HEADER = struct.Struct("<BBIqI")  # op, topic index, sequence, log_ns, data length
 SEND_BYTES = 16 * 1024  # send the buffered frames when they reach this size (and on flush)
 PIPE_BYTES = 1 << 20  # asked of the kernel, so that a writer busy compressing stalls nobody
@@ -96,6 +102,13 @@ class WriterProcess:
         buffer += FRAME_HEADER.pack(OP_MESSAGE, self._topic_index[topic], sequence, log_ns,
                                     len(data))  # fmt: skip
         buffer += data
+        if len(buffer) >= SEND_BYTES:
+            self._send()
+
+    def add_forces(self, log_ns: int, sequence: int, packed: bytes) -> None:
+        buffer = self._buffer
+        buffer += FRAME_HEADER.pack(OP_FORCES, 0, sequence, log_ns, len(packed))
+        buffer += packed
         if len(buffer) >= SEND_BYTES:
             self._send()
 
@@ -160,6 +173,8 @@ def write_frames(read: Callable[[int], bytes], sink: RecordSink) -> int:
                 break
             if op == OP_MESSAGE:
                 sink.add(TOPICS[topic], log_ns, sequence, bytes(view[pos + header_size : stop]))
+            elif op == OP_FORCES:
+                sink.add_forces(log_ns, sequence, bytes(view[pos + header_size : stop]))
             elif op == OP_FLUSH:
                 sink.flush()
             else:

@@ -50,7 +50,14 @@ class TickSink(Protocol):
     """Where the ticks go: plant.record.RunRecorder, or a fake in a test."""
 
     def state(self, msg: dict) -> None: ...
-    def forces(self, msg: dict) -> None: ...
+    def tick_forces(
+        self,
+        t: float,
+        seq: int,
+        forces: dict[str, ForceSlot],
+        period: float,
+        judged_at: float | None = None,
+    ) -> None: ...
     def flush(self) -> None: ...
 
 
@@ -100,22 +107,5 @@ class TickRecorder:
                 "agents_alive": len(tick.live),
             }
         )
-        if not forces:
-            return
-        period, judged_at = self.tick_period, tick.judged_at
-        self.sink.forces(
-            {
-                "t": t,
-                "seq": seq,
-                "forces": {
-                    agent_id: {
-                        "f": slot.f,
-                        "r": slot.r,
-                        "state_seq": slot.seq,
-                        "age": (seq - slot.seq) * period,
-                        "held": 0.0 if judged_at is None else judged_at - slot.received_at,
-                    }
-                    for agent_id, slot in forces.items()
-                },
-            }
-        )
+        if forces:  # the /forces message is built by the sink (RunRecorder.tick_forces)
+            self.sink.tick_forces(t, seq, forces, self.tick_period, tick.judged_at)

@@ -147,6 +147,13 @@ MUTANTS: tuple[Mutant, ...] = (
         ("tests/test_plant_core.py",),
     ),
     Mutant(
+        "lockstep-resultant-moment-sign",
+        "plant/lockstep.py",
+        "                Mz += rx * fy - ry * fx",
+        "                Mz += rx * fy + ry * fx",
+        ("tests/integration/test_lockstep.py",),
+    ),
+    Mutant(
         "plant-resultant-moment-sign",
         "plant/model.py",
         "Mz += rx * fy - ry * fx",

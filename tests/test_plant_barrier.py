@@ -14,6 +14,7 @@ from plant.lockstep import LockstepBarrier
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
+from plant.record import forces_message
 from plant.tick_record import TickRecorder
 
 R_I = (0.2, 0.0)
@@ -38,8 +39,8 @@ class ListRecord:
     def state(self, msg: dict) -> None:
         self.state_msgs.append(msg)
 
-    def forces(self, msg: dict) -> None:
-        self.force_msgs.append(msg)
+    def tick_forces(self, t, seq, forces, period, judged_at=None) -> None:
+        self.force_msgs.append(forces_message(t, seq, forces, period, judged_at))
 
     def event(self, msg: dict) -> None:
         self.event_msgs.append(msg)
@@ -110,6 +111,20 @@ def test_the_tick_closes_when_every_live_agent_has_answered():
     assert rig.acted(0) == {"a0": (1.0, 0.0), "a1": (0.0, 2.0)}
     assert [s.seq for s in rig.state.sent] == [0, 1]  # tick 1 went out once tick 0 closed
     assert rig.core.y[3] > 0 and rig.core.y[4] > 0  # the object was pushed by both
+
+
+def test_the_next_state_goes_out_before_the_closed_tick_is_counted_recorded_and_shown():
+    """The agents compute tick k+1 while the plant keeps the books of tick k."""
+    rig = Rig(["a0"])
+    seen = []  # (tick shown, the states out by then, ticks counted, ticks recorded)
+    rig.barrier.tick_observers = (
+        lambda tick: seen.append((tick.seq, [s.seq for s in rig.state.sent],
+                                  rig.metrics.counted_ticks, len(rig.barrier.record.pending))),
+    )  # fmt: skip
+    rig.open()
+    rig.answer("a0", 0, (1.0, 0.0))
+    assert seen == [(0, [0, 1], 1, 1)]  # state 1 was out before tick 0 was shown
+    assert rig.acted(0) == {"a0": (1.0, 0.0)}
 
 
 def test_a_silent_agent_is_released_at_the_deadline_and_the_run_goes_on_without_it():

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from plant.core import PlantConfig, PlantCore
+from plant.record import forces_message
 from plant.tick_record import TickRecorder, snapshot
 
 PERIOD = 0.01
@@ -19,8 +20,8 @@ class ListSink:
     def state(self, msg: dict) -> None:
         self.calls.append(("state", msg))
 
-    def forces(self, msg: dict) -> None:
-        self.calls.append(("forces", msg))
+    def tick_forces(self, t, seq, forces, period, judged_at=None) -> None:
+        self.calls.append(("forces", forces_message(t, seq, forces, period, judged_at)))
 
     def flush(self) -> None:
         self.calls.append(("flush", {}))

@@ -10,15 +10,19 @@ from multiprocessing.connection import Connection
 from multiprocessing.synchronize import Event as EventType
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mcap.reader import make_reader
 
+from plant.core import ForceSlot
 from plant.process import PlantRunConfig
-from plant.record import TOPICS, RunRecorder, read_record
+from plant.record import TOPIC_FORCES, TOPICS, RunRecorder, read_record
 from plant.record_writer import (
     FRAME_HEADER,
     OP_FLUSH,
+    OP_FORCES,
     OP_MESSAGE,
     RecordWriterError,
     WriterProcess,
@@ -38,6 +42,9 @@ class ListSink:
 
     def add(self, topic: str, log_ns: int, sequence: int, data: bytes) -> None:
         self.calls.append(("add", topic, log_ns, sequence, data))
+
+    def add_forces(self, log_ns: int, sequence: int, packed: bytes) -> None:
+        self.calls.append(("add_forces", log_ns, sequence, packed))
 
     def flush(self) -> None:
         self.calls.append(("flush",))
@@ -105,6 +112,63 @@ def test_a_frame_cut_off_by_the_end_is_dropped_and_counted() -> None:
     sink = ListSink()
     assert write_frames(io.BytesIO(whole + cut).read, sink) == len(cut)
     assert sink.calls == [("add", "/state", 0, 1, b"abc")]
+
+
+def test_a_forces_frame_goes_to_add_forces() -> None:
+    stream = _frame(OP_FORCES, 0, 3, 20_000_000, b"packed") + _frame(OP_MESSAGE, 1, 4, 0, b"s")
+    sink = ListSink()
+    assert write_frames(io.BytesIO(stream).read, sink) == 0
+    assert sink.calls == [("add_forces", 20_000_000, 3, b"packed"), ("add", "/state", 0, 4, b"s")]
+
+
+def _raw_forces(path: Path) -> list[tuple[int, int, bytes]]:
+    """(log time, sequence, data) of every /forces message in the file, in file order."""
+    with path.open("rb") as f:
+        return [(m.log_time, m.sequence, m.data)
+                for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_FORCES])]  # fmt: skip
+
+
+def test_forces_packed_for_the_writer_are_recorded_as_the_message_itself(tmp_path: Path) -> None:
+    """RunRecorder.tick_forces through the writer process writes the very bytes that the
+    /forces message, built by hand here, writes: lockstep ticks (held 0), real-time ticks
+    (held since arrival), a NaN force, numpy floats, and a tick that goes back in time."""
+    period = 0.01
+    ticks = []
+    for k in range(40):
+        judged_at = None if k % 2 else 100.0 + k * period  # odd: lockstep, even: real time
+        slots = {
+            f"a{i}": ForceSlot(
+                (0.1 * i - 0.05 * k, float("nan") if (i, k) == (2, 7) else -0.3 * i),
+                (np.float64(0.2 * np.cos(i)), float(0.2 * np.sin(i))),
+                k - i % 3,
+                99.9 + k * period - 1e-4 * i,
+            )
+            for i in range(5)
+        }
+        ticks.append((k, (5 if k == 13 else k) * period, slots, judged_at))  # 13: back in time
+    with RunRecorder(tmp_path / "message.mcap", SCENARIO) as rec:
+        for k, t, slots, judged_at in ticks:
+            rec.forces({
+                "t": t,
+                "seq": k,
+                "forces": {
+                    a: {
+                        "f": s.f,
+                        "r": s.r,
+                        "state_seq": s.seq,
+                        "age": (k - s.seq) * period,
+                        "held": 0.0 if judged_at is None else judged_at - s.received_at,
+                    }
+                    for a, s in slots.items()
+                },
+            })  # fmt: skip
+    with RunRecorder(tmp_path / "packed.mcap", SCENARIO, writer=WriterProcess) as rec:
+        for k, t, slots, judged_at in ticks:
+            rec.tick_forces(t, k, slots, period, judged_at)
+    expected = _raw_forces(tmp_path / "message.mcap")
+    assert len(expected) == 40 and b"NaN" in expected[7][2]
+    assert expected[13][0] == expected[12][0]  # logged at the time before it
+    assert _raw_forces(tmp_path / "packed.mcap") == expected
 
 
 def test_an_unknown_frame_op_is_an_error() -> None:
