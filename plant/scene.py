@@ -122,8 +122,22 @@ def _tick_seq(data: bytes) -> int:
 def _encode(msg: dict) -> bytes:
     data = _ENCODER.encode(msg)
     if b"null" in data:  # msgspec writes a non-finite float as null; json keeps NaN
-        data = json.dumps(msg, separators=(",", ":")).encode()
+        data = json.dumps(msg, separators=(",", ":"), default=_raw_value).encode()
     return data
+
+
+def _encoded(value: Any) -> Any:
+    """``value`` encoded once, to be written as it is into every message that holds it
+    (msgspec.Raw); ``value`` itself where its JSON needs json's spelling (NaN, Infinity)."""
+    data = _ENCODER.encode(value)
+    return value if b"null" in data else msgspec.Raw(data)
+
+
+def _raw_value(obj: Any) -> Any:
+    """json.dumps fallback: an _encoded part, as the value it encodes."""
+    if isinstance(obj, msgspec.Raw):
+        return json.loads(bytes(obj))
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
 def _time(ns: int) -> dict[str, int]:
@@ -174,7 +188,7 @@ class SceneBuilder:
         self.presence: dict[str, str] = {}  # agent_id -> last presence event kind
         self.presence_due: list[tuple[int, str, str]] = []  # (log_ns, agent_id, kind)
         self.states: dict[str, str] = {}  # agent_id -> state in the last scene
-        self._parts: dict[tuple[str, str], tuple[list, dict, list, list]] = {}
+        self._parts: dict[tuple[str, str], tuple[list, dict, Any, Any]] = {}
         # (seq, log_ns, its /forces messages as recorded): decoded only if it is drawn
         self.tick: tuple[int, int, list[bytes]] | None = None
         self.last_scene_ns: int | None = None
@@ -392,10 +406,10 @@ class SceneBuilder:
             ],
         }
 
-    def _agent_parts(self, agent_id: str, state: str) -> tuple[list, dict, list, list]:
+    def _agent_parts(self, agent_id: str, state: str) -> tuple[list, dict, Any, Any]:
         """The parts of an agent's entity that only its mounting point and state decide: its
-        colour, metadata (all but f), sphere and label, built once per agent and state (they
-        are encoded as they are and never changed, so every scene can share them)."""
+        colour, metadata (all but f), sphere and label, built once per agent and state (the
+        sphere and label encoded once, _encoded: every scene writes the same bytes)."""
         parts = self._parts.get((agent_id, state))
         if parts is None:
             rx, ry = self.mounts[agent_id]
@@ -421,7 +435,8 @@ class SceneBuilder:
                     "text": f"{agent_id} {state}",
                 }
             ]
-            parts = self._parts[(agent_id, state)] = (metadata, colour, spheres, texts)
+            parts = (metadata, colour, _encoded(spheres), _encoded(texts))
+            self._parts[(agent_id, state)] = parts
         return parts
 
     def _agent_entity(self, stamp: dict, agent_id: str, state: str, force: dict | None) -> dict:
