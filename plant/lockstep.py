@@ -31,7 +31,7 @@ from agent_fw.faults import FaultWindow
 from agent_fw.live_faults import LiveFaults
 from bus.messages import AgentForce
 from plant.actuators import ActuatorModel, FaultTimeline, emit_due
-from plant.core import ForceSlot, PlantCore
+from plant.core import ForceSlot, PlantCore, clamp_to_rating
 from plant.metrics import RunMetrics
 from plant.outlets import EventLog, StatePublisher
 from plant.presence import Presence
@@ -83,8 +83,9 @@ class LockstepBarrier:
         self.holding_until: float | None = None  # a tick held for its joiners, until then
         # Guarded by cond:
         self.open_tick = -1  # the tick whose answers count, -1 while none is open
-        self.answers: dict[str, tuple[tuple[float, float], float]] = {}  # tagged open_tick:
-        # agent -> (its force, when it came)
+        # Tagged open_tick: agent -> its answer as it acts (through its motor on arrival, or
+        # as commanded where the motor has a fault, which acts when the tick closes).
+        self.answers: dict[str, ForceSlot] = {}
         self.waiting: set[str] = set()  # agents the open tick still waits for
         self.late_from: set[str] = set()  # who sent late answers, since the last tick closed
         self.tick_deadline = 0.0  # monotonic time at which the open tick closes regardless
@@ -152,7 +153,11 @@ class LockstepBarrier:
             if agent_id in self.answers:  # the first answer to a tick is the one that acts
                 self.metrics.duplicate_answers += 1
                 return
-            self.answers[agent_id] = (f, now)
+            hw = presence.hardware[agent_id]  # a member: declared
+            if agent_id not in self.actuators.faulted:  # a motor that clips to its rating
+                f, clamped = clamp_to_rating(f, hw.f_max)
+                self.metrics.forces_clamped += clamped
+            self.answers[agent_id] = ForceSlot(f, hw.r, seq, now)
             waiting = self.waiting
             if agent_id in waiting:
                 waiting.discard(agent_id)
@@ -262,20 +267,18 @@ class LockstepBarrier:
             self._report_late(late)
             # Only answers tagged k act on tick k (answers holds nothing else), in id order,
             # and their resultant is summed as they are taken: model.resultant_floats, bit
-            # for bit (the same products and sums in the same order).
+            # for bit (the same products and sums in the same order). A faulty motor acts now,
+            # at tick k's sim time, in id order (its fault may hold the force it last applied).
             hardware, slots, apply, t = self.presence.hardware, {}, self.actuators.apply, core.t
             faulted = self.actuators.faulted
             Fx = Fy = Mz = 0.0
-            for agent_id, (commanded, received) in sorted(answers.items()):
-                hw = hardware[agent_id]  # answers come from members only: declared
-                if hw.f_max is None and agent_id not in faulted:  # a motor that only obeys
-                    f = fx, fy = float(commanded[0]), float(commanded[1])
-                else:
-                    f, clamped = apply(agent_id, commanded, hw.f_max, t)  # at tick k's sim time
-                    fx, fy = f
+            for agent_id, slot in sorted(answers.items()):
+                if agent_id in faulted:
+                    f, clamped = apply(agent_id, slot.f, hardware[agent_id].f_max, t)
                     self.metrics.forces_clamped += clamped
-                rx, ry = r = hw.r
-                slots[agent_id] = ForceSlot(f, r, k, received)
+                    slot = ForceSlot(f, slot.r, k, slot.received_at)
+                slots[agent_id] = slot
+                (fx, fy), (rx, ry) = slot.f, slot.r
                 Fx += fx
                 Fy += fy
                 Mz += rx * fy - ry * fx
