@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from deploy.bench.floor import FIRMWARE_PROGRAM, echo_command
 from deploy.bench.lockstep import Result, print_table
 from deploy.cli import main
 
@@ -34,16 +35,20 @@ def test_tiny_bench_through_the_cli_with_floor_and_cpus_kept_awake(tmp_path, cap
 
 
 def test_grouped_run_with_its_grouped_floor_and_the_plant_s_cost(tmp_path, capsys):
-    """K agents to a process, and the bare barrier's echo agents K to a process too; the
-    plant's CPU per answer and per step from its own counters."""
+    """K agents to a process, and the bare barrier's echo agents (and, for the firmware floor,
+    the firmware) K to a process too; the plant's CPU per answer and per step from its own
+    counters."""
     rc = main(
         ["bench", "lockstep", "--agents", "4", "--agents-per-process", "2", "--seconds", "0.5",
-         "--floor", "--json", "--out", str(tmp_path / "runs")]
+         "--floor", "--firmware-floor", "--json", "--out", str(tmp_path / "runs")]
     )  # fmt: skip
     assert rc == 0
     (r,) = json.loads(capsys.readouterr().out)["results"]
     assert r["agents_per_process"] == 2 and r["target"] is None
     assert r["floor_real_time_factor"] > 0 and r["barrier_timeouts"] == 0
+    assert r["floor_share"] == r["real_time_factor"] / r["floor_real_time_factor"]
+    fw = r["firmware_floor_real_time_factor"]  # the firmware answered every bare tick
+    assert fw > 0 and r["firmware_floor_share"] == fw / r["floor_real_time_factor"]
     assert r["plant_cpu_us_per_force"] > 0 and r["plant_cpu_us_per_step"] > 0
     assert 0 < r["plant_cpu_pct"] < 100 * 2  # (the plant's threads on at most 2 CPUs here)
 
@@ -51,7 +56,10 @@ def test_grouped_run_with_its_grouped_floor_and_the_plant_s_cost(tmp_path, capsy
 def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):
     def result(floor: float | None, awake: float | None, steal: float | None) -> Result:
         cost = {} if floor is None else {"plant_cpu_us_per_force": 8.5, "plant_cpu_pct": 41.0}
-        return Result(4, 12.5, 1250.0, 10.0, 0.8, 0, 1.1, 20.0, floor, 1, awake, steal, **cost)
+        fw = {} if floor is None else {"firmware_floor_real_time_factor": 16.2}
+        return Result(
+            4, 12.5, 1250.0, 10.0, 0.8, 0, 1.1, 20.0, floor, 1, awake, steal, **cost, **fw
+        )
 
     print_table([result(18.0, 16.0, 21.5), result(None, None, None)], seconds=10.0)
     lines = capsys.readouterr().out.splitlines()
@@ -59,9 +67,24 @@ def test_table_keeps_its_columns_when_a_figure_is_missing(capsys):
     rows = [line for line in lines if line.lstrip().startswith("4 ")]
     assert len(rows) == 2
     assert "bare bus RTF" in header and "RTF awake" in header and "steal %" in header
+    assert "bare + firmware RTF" in header and header.count("of bare %") == 2
     assert [len(row) for row in rows] == [len(header)] * 2, "\n".join([header, *rows])
     assert "21.5" in rows[0] and "n/a" not in rows[0]
-    assert rows[1].count("n/a") == 5
+    # 12.5 of the bare bus's 18.0 is 69 %; the firmware's 16.2 of it, 90 %
+    assert rows[0].split()[8:12] == ["18.00", "69", "16.20", "90"]
+    assert rows[1].count("n/a") == 8
+
+
+def test_the_firmware_floor_runs_the_firmware_with_the_echo_agents_options():
+    echo = echo_command("r", "tcp/127.0.0.1:7447", ["a0", "a1"])
+    firmware = echo_command("r", "tcp/127.0.0.1:7447", ["a0", "a1"], FIRMWARE_PROGRAM)
+    assert echo[1:3] == ["-m", "deploy.bench.echo_agent"] and firmware[1:3] == ["-m", "agent_fw"]
+    assert firmware[3:] == echo[3:]
+
+
+def test_the_firmware_floor_is_measured_beside_the_bare_bus_only(capsys):
+    assert main(["bench", "lockstep", "--agents", "4", "--firmware-floor"]) == 2
+    assert "--firmware-floor is measured beside --floor" in capsys.readouterr().err
 
 
 def test_seconds_must_be_positive(capsys):

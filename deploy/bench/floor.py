@@ -20,7 +20,10 @@ The barrier floor. `barrier_ticks_per_s` closes a bare lockstep barrier over the
 (`bus.Bus`, a router session like the plant's, the same keys and messages) with N echo agents
 (deploy/bench/echo_agent.py under --clock lockstep: each state answered on arrival with a zero
 force) and no physics, firmware, record or launcher monitor: the transport's ceiling for
-`eciton bench lockstep`.
+`eciton bench lockstep`. The same barrier with the firmware in place of the echo agents
+(``program`` FIRMWARE_PROGRAM, `eciton bench lockstep --firmware-floor`) is what is left of it
+with Eciton's agents and none of its plant: it parts the agents' share of a lockstep run's
+cost from the plant's.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from bus.keys import RunKeys
-from bus.messages import AgentForce, PlantEvent, PlantState
+from bus.messages import AgentForce, AgentHardware, PlantEvent, PlantState
 from bus.scheduling import set_realtime_priority
 from bus.session import Bus, BusConfig, free_loopback_port, loopback_endpoint
 from bus.signals import StopSignals
@@ -256,24 +259,35 @@ class _Barrier:
             self.cond.notify()
 
 
-def echo_command(run: str, endpoint: str, agent_id: str | list[str]) -> list[str]:
+ECHO_PROGRAM = "deploy.bench.echo_agent"
+FIRMWARE_PROGRAM = "agent_fw"
+
+
+def echo_command(
+    run: str, endpoint: str, agent_id: str | list[str], program: str = ECHO_PROGRAM
+) -> list[str]:
     """The command line of one lockstep echo agent process (deploy/bench/echo_agent.py), of
-    several agents in one process for a list of ids."""
+    several agents in one process for a list of ids; with ``program`` FIRMWARE_PROGRAM, the
+    same agents running the firmware (agent_fw takes the same options)."""
     ids = [agent_id] if isinstance(agent_id, str) else agent_id
     who = (
         ["--id", ids[0], "--r=0.2,0.0"]
         if len(ids) == 1
         else ["--members", json.dumps([{"id": a, "r": [0.2, 0.0]} for a in ids])]
     )
-    return [sys.executable, "-m", "deploy.bench.echo_agent", "--run", run, *who,
+    return [sys.executable, "-m", program, "--run", run, *who,
             "--rate", repr(RATE), "--clock", "lockstep",
             "--connect", endpoint, "--exit-with-parent"]  # fmt: skip
 
 
-def barrier_ticks_per_s(n: int, ticks: int, run: str, per_process: int = 1) -> float:
+def barrier_ticks_per_s(
+    n: int, ticks: int, run: str, per_process: int = 1, program: str = ECHO_PROGRAM
+) -> float:
     """Ticks per wall second of a bare barrier with n echo agents over the same bus, K =
     ``per_process`` to a process, the plant's session as the plant opens it (batched
-    transport, plant.process.plant_bus_config)."""
+    transport, plant.process.plant_bus_config). With ``program`` FIRMWARE_PROGRAM the agents
+    run the firmware instead (booted, stepping on each state, all of zero error): the
+    barrier's floor with Eciton's agents and none of its plant."""
     keys = RunKeys(run)
     endpoint = loopback_endpoint(free_loopback_port())
     barrier = _Barrier(n)
@@ -283,20 +297,22 @@ def barrier_ticks_per_s(n: int, ticks: int, run: str, per_process: int = 1) -> f
     with Bus(BusConfig(mode="router", listen=(endpoint,), low_latency=False)) as bus:
         try:
             bus.subscribe(keys.all_forces, AgentForce, barrier.on_force)
+            # Taken and dropped: an agent waits for a subscriber before it declares itself.
+            bus.subscribe(keys.all_hardware, AgentHardware, lambda _key, _msg: None)
             bus.watch_liveliness(keys.all_alive, barrier.on_alive)
             state_pub = bus.publisher(keys.state)
             events_pub = bus.publisher(keys.events)
             for group in groups:
                 procs.append(
                     subprocess.Popen(
-                        echo_command(run, endpoint, group),
+                        echo_command(run, endpoint, group, program),
                         stdin=subprocess.DEVNULL,
                         stdout=subprocess.DEVNULL,
                     )
                 )
             with barrier.cond:
                 if not barrier.cond.wait_for(lambda: len(barrier.live) >= n, BARRIER_START_TIMEOUT):
-                    raise RuntimeError(f"only {len(barrier.live)} of {n} echo agents came up")
+                    raise RuntimeError(f"only {len(barrier.live)} of {n} agents came up")
             zeros = (0.0, 0.0, 0.0)
             started = time.monotonic()
             for k in range(ticks):

@@ -14,7 +14,12 @@ With --agents-per-process K,K,... each N is run once per K with the agents K to 
 With --floor, each N is also measured without Eciton on top: a bare barrier over the same bus
 with N echo agents and no physics, firmware, record or launcher monitor (the barrier floor of
 deploy/bench/floor.py). That is the transport's ceiling on this machine; the lockstep figure
-can only sit below it.
+can only sit below it. Its "of bare" column is the run's RTF as a share of it.
+
+With --firmware-floor (and --floor), the same bare barrier is measured once more with the
+firmware in place of the echo agents (booted, stepping on every state, K to a process): no
+physics, record or launcher monitor. Its share of the bare barrier is the agents' own cost;
+what the run loses below it is the plant's (physics, bookkeeping, the record writer).
 
 The lines under the table then say, for each target, whether the bare barrier met it too:
 where it did not, no change to Eciton's own code can be expected to meet it on this machine.
@@ -45,7 +50,7 @@ import numpy as np
 
 from deploy import scenario_args
 from deploy.bench import keep_awake
-from deploy.bench.floor import barrier_ticks_per_s
+from deploy.bench.floor import FIRMWARE_PROGRAM, barrier_ticks_per_s
 from deploy.bench.tick import machine_speed_us, speed_line
 from deploy.host_cpu import StealWindow
 from deploy.launcher import Launcher, RunSpec, rim_agents
@@ -98,6 +103,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also measure a bare barrier over the same bus with N echo agents",
     )
     p.add_argument(
+        "--firmware-floor",
+        action="store_true",
+        help="with --floor: also measure the bare barrier with the firmware in place of the "
+        "echo agents (the agents' share of the cost, apart from the plant's)",
+    )
+    p.add_argument(
         "--out",
         default=None,
         metavar="DIR",
@@ -139,6 +150,18 @@ class Result:
     plant_cpu_us_per_force: float | None = None
     plant_cpu_us_per_step: float | None = None
     plant_cpu_pct: float | None = None
+    # The bare barrier with the firmware in place of the echo agents, with --firmware-floor.
+    firmware_floor_real_time_factor: float | None = None
+
+    @property
+    def floor_share(self) -> float | None:
+        """The run's RTF as a share of the bare barrier's."""
+        return _share(self.real_time_factor, self.floor_real_time_factor)
+
+    @property
+    def firmware_floor_share(self) -> float | None:
+        """The bare barrier's RTF with the firmware, as a share of its RTF with echo agents."""
+        return _share(self.firmware_floor_real_time_factor, self.floor_real_time_factor)
 
     @property
     def meets_target(self) -> bool | None:
@@ -158,7 +181,13 @@ class Result:
             **self.__dict__,
             "meets_target": self.meets_target,
             "floor_meets_target": self.floor_meets_target,
+            "floor_share": self.floor_share,
+            "firmware_floor_share": self.firmware_floor_share,
         }
+
+
+def _share(value: float | None, of: float | None) -> float | None:
+    return None if value is None or not of else value / of
 
 
 def bench_gains(n: int) -> tuple[float, float]:
@@ -242,11 +271,14 @@ def _fmt(v: float | None, spec: str) -> str:
 
 def print_table(results: list[Result], seconds: float) -> None:
     floor = any(r.floor_real_time_factor is not None for r in results)
+    firmware = any(r.firmware_floor_real_time_factor is not None for r in results)
     awake = any(r.awake_real_time_factor is not None for r in results)
     print(f"lockstep real-time factor, {RATE:g} Hz control, {seconds:g} sim s per run, "
           f"{os.cpu_count()} CPUs")  # fmt: skip
     print(f"{'N':>4} {'K':>3} {'RTF':>8} {'ticks/s':>9} {'wall s':>8} {'timeouts':>9} "
-          f"{'cold start s':>13} {'steal %':>8}" + (f" {'bare bus RTF':>13}" if floor else "")
+          f"{'cold start s':>13} {'steal %':>8}"
+          + (f" {'bare bus RTF':>13} {'of bare %':>10}" if floor else "")
+          + (f" {'bare + firmware RTF':>20} {'of bare %':>10}" if firmware else "")
           + (f" {'RTF awake':>10}" if awake else "")
           + f" {'plant us/answer':>16} {'plant % core':>13} {'target':>12}")  # fmt: skip
     for r in results:
@@ -258,7 +290,17 @@ def print_table(results: list[Result], seconds: float) -> None:
             f"{_fmt(r.ticks_per_s, '9.0f')} "
             f"{r.wall_time:8.2f} {r.barrier_timeouts:9d} {_fmt(r.cold_start_s, '13.2f')} "
             f"{_fmt(r.steal_pct, '8.1f')}"
-            + (f" {_fmt(r.floor_real_time_factor, '13.2f')}" if floor else "")
+            + (
+                f" {_fmt(r.floor_real_time_factor, '13.2f')} {_fmt(_pct(r.floor_share), '10.0f')}"
+                if floor
+                else ""
+            )
+            + (
+                f" {_fmt(r.firmware_floor_real_time_factor, '20.2f')}"
+                f" {_fmt(_pct(r.firmware_floor_share), '10.0f')}"
+                if firmware
+                else ""
+            )
             + (f" {_fmt(r.awake_real_time_factor, '10.2f')}" if awake else "")
             + f" {_fmt(r.plant_cpu_us_per_force, '16.1f')} {_fmt(r.plant_cpu_pct, '13.1f')}"
             + f" {verdict:>12}"
@@ -269,8 +311,12 @@ def print_table(results: list[Result], seconds: float) -> None:
           "per answer received, and over the run's wall time")  # fmt: skip
     if floor:
         print("bare bus RTF: the same barrier over bus.Bus with echo agents and no physics, "
-              "firmware, record or launcher monitor, K to a process as the run "
-              "(the transport's ceiling here)")  # fmt: skip
+              "firmware, record or launcher monitor, K to a process as the run (the "
+              "transport's ceiling here); of bare: the run's RTF as a share of it")  # fmt: skip
+    if firmware:
+        print("bare + firmware RTF: the same bare barrier with the firmware in place of the echo "
+              "agents (no physics, record or launcher monitor); of bare: its share of the bare "
+              "bus RTF, the agents' own cost apart from the plant's")  # fmt: skip
     if awake:
         print("RTF awake: the same run with every CPU kept awake by a SCHED_IDLE busy loop "
               "(--keep-cpus-awake); targets are judged on RTF")  # fmt: skip
@@ -287,9 +333,17 @@ def print_table(results: list[Result], seconds: float) -> None:
                   "machine, before any physics, firmware or record")  # fmt: skip
 
 
+def _pct(share: float | None) -> float | None:
+    return None if share is None else 100.0 * share
+
+
 def run(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.seconds) and args.seconds > 0):
         print("eciton bench lockstep: error: --seconds must be > 0", file=sys.stderr)
+        return 2
+    if args.firmware_floor and not args.floor:
+        print("eciton bench lockstep: error: --firmware-floor is measured beside --floor; "
+              "give both", file=sys.stderr)  # fmt: skip
         return 2
     results: list[Result] = []
     ticks = max(1, round(args.seconds * RATE))
@@ -312,6 +366,12 @@ def run(args: argparse.Namespace) -> int:
                     if args.floor:  # laid out as the run: K echo agents to a process
                         floor = barrier_ticks_per_s(n, ticks, _run_name("floor", n), k) / RATE
                         result = Result(**{**result.__dict__, "floor_real_time_factor": floor})
+                    if args.firmware_floor:  # the same, with the firmware K to a process
+                        fw = barrier_ticks_per_s(n, ticks, _run_name("fwfloor", n), k,
+                                                 FIRMWARE_PROGRAM) / RATE  # fmt: skip
+                        result = Result(
+                            **{**result.__dict__, "firmware_floor_real_time_factor": fw}
+                        )
                 except (RuntimeError, TimeoutError) as exc:
                     print(f"eciton bench lockstep: N = {n}, K = {k} failed: {exc}", file=sys.stderr)
                     return 1
