@@ -86,8 +86,8 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant(
         "lockstep-barrier-accepts-an-old-tick",
         "plant/lockstep.py",
-        "if msg.seq == self.open_tick:",
-        "if msg.seq <= self.open_tick:",
+        "if seq == self.open_tick:",
+        "if seq <= self.open_tick:",
         ("tests/test_plant_barrier.py", "tests/integration/test_stale_answers.py"),
     ),
     Mutant(
@@ -121,8 +121,8 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant(
         "local_gain-moment-term-sign",
         "agent_fw/control_law.py",
-        "[Re + ay**2 - ry**2, -(ax + rx) * (ay - ry), 2.0 * (ay - ry)],",
-        "[Re + ay**2 - ry**2, -(ax + rx) * (ay - ry), -2.0 * (ay - ry)],",
+        "[Re + ay * ay - ry * ry, -(ax + rx) * (ay - ry), 2.0 * (ay - ry)],",
+        "[Re + ay * ay - ry * ry, -(ax + rx) * (ay - ry), -2.0 * (ay - ry)],",
         ("tests/test_control_law.py",),
     ),
     Mutant(
