@@ -34,6 +34,8 @@ from deploy.run_summary import (
     crowding_note,
     diverged_note,
     formation_note,
+    gains_note,
+    held_gains,
     print_summary,
     sampled_note,
     steal_note,
@@ -66,6 +68,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "meeting only through the object. Shows live progress, prints a summary, writes "
             "an MCAP record and a plot to OUT/RUN/, and leaves no process behind. With no "
             "formation option it runs the paper's Fig. 3 formation (0, 90, 100, 220 deg). "
+            "A swarm that one process per agent would overload is grouped, and the paper's "
+            "gains, where the firmware's sampled loop cannot hold them for this many agents "
+            "and no --kp / --kd is given, are scaled down until it can; one line says each. "
             "OUT/RUN/pids.json maps each agent id to its process id, and `ps -o pid,comm,args` "
             "shows each agent process as eciton-<id>, titled `eciton-agent <id> run <run>`."
         ),
@@ -345,16 +350,18 @@ def _flag_fields(args: argparse.Namespace) -> dict:
 
 def spec_from_args(args: argparse.Namespace, cpus: int | None = None) -> RunSpec:
     """The run's RunSpec: the scenario file's or the replayed run's fields, then the flags;
-    ``agents_per_process`` chosen for ``cpus`` (default: this machine's) when none of them
-    gives it (``spec_and_layout_note``)."""
-    return spec_and_layout_note(args, cpus)[0]
+    ``agents_per_process`` chosen for ``cpus`` (default: this machine's), and the gains, when
+    none of them gives them (``spec_and_notes``)."""
+    return spec_and_notes(args, cpus)[0]
 
 
-def spec_and_layout_note(
-    args: argparse.Namespace, cpus: int | None = None
-) -> tuple[RunSpec, str | None]:
-    """``spec_from_args``, and the one line that says how the agents were grouped when the
-    run chose it itself (deploy/layout.py), else None."""
+def spec_and_notes(args: argparse.Namespace, cpus: int | None = None) -> tuple[RunSpec, list[str]]:
+    """``spec_from_args``, and one line for each thing the run chose itself, in this order:
+    how the agents were grouped, where nothing gives ``agents_per_process`` (deploy/layout.py);
+    the gains, where neither --kp / --kd nor the scenario or the replayed run gives them and
+    the paper's would make the loop diverge as the firmware samples it (the paper's scaled
+    down until the loop holds, run_summary.held_gains). Both are recorded in the run's
+    configuration: a replay runs them again as they are."""
     if args.replay is not None and args.scenario is not None:
         raise ValueError("give a scenario file or --replay RUN, not both")
     fields: dict = {}
@@ -400,7 +407,7 @@ def spec_and_layout_note(
             )
         )
     fields["faults"], fields["joins"] = tuple(faults), tuple(joins)
-    note = None
+    notes = []
     if "agents_per_process" not in fields and fields.get("agent_program", "agent_fw") == (
         "agent_fw"
     ):
@@ -409,7 +416,7 @@ def spec_and_layout_note(
         k = layout.auto_agents_per_process(len(agents), rate, cpus)
         fields["agents_per_process"] = k  # recorded: --replay runs the same layout
         if k > 1:
-            note = layout.layout_note(len(agents), k, rate, cpus)
+            notes.append(layout.layout_note(len(agents), k, rate, cpus))
     try:
         spec = RunSpec(
             run=args.run_name or time.strftime("run-%Y%m%d-%H%M%S"),
@@ -420,18 +427,24 @@ def spec_and_layout_note(
         if args.scenario is not None:
             raise ValueError(f"{args.scenario}: {exc}") from None
         raise
-    return spec, note
+    if "kp" not in fields and "kd" not in fields:  # gains nobody gave: ones the loop holds
+        held = held_gains(spec)
+        if held is not None and held[0] < 1.0:
+            scale, margin = held
+            spec = dataclasses.replace(spec, kp=spec.kp * scale, kd=spec.kd * scale)
+            notes.append(gains_note(spec, scale, margin))
+    return spec, notes
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        spec, layout_text = spec_and_layout_note(args)
+        spec, chosen = spec_and_notes(args)
         if spec.rt_priority and not realtime_permitted(spec.rt_priority + 1):
             raise SchedulingError(not_permitted_message(spec.rt_priority + 1))
     except ValueError as exc:
         print(f"eciton run: error: {exc}", file=sys.stderr)
         return 2
-    for note in (layout_text, formation_note(spec)):
+    for note in (*chosen, formation_note(spec)):
         if note:
             print(note, file=sys.stderr)
     if not args.json:

@@ -468,6 +468,45 @@ def _tolerates(spec: RunSpec, T: np.ndarray, gains: Gains) -> tuple[bool, float 
     return margin is not None and margin >= DELAY_BUDGET_PERIODS * period, margin
 
 
+def held_gains(spec: RunSpec) -> tuple[float, float | None] | None:
+    """The largest scale (1, or one of GAIN_SCALES) of the run's gains whose sampled loop this
+    run's clock holds with its starting formation, and that loop's delay margin (None in
+    lockstep); None where no scale helps: another controller than the decentralized one, a
+    formation that cannot settle (formation_note says why), or none of the scales holds."""
+    if spec.controller != "decentralized":
+        return None
+    r = np.array([a.r_i for a in spec.agents], dtype=float)
+    try:
+        T = resultant_map(r)
+        if not stability(T, Gains(spec.kp, spec.kd), spec.mass, spec.inertia).stable:
+            return None
+    except DegenerateFormationError:
+        return None
+    for scale in (1.0, *GAIN_SCALES):
+        ok, margin = _tolerates(spec, T, Gains(spec.kp * scale, spec.kd * scale))
+        if ok:
+            return scale, margin
+    return None
+
+
+def gains_note(spec: RunSpec, scale: float, margin: float | None) -> str:
+    """The one line `eciton run` prints when it scaled the gains nobody gave (held_gains)."""
+    keeps = (
+        "which keep it stable"
+        if margin is None
+        else f"which tolerate {1e3 * margin:.1f} ms of control delay"
+    )
+    late = (
+        "" if spec.clock == "lockstep" else f", acting up to {DELAY_BUDGET_PERIODS:g} periods late"
+    )
+    return (
+        f"note: the paper's K_p = {spec.kp / scale:g}, K_d = {spec.kd / scale:g} are too stiff "
+        f"for {len(spec.agents)} agents as the firmware samples the loop at {spec.rate:g} Hz "
+        f"({spec.clock}{late}): running with --kp {spec.kp:.4g} --kd {spec.kd:.4g} (the "
+        f"paper's gains times {scale:g}), {keeps}; --kp and --kd set the gains"
+    )
+
+
 def sampled_note(spec: RunSpec, T: np.ndarray) -> str | None:
     """A warning when the firmware's rate (and in real time its control delay) would make a
     formation that is stable in continuous time diverge, with gains that would not.

@@ -126,7 +126,7 @@ def test_a_formation_that_cannot_settle_is_warned_about_before_the_run() -> None
 def test_gains_the_firmware_rate_cannot_hold_are_warned_about_with_gains_that_can() -> None:
     # 32 agents on a circle: stable in continuous time and in lockstep (no delay), but the
     # paper's gains tolerate less control delay than real-time firmware has (2 periods).
-    realtime = run_cmd.spec_from_args(parse("--agents", "32"))
+    realtime = run_cmd.spec_from_args(parse("--agents", "32", "--kp", "10", "--kd", "5"))
     note = run_cmd.formation_note(realtime)
     assert note is not None and "stays stable only up to" in note and "32 agents" in note
     words = note.split()
@@ -142,7 +142,8 @@ def test_gains_the_firmware_rate_cannot_hold_are_warned_about_with_gains_that_ca
 
 
 def test_a_diverged_real_time_run_is_explained_by_its_control_delay() -> None:
-    spec = run_cmd.spec_from_args(parse("--agents", "32"))  # tolerates 15.3 ms at 100 Hz
+    # the paper's gains tolerate 15.3 ms at 100 Hz
+    spec = run_cmd.spec_from_args(parse("--agents", "32", "--kp", "10", "--kd", "5"))
     diverged = {**summary_of("realtime"), "end_reason": "diverged", "converged": False}
     note = run_cmd.diverged_note(spec, {**diverged, "control_delay_p99_ms": 26.75})
     assert note is not None and "tolerates 15.3 ms" in note and "p99 was 26.8 ms" in note
@@ -261,50 +262,95 @@ def test_run_spec_checks_its_limits_for_every_caller(tmp_path) -> None:
 # --- the layout `eciton run` chooses when not told (deploy/layout.py) ------------------------
 
 
+def layout(*argv: str, cpus: int = 2) -> tuple[int, str | None]:
+    """(agents per process, the line saying how the run grouped them, or None)."""
+    spec, notes = run_cmd.spec_and_notes(parse(*argv), cpus=cpus)
+    grouped = [n for n in notes if "to a process" in n]
+    return spec.agents_per_process, grouped[0] if grouped else None
+
+
 def test_a_small_swarm_keeps_one_process_per_agent() -> None:
     for argv in ((), ("--agents", "4"), ("--agents", "32")):
-        spec, note = run_cmd.spec_and_layout_note(parse(*argv), cpus=2)
-        assert spec.agents_per_process == 1 and note is None
-    assert run_cmd.spec_and_layout_note(parse("--agents", "33"), cpus=2)[0].agents_per_process > 1
+        assert layout(*argv) == (1, None)
+    assert layout("--agents", "33")[0] > 1
 
 
 def test_a_large_swarm_is_grouped_with_one_line_that_says_how_to_undo_it() -> None:
-    spec, note = run_cmd.spec_and_layout_note(parse("--agents", "256"), cpus=2)
+    spec, notes = run_cmd.spec_and_notes(parse("--agents", "256"), cpus=2)
     assert spec.agents_per_process == 32 and len(spec.agent_processes()) == 8
-    assert note is not None and "\n" not in note
+    note = notes[0]  # the layout first, then the gains
+    assert "\n" not in note
     assert "256 agents" in note and "32 to a process (8 processes)" in note
     assert "--agents-per-process 1" in note
     # each process costs a round trip per tick in lockstep too
-    lockstep, note = run_cmd.spec_and_layout_note(
-        parse("--agents", "256", "--clock", "lockstep"), cpus=2
-    )
-    assert lockstep.agents_per_process == 32 and note is not None
+    k, note = layout("--agents", "256", "--clock", "lockstep")
+    assert k == 32 and note is not None
     # the budget follows the cores and the rate
-    assert run_cmd.spec_and_layout_note(parse("--agents", "256"), cpus=16)[1] is None
-    assert run_cmd.spec_and_layout_note(parse("--agents", "64"), cpus=2)[0].agents_per_process > 1
-    slow, note = run_cmd.spec_and_layout_note(parse("--agents", "64", "--rate", "50"), cpus=2)
-    assert (slow.agents_per_process, note) == (1, None)  # 2 cores wake 64 processes at 50 Hz
+    assert layout("--agents", "256", cpus=16)[1] is None
+    assert layout("--agents", "64")[0] > 1
+    assert layout("--agents", "64", "--rate", "50") == (1, None)  # 2 cores wake 64 at 50 Hz
 
 
 def test_an_explicit_agents_per_process_is_always_obeyed(tmp_path) -> None:
     for k in ("1", "4", "64"):
-        spec, note = run_cmd.spec_and_layout_note(
-            parse("--agents", "256", "--agents-per-process", k), cpus=2
-        )
-        assert (spec.agents_per_process, note) == (int(k), None)
+        assert layout("--agents", "256", "--agents-per-process", k) == (int(k), None)
     scenario = tmp_path / "big.toml"
     scenario.write_text("agents = 256\nagents_per_process = 1\n")
-    spec, note = run_cmd.spec_and_layout_note(parse(str(scenario)), cpus=2)
-    assert (len(spec.agents), spec.agents_per_process, note) == (256, 1, None)
+    spec = run_cmd.spec_from_args(parse(str(scenario)), cpus=2)
+    assert (len(spec.agents), spec.agents_per_process) == (256, 1)
+    assert layout(str(scenario)) == (1, None)
     scenario.write_text("agents = 256\n")  # a file that does not say is laid out like a flag
-    spec, note = run_cmd.spec_and_layout_note(parse(str(scenario)), cpus=2)
-    assert spec.agents_per_process == 32 and note is not None
+    k, note = layout(str(scenario))
+    assert k == 32 and note is not None
+
+
+def test_gains_nobody_gave_are_the_paper_s_scaled_down_until_the_sampled_loop_holds(tmp_path):
+    spec, notes = run_cmd.spec_and_notes(parse("--agents", "256"), cpus=2)
+    assert (spec.kp, spec.kd) == (10.0 / 16, 5.0 / 16)
+    (note,) = [n for n in notes if "--kp" in n]  # the layout's line, then this one
+    assert "K_p = 10, K_d = 5 are too stiff for 256 agents" in note
+    assert "--kp 0.625 --kd 0.3125 (the paper's gains times 0.0625)" in note
+    assert run_cmd.formation_note(spec) is None  # the loop holds them ...
+    twice = replace(spec, kp=2 * spec.kp, kd=2 * spec.kd)
+    assert run_cmd.formation_note(twice) is not None  # ... and no larger scale
+    assert run_cmd.spec_from_args(parse("--agents", "32")).kp == 5.0  # half is enough there
+    # without a control delay (lockstep) larger gains hold
+    lockstep = run_cmd.spec_from_args(parse("--agents", "256", "--clock", "lockstep"), cpus=2)
+    assert (lockstep.kp, lockstep.kd) == (2.5, 1.25)
+    # the paper's where they hold, and every other controller as it is
+    small, notes = run_cmd.spec_and_notes(parse("--agents", "4"))
+    assert (small.kp, small.kd, notes) == (10.0, 5.0, [])
+    for controller in ("centralized", "adaptive"):
+        other = run_cmd.spec_from_args(parse("--agents", "256", "--controller", controller))
+        assert (other.kp, other.kd) == (10.0, 5.0)
+
+
+def test_gains_given_anywhere_are_run_as_given(tmp_path) -> None:
+    for given in (("--kp", "10"), ("--kd", "5"), ("--kp", "10", "--kd", "5")):
+        spec, notes = run_cmd.spec_and_notes(parse("--agents", "256", *given), cpus=2)
+        assert (spec.kp, spec.kd) == (10.0, 5.0) and not [n for n in notes if "--kp" in n]
+        assert "unstable as the firmware samples it" in run_cmd.formation_note(spec)
+    scenario = tmp_path / "stiff.toml"
+    scenario.write_text("agents = 256\nkp = 10.0\n")
+    assert run_cmd.spec_from_args(parse(str(scenario)), cpus=2).kp == 10.0
+    # a replay runs the gains its run chose, recorded in its configuration
+    from deploy.launcher import Launcher
+
+    spec = run_cmd.spec_from_args(
+        parse("--agents", "256", "--out", str(tmp_path), "--run-name", "scaled"), cpus=2
+    )
+    config = Launcher(spec).run_configuration()
+    assert (config["scenario"]["kp"], config["scenario"]["kd"]) == (0.625, 0.3125)
+    spec.run_dir.mkdir(parents=True)
+    (spec.run_dir / "config.json").write_text(json.dumps(config))
+    again, notes = run_cmd.spec_and_notes(parse("--replay", "scaled", "--out", str(tmp_path)))
+    assert (again.kp, again.kd, notes) == (0.625, 0.3125, [])
 
 
 def test_the_chosen_layout_is_in_the_config_and_a_replay_keeps_it(tmp_path) -> None:
     from deploy.launcher import Launcher
 
-    spec, _ = run_cmd.spec_and_layout_note(
+    spec, _ = run_cmd.spec_and_notes(
         parse("--agents", "256", "--out", str(tmp_path), "--run-name", "big"), cpus=2
     )
     config = Launcher(spec).run_configuration()
@@ -312,7 +358,5 @@ def test_the_chosen_layout_is_in_the_config_and_a_replay_keeps_it(tmp_path) -> N
     spec.run_dir.mkdir(parents=True)
     (spec.run_dir / "config.json").write_text(json.dumps(config))
     # replayed on a machine with more cores, the recorded layout still holds
-    again, note = run_cmd.spec_and_layout_note(
-        parse("--replay", "big", "--out", str(tmp_path)), cpus=64
-    )
-    assert (again.agents_per_process, note) == (32, None)
+    again, notes = run_cmd.spec_and_notes(parse("--replay", "big", "--out", str(tmp_path)), cpus=64)
+    assert (again.agents_per_process, notes) == (32, [])

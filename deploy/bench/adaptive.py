@@ -47,6 +47,8 @@ from deploy.scenario_args import count_list, positive_float, positive_int
 LAWS = ("centralized", "decentralized", "adaptive")
 LAW_NAMES = {"centralized": "centralized", "decentralized": "fixed", "adaptive": "adaptive"}
 GOAL = 1.10  # adaptive settling time within 10 % of the centralized one (median over runs)
+# Table 1's gains, given: `eciton run` would scale down gains nobody gave for a large swarm.
+TABLE_1 = ("--kp", "10", "--kd", "5")
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,9 @@ def settling_cases(agents: Sequence[int], seconds: float, repeats: int = 1) -> l
     falls on every law alike)."""
     return [
         Case(
-            f"N = {n}", law, ("--agents", str(n), "--controller", law, "--duration", f"{seconds:g}")
+            f"N = {n}",
+            law,
+            ("--agents", str(n), "--controller", law, "--duration", f"{seconds:g}", *TABLE_1),
         )
         for n in agents
         for _ in range(repeats)
@@ -89,7 +93,7 @@ def membership_cases(n: int, repeats: int = 1) -> list[Case]:
         f"N = {n}, every other killed": ("--fault", f"kill:{killed}@{CHANGE_T:g}"),
         f"N = {n}, doubled (joiners between)": tuple(joins),
     }
-    base = ("--agents", str(n), "--duration", f"{WINDOW:g}", "--no-end-on-settle")
+    base = ("--agents", str(n), "--duration", f"{WINDOW:g}", "--no-end-on-settle", *TABLE_1)
     cases = []
     for label, extra in changes.items():
         for r in range(repeats):
@@ -116,9 +120,9 @@ def _run(case: Case, out_dir: Path, name: str, log: Callable[[str], None]) -> di
     parser = argparse.ArgumentParser()
     run_cmd.register(parser.add_subparsers())
     argv = [*case.argv, "--run-name", name, "--out", str(out_dir), "--no-plot", "--json"]
-    spec, note = run_cmd.spec_and_layout_note(parser.parse_args(["run", *argv]))
+    spec, notes = run_cmd.spec_and_notes(parser.parse_args(["run", *argv]))
     log(f"{case.label}, {case.name}: eciton run {' '.join(case.argv)}")
-    if note:
+    for note in notes:
         log(f"  {note}")
     with Launcher(spec) as launcher:
         launcher.start()

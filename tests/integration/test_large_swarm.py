@@ -1,5 +1,6 @@
-"""`eciton run --agents 256` as typed, on two CPUs: the run groups the agents itself, says so
-in one line, records the layout, and its summary, record and plot come out usable."""
+"""`eciton run --agents 256` as typed, on two CPUs: the run groups the agents itself and
+scales the paper's gains down to ones its sampled loop holds, says each in one line, records
+both, and its summary, record and plot come out usable."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ def test_256_agents_as_typed_run_grouped_with_one_note(tmp_path: Path) -> None:
     run, out = unique_run("big"), tmp_path / "runs"
     cli = subprocess.Popen(
         [sys.executable, "-c", ON_TWO_CPUS, "run", "--agents", str(N), "--duration", "0.3",
-         "--no-end-on-settle", "--kp", "0.625", "--kd", "0.3125", "--run-name", run,
+         "--no-end-on-settle", "--run-name", run,
          "--out", str(out), "--json"],
         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
@@ -45,11 +46,17 @@ def test_256_agents_as_typed_run_grouped_with_one_note(tmp_path: Path) -> None:
     assert len(notes) == 1, err
     assert "running them 32 to a process (8 processes)" in notes[0]
     assert "--agents-per-process 1" in notes[0]
+    (gains,) = [line for line in err.splitlines() if "are too stiff for 256 agents" in line]
+    assert "--kp 0.625 --kd 0.3125" in gains, err
+    # the loop holds the gains it runs: no warning about them before the run
+    assert "unstable as the firmware samples it" not in err, err
+    assert "stays stable only up to" not in err, err
     summary = json.loads(stdout)
     assert len(summary["agents_seen"]) == N
     run_dir = out / run
     config = json.loads((run_dir / "config.json").read_text())
     assert config["scenario"]["agents_per_process"] == 32
+    assert (config["scenario"]["kp"], config["scenario"]["kd"]) == (0.625, 0.3125)
     pids = json.loads((run_dir / "pids.json").read_text())
     assert len(pids["agents"]) == N and len(set(pids["agents"].values())) == 8
     gone_within(set(pids["agents"].values()) | {pids["plant"]}, 5.0)
