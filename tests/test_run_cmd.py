@@ -304,7 +304,7 @@ def test_an_explicit_agents_per_process_is_always_obeyed(tmp_path) -> None:
     assert k == 32 and note is not None
 
 
-def test_gains_nobody_gave_are_the_paper_s_scaled_down_until_the_sampled_loop_holds(tmp_path):
+def test_gains_nobody_gave_are_the_paper_s_scaled_down_until_the_sampled_loop_holds() -> None:
     spec, notes = run_cmd.spec_and_notes(parse("--agents", "256"), cpus=2)
     assert (spec.kp, spec.kd) == (10.0 / 16, 5.0 / 16)
     (note,) = [n for n in notes if "--kp" in n]  # the layout's line, then this one
