@@ -14,7 +14,7 @@ awaited agents runs the tick on the thread that delivered it, once: no thread ha
 tick. Forces are applied in agent-id order (plant.core), so a lockstep run is reproducible bit
 for bit.
 
-Every method but on_force and run expects the plant's lock (cond) held; on_force and run take
+Every method but on_force, on_answers and run expects the plant's lock (cond) held; those take
 it themselves.
 """
 
@@ -99,23 +99,11 @@ class LockstepBarrier:
     def on_force(self, msg: AgentForce, now: float, sender: str | None = None) -> None:
         """An answer (from session ``sender``; None: any); the one that completes the open
         tick runs it."""
-        self.on_answer(msg.agent_id, msg.seq, msg.f, msg.dwell, now, sender)
-
-    def on_answer(
-        self,
-        agent_id: str,
-        seq: int,
-        f: tuple[float, float],
-        dwell: float,
-        now: float,
-        sender: str | None = None,
-    ) -> None:
-        """on_force of an answer given as plain values (bus.session.Bus.subscribe_forces)."""
         with self.cond:
-            self._answer(agent_id, seq, f, dwell, now, sender)
+            self._answer(msg.agent_id, msg.seq, msg.f, msg.dwell, now, sender)
 
     def on_answers(self, rows: Sequence[ForceRow], now: float) -> None:
-        """on_answer of every answer of a burst (bus.session.Bus.subscribe_force_batches's
+        """on_force of every answer of a burst (bus.session.Bus.subscribe_force_batches's
         rows: agent_id, seq, f_x, f_y, dwell, arrival, sender), all received at ``now``, in
         order, under one hold of the lock; the one that completes the open tick runs it, and
         those after it are answers to the next."""
